@@ -25,6 +25,7 @@ from sitl_stub.world import Frames, GeoOrigin, World, enu_to_ned
 from swarmgcs import schema
 
 if TYPE_CHECKING:
+    from sitl_stub.sensing import SensingPublisher, SensorParams
     from sitl_stub.zenoh_bridge import TruthPublisher
     from swarmgcs.config import Target
 
@@ -66,6 +67,9 @@ class StubConfig:
     gcs_link: bool = True
     param_overrides: dict[str, float] = field(default_factory=dict)
     seed: int = 0
+    sensing: SensorParams | None = None
+    """UVDAR-like relative sensing published on Zenoh (``uav/<id>/sense/*``); None: off."""
+    sensing_seed: int = 0
 
     @property
     def zenoh_enabled(self) -> bool:
@@ -102,6 +106,7 @@ class Stub:
         self._truth_every = max(1, round(cfg.rate_hz / cfg.truth_rate_hz))
         self._clock_every = max(1, round(cfg.rate_hz / cfg.clock_rate_hz))
         self.truth: TruthPublisher | None = None
+        self.sensing: SensingPublisher | None = None
         self._apply_limits(self.params[0])
 
     def _body_radius_m(self) -> float:
@@ -186,6 +191,16 @@ class Stub:
                 t_s=t_s, sender=pub.sender, id=i, sysid=i + 1, pos_enu_m=_t3(pos[i]), vel_enu_m_s=_t3(vel[i]),
                 euler_rad=_t3(eul[i]), armed=c.armed, on_ground=bool(og[i]), mode=c.nav_state.name))
 
+    def _tick_sensing(self, t_s: float, dt_s: float, tick: int) -> None:
+        pub = self.sensing
+        if pub is None or self.cfg.target is None or not pub.due(t_s):
+            return
+        from swarmgcs.capture.targets import target_state
+
+        pos_enu = enu_to_ned(np.asarray(self.fleet.pos_ned_m))  # NED -> ENU is the same swap
+        target_enu = target_state(self.cfg.target, t_s)[0]
+        pub.publish(t_s, pos_enu, np.asarray(target_enu, dtype=float))
+
     # ------------------------------------------------------------------------------------------ run
     async def run(self, on_ready: Callable[[str], None] | None = None) -> None:
         cfg = self.cfg
@@ -209,7 +224,7 @@ class Stub:
                           signing_key=cfg.signing_key, faults=cfg.faults, gcs_link=cfg.gcs_link, seed=cfg.seed)
         hub_holder.append(hub)
         self.endpoints = hub
-        self.world.hooks[:] = [self._tick_commanders, hub.on_tick, self._tick_truth]
+        self.world.hooks[:] = [self._tick_commanders, hub.on_tick, self._tick_truth, self._tick_sensing]
         try:
             await hub.open()
             if cfg.zenoh_enabled:
@@ -218,12 +233,21 @@ class Stub:
                 self.truth = TruthPublisher(cfg.zenoh_prefix, cfg.vehicles, listen=cfg.zenoh_listen,
                                             connect=cfg.zenoh_connect, mode=cfg.zenoh_mode)
                 self.truth.__enter__()
+                if cfg.sensing is not None and cfg.target is not None:
+                    from sitl_stub.sensing import SensingPublisher
+
+                    self.sensing = SensingPublisher(cfg.zenoh_prefix, cfg.vehicles, cfg.sensing,
+                                                    session=self.truth.session, seed=cfg.sensing_seed)
+                    self.sensing.__enter__()
             if on_ready is not None:
                 on_ready(self.ready_line())
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(self.world.run(), name="world.clock")
         finally:
             hub.close()
+            if self.sensing is not None:
+                self.sensing.close()
+                self.sensing = None
             if self.truth is not None:
                 self.truth.close()
                 self.truth = None

@@ -100,6 +100,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
                    help="initial PX4 parameter value for every vehicle (like PX4_PARAM_<name>)")
     p.add_argument("--seed", type=int, default=0, help="random seed (link loss)")
+    p.add_argument("--sensing", choices=["auto", "on", "off"], default="auto",
+                   help="publish UVDAR-like relative sensing on Zenoh (auto: when the mission's "
+                        "estimation.source or sensing.neighbors is \"sensing\")")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -149,6 +152,24 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
                                                    tuple((float(a), float(b)) for a, b in lf.outages_s))
     if n is None:
         n = 1
+    sensing = None
+    if mission is not None and (
+        args.sensing == "on"
+        or (args.sensing == "auto"
+            and (mission.estimation.source == "sensing" or mission.sensing.neighbors == "sensing"))
+    ):
+        from sitl_stub.sensing import SensorParams, random_outages
+
+        sc = mission.sensing
+        rng = np.random.default_rng(mission.fleet.seed + 202)
+        lo, hi = sc.random_outage_window_s
+        outages = random_outages(n, sc.random_outage_s, (float(lo), float(hi)), rng)
+        try:
+            sensing = SensorParams.from_config(sc, vehicle_outages_s=outages)
+        except ValueError as err:
+            raise _ArgError(f"mission sensing: {err}") from None
+    elif args.sensing == "on":
+        raise _ArgError("--sensing on needs --mission (the sensor's parameters and the target)")
     if not 1 <= n <= 1000:
         raise _ArgError(f"--vehicles must be 1..1000, got {n}")
     airframe = args.airframe or (sitl.airframe if sitl is not None else "f450")
@@ -202,7 +223,8 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
         spawn_enu_m=None if spawn is None else np.asarray(spawn, dtype=float), origin=origin, target=target,
         faults=faults, zenoh_listen=tuple(zl), zenoh_connect=tuple(zc), zenoh_mode=zmode, zenoh_prefix=prefix,
         ready_delay_s=args.ready_delay, rate_hz=args.rate_hz, gcs_link=not args.no_gcs_link,
-        param_overrides=overrides, seed=args.seed,
+        param_overrides=overrides, seed=args.seed, sensing=sensing,
+        sensing_seed=(mission.fleet.seed + 303) if mission is not None else 0,
     )
     return cfg, args.log_level
 

@@ -40,6 +40,11 @@ class TruthPublisher:
         self._pub_uav: list[zenoh.Publisher] = []
         self.published = 0
 
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The open session (None when closed): other stub publishers share it and its endpoints."""
+        return self._session
+
     def __enter__(self) -> TruthPublisher:
         self._session = zenoh.open(self._conf)
         s = self._session

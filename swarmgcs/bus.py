@@ -27,7 +27,7 @@ __all__ = ["Latest", "TruthCache", "ZenohBus", "zenoh_config"]
 
 log = logging.getLogger("swarmgcs.bus")
 
-T = TypeVar("T", schema.TargetTruth, schema.VehicleTruth, schema.Clock)
+T = TypeVar("T", schema.TargetTruth, schema.VehicleTruth, schema.Clock, schema.AgentState)
 
 
 def zenoh_config(

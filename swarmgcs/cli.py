@@ -13,9 +13,8 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-import numpy as np
-
 from swarmgcs.config import ConfigError, load_mission
+from swarmgcs.flightlog import jsonable
 
 EXIT_OK = 0
 EXIT_NOT_CAPTURED = 1
@@ -27,16 +26,6 @@ def _err(msg: str) -> None:
     print(f"swarmgcs: error: {msg}", file=sys.stderr)
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    return obj
 
 
 # --------------------------------------------------------------------------------------- check
@@ -77,7 +66,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         "margin_ok_with_neighbors": full.ok,
     }
     if args.json:
-        print(json.dumps(_jsonable(derived)))
+        print(json.dumps(jsonable(derived)))
         return EXIT_OK
     print(f"{mission.name}: OK ({args.mission})")
     print(f"  dimension d              {cap.dim}, {n} vehicles")
@@ -138,9 +127,9 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
         out = summarize_runs(mission, results, errors)
     if args.json:
-        print(json.dumps(_jsonable(out)))
+        print(json.dumps(jsonable(out)))
     else:
-        for k, v in _jsonable(out).items():
+        for k, v in jsonable(out).items():
             if isinstance(v, float):
                 v = round(v, 4)
             elif isinstance(v, list) and v and isinstance(v[0], float):
@@ -162,12 +151,52 @@ def cmd_start(args: argparse.Namespace) -> int:
     mission = load_mission(path)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ConfigError("--duration must be a positive number of seconds")
+    if args.agents:
+        from swarmgcs.agents import run_agents
+
+        return run_agents(mission, path, Path(args.runs_dir), args.duration, args.json)
     opts = RunOptions(
         mission_path=path,
         duration_s=args.duration,
         json_out=args.json,
         runs_dir=Path(args.runs_dir),
         live=False if args.no_live else None,
+    )
+    return run_mission(mission, opts)
+
+
+# --------------------------------------------------------------------------------------- agent
+def cmd_agent(args: argparse.Namespace) -> int:
+    import re
+    from pathlib import Path
+
+    from swarmgcs.config import resolve_mission_path
+    from swarmgcs.mavlink import parse_url
+    from swarmgcs.supervisor import RunOptions, run_mission
+
+    path = resolve_mission_path(args.mission)
+    mission = load_mission(path)
+    n = mission.fleet.count
+    if not 0 <= args.id < n:
+        raise ConfigError(f"--id {args.id}: the mission's fleet has vehicles 0..{n - 1}")
+    try:
+        parse_url(args.vehicle)
+    except ValueError as err:
+        raise ConfigError(f"--vehicle: {err}") from None
+    for ep in args.zenoh_connect:
+        if not re.fullmatch(r"(tcp|udp|tls|quic|ws)/[^\s]+:\d{1,5}", ep):
+            raise ConfigError(f"--zenoh-connect {ep!r}: expected an endpoint like tcp/127.0.0.1:7447")
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise ConfigError("--duration must be a positive number of seconds")
+    opts = RunOptions(
+        mission_path=path,
+        duration_s=args.duration,
+        json_out=args.json,
+        runs_dir=Path(args.runs_dir),
+        live=False if args.no_live else None,
+        owned=(args.id,),
+        vehicle_urls={args.id: args.vehicle},
+        zenoh_connect=tuple(args.zenoh_connect),
     )
     return run_mission(mission, opts)
 
@@ -219,7 +248,21 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--json", action="store_true", help="print the summary as one JSON object")
     st.add_argument("--runs-dir", default="runs", help="where run folders are created (default ./runs)")
     st.add_argument("--no-live", action="store_true", help="plain progress lines instead of the live view")
+    st.add_argument("--agents", action="store_true",
+                    help="one `swarmgcs agent` process per vehicle (decentralised) instead of one process")
     st.set_defaults(func=cmd_start)
+
+    ag = sub.add_parser("agent", help="one vehicle's capture task alone (decentralised: one per companion computer)")
+    ag.add_argument("mission", help="mission TOML file or bundled name (the same file for every agent)")
+    ag.add_argument("--vehicle", required=True, metavar="URL", help="this vehicle's MAVLink URL, e.g. udpin://0.0.0.0:14540")
+    ag.add_argument("--id", type=int, required=True, metavar="K", help="this vehicle's index in the fleet (0..N-1)")
+    ag.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                    help="Zenoh endpoint to connect to (router, simulator, peers), e.g. tcp/127.0.0.1:7447")
+    ag.add_argument("--duration", type=float, default=None, help="capture phase length in seconds (max)")
+    ag.add_argument("--json", action="store_true", help="print the summary as one JSON object")
+    ag.add_argument("--runs-dir", default="runs", help="where the run folder is created (default ./runs)")
+    ag.add_argument("--no-live", action="store_true", help="plain progress lines instead of the live view")
+    ag.set_defaults(func=cmd_agent)
 
     rp = sub.add_parser("report", help="paper-style figures and a text summary of a run folder")
     rp.add_argument("run_dir", help="a run folder (runs/<time>-<mission>)")

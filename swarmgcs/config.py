@@ -139,6 +139,7 @@ class Target(_Strict):
     waypoints_enu_m: list[Vec3] = Field(default_factory=list)
     speed_m_s: PosF = 1.0
     start_time_s: NonNegF = 0.0
+    ramp_s: NonNegF = 0.0  # ease-in of the motion after start_time_s (swarmgcs/capture/targets.py)
     body_radius_m: NonNegF = 0.3
 
     @model_validator(mode="after")

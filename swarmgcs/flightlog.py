@@ -86,6 +86,7 @@ __all__ = [
     "FlightLogReader",
     "FlightLogStats",
     "RawMessage",
+    "jsonable",
     "read_flightlog",
     "schema_for_topic",
     "write_summary_json",
@@ -698,7 +699,7 @@ def write_summary_json(run_dir: str | os.PathLike[str], summary: Mapping[str, An
     """
     run = Path(run_dir)
     run.mkdir(parents=True, exist_ok=True)
-    data = msgspec.json.format(msgspec.json.encode(_finite(summary), enc_hook=_enc_hook), indent=2) + b"\n"
+    data = msgspec.json.format(msgspec.json.encode(jsonable(summary), enc_hook=_enc_hook), indent=2) + b"\n"
     dst = run / "summary.json"
     fd, tmp = tempfile.mkstemp(prefix=".summary.", suffix=".json.tmp", dir=run)
     try:
@@ -719,13 +720,16 @@ def write_summary_json(run_dir: str | os.PathLike[str], summary: Mapping[str, An
     return dst
 
 
-def _finite(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
+    """``obj`` with numpy values made Python values and NaN/±inf made None (JSON has neither)."""
     if isinstance(obj, float | np.floating):
         return float(obj) if math.isfinite(obj) else None
+    if isinstance(obj, np.generic):
+        return obj.item()
     if isinstance(obj, np.ndarray):
-        return _finite(obj.tolist())
+        return jsonable(obj.tolist())
     if isinstance(obj, Mapping):
-        return {str(k): _finite(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, list | tuple | set | frozenset):
-        return [_finite(v) for v in obj]
+        return [jsonable(v) for v in obj]
     return obj

@@ -136,6 +136,7 @@ class AgentState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     pos_enu_m: tuple[float, float, float]
     vel_enu_m_s: tuple[float, float, float]
     phase: str
+    captured: bool = False  # the agent's own vehicle is contained (1 < s <= c^2) and has held it
     v: int = SCHEMA_VERSION
 
 

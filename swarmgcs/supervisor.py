@@ -40,14 +40,16 @@ from swarmgcs.capture import (
     capture_control,
     closing_speed_guard,
     ellipsoidal_distance,
+    interaction_from_offsets,
     interaction_term,
     target_state,
 )
 from swarmgcs.capture.errors import BoundedErrors
 from swarmgcs.capture.reference import feedback_setpoint, limit_norm, reference_step
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
-from swarmgcs.flightlog import FlightLog, write_summary_json
+from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
 from swarmgcs.frames import Geodetic, LocalFrame
+from swarmgcs.inputs import PeerStates, SensedFleet
 from swarmgcs.mavlink import CommandError, LinkClosed, LocalNedSetpoint, MavlinkConnection, WaitTimeout
 from swarmgcs.mission import TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
@@ -66,6 +68,11 @@ class RunOptions:
     json_out: bool = False
     runs_dir: Path = Path("runs")
     live: bool | None = None  # None: live view when stdout is a terminal
+    owned: tuple[int, ...] | None = None
+    """Vehicles this process flies (None: the whole fleet). ``swarmgcs agent`` flies one; the
+    others are peers heard on Zenoh (``uav/<id>/state``)."""
+    vehicle_urls: dict[int, str] = field(default_factory=dict)  # per-vehicle URL overrides (agent --vehicle)
+    zenoh_connect: tuple[str, ...] = ()  # extra Zenoh endpoints to connect to (agent --zenoh-connect)
 
 
 @dataclass
@@ -73,6 +80,7 @@ class _Stats:
     tick_jitter_s: list[float] = field(default_factory=list)
     ticks: int = 0
     target_stale_ticks: int = 0
+    lost_target_ticks: dict[int, int] = field(default_factory=dict)  # sensing: ticks held without an estimate
     events: list[dict[str, Any]] = field(default_factory=list)
 
 
@@ -86,6 +94,12 @@ class Supervisor:
         self.d = cap.dim
         self.speed = mission.sitl.speed if mission.sitl is not None else 1.0
         self.n = mission.fleet.count
+        self.owned: tuple[int, ...] = tuple(range(self.n)) if opts.owned is None else tuple(opts.owned)
+        self.agent = opts.owned is not None
+        self.target_from_sensing = mission.estimation.source == "sensing"
+        self.neighbors_from_sensing = mission.sensing.neighbors == "sensing"
+        self.sensed: SensedFleet | None = None
+        self.peers: PeerStates | None = None
         self.stats = _Stats()
         self.truth: TruthCache | None = None
         self.t0 = time.monotonic()
@@ -123,6 +137,7 @@ class Supervisor:
         self.flightlog: FlightLog | None = None
         self.telemetry: Telemetry | None = None
         self.missions_done = asyncio.Event()
+        self._own_captured = False  # agent: our vehicle contained and held (shared with the peers)
 
     # --------------------------------------------------------------------------- time and events
     def sim_now(self) -> float:
@@ -187,8 +202,12 @@ class Supervisor:
             # the reference model integrates the simulator's elapsed time (bounded around nominal)
             dt_sim = min(max(sim - last_sim, 0.25 / rate), 4.0 / rate)
             last_sim = sim
+            self._share_states(sim)
             active = [v for v in self.vehicles if v.phase is Phase.CAPTURE and v.stream is not None]
             if not active:
+                continue
+            if self.target_from_sensing:
+                self._tick(active, None, dt_sim)
                 continue
             tgt = self.target_now()
             if tgt is None:
@@ -202,7 +221,22 @@ class Supervisor:
                 target_lost_reported = False
             self._tick(active, tgt, dt_sim)
 
-    def _tick(self, active: list[VehicleMission], tgt: tuple[np.ndarray, ...], dt_sim: float) -> None:
+    def _share_states(self, sim_t: float) -> None:
+        """Every control tick: own telemetry to the sensing inputs (each measurement is placed from
+        the vehicle's position at its time) and to the peers (``uav/<id>/state``)."""
+        if self.sensed is None and self.peers is None:
+            return
+        fresh = max(0.3 / self.speed, 0.05)
+        for v in self.vehicles:
+            m = v.measured_enu(max_age_s=fresh)
+            if m is None:
+                continue
+            if self.sensed is not None:
+                self.sensed.push_own(v.index, sim_t, m[0], m[1])
+            if self.peers is not None:
+                self.peers.publish(v.index, sim_t, m[0], m[1], str(v.phase), captured=self._own_captured)
+
+    def _tick(self, active: list[VehicleMission], tgt: tuple[np.ndarray, ...] | None, dt_sim: float) -> None:
         d = self.d
         ctl = self.mission.control
         p = self.params
@@ -215,16 +249,32 @@ class Supervisor:
                 vs.append(v)
         if not vs:
             return
-        idx = np.array([v.index for v in vs])
+        now = self.sim_now()
+        if tgt is None:  # the target from each vehicle's own relative sensing
+            assert self.sensed is not None
+            est = self.sensed.targets([v.index for v in vs], now)
+            for row in np.flatnonzero(~est.usable).tolist():
+                v = vs[row]
+                assert v.stream is not None
+                v.stream.update(v._hold_setpoint())  # estimate lost beyond coast_s: hold (event raised)
+                self.stats.lost_target_ticks[v.index] = self.stats.lost_target_ticks.get(v.index, 0) + 1
+            keep = np.flatnonzero(est.usable)
+            if keep.size == 0:
+                return
+            vs = [vs[row] for row in keep.tolist()]
+            meas = [meas[row] for row in keep.tolist()]
+            pT, vhat, ahat = est.pos_enu_m[keep], est.vel_enu_m_s[keep], est.acc_enu_m_s2[keep]
         x = np.array([m[0][:d] for m in meas])
         vel = np.array([m[1][:d] for m in meas])
-        pT, vT, aT = (a[:d] for a in tgt)
-        ev_all, ea_all = self.errors.step(
-            dt_sim, np.zeros((self.n, d)) if self.errors.mode == "random" else self._z_all(pT), p.P
-        )
-        vhat = vT + ev_all[idx]
-        ahat = aT + ea_all[idx]
-        h = interaction_term(x, p.repulsion_kind, p.sigma, p.r_v_m)
+        if tgt is not None:
+            idx = np.array([v.index for v in vs])
+            pT, vT, aT = (a[:d] for a in tgt)
+            ev_all, ea_all = self.errors.step(
+                dt_sim, np.zeros((self.n, d)) if self.errors.mode == "random" else self._z_all(pT), p.P
+            )
+            vhat = vT + ev_all[idx]
+            ahat = aT + ea_all[idx]
+        h = self._interaction(vs, x, now)
         cap_cfg = self.mission.capture
         if ctl.setpoint_mode == "reference":
             xr = np.array([v.ref_x if v.ref_x is not None else x[k] for k, v in enumerate(vs)])
@@ -255,6 +305,21 @@ class Supervisor:
             if limited[k]:
                 v.limit_ticks += 1
             self._send(v, vcmd[k], acc[k])
+
+    def _interaction(self, vs: list[VehicleMission], x: np.ndarray, now: float) -> np.ndarray:
+        """The neighbour term h_i of eq. 5: from sensed neighbours, or from positions (our own
+        vehicles' telemetry, plus the peers' shared states when other processes fly them)."""
+        p = self.params
+        if self.neighbors_from_sensing:
+            assert self.sensed is not None
+            off, valid = self.sensed.neighbor_offsets([v.index for v in vs], now)
+            return interaction_from_offsets(off, valid, p.repulsion_kind, p.sigma, p.r_v_m)
+        if self.peers is None:
+            return interaction_term(x, p.repulsion_kind, p.sigma, p.r_v_m)
+        others = self.peers.positions(max(0.3 / self.speed, 0.25), _AIRBORNE)[:, : self.d]
+        if others.shape[0] == 0:
+            return interaction_term(x, p.repulsion_kind, p.sigma, p.r_v_m)
+        return interaction_term(np.vstack([x, others]), p.repulsion_kind, p.sigma, p.r_v_m)[: x.shape[0]]
 
     def _z_all(self, pT: np.ndarray) -> np.ndarray:
         z = np.zeros((self.n, self.d))
@@ -322,11 +387,15 @@ class Supervisor:
                 capturing
                 and self.capture_started is None
                 and all(v.phase in (Phase.CAPTURE, *TERMINAL) for v in self.vehicles)
+                and self._peers_in_capture()
             ):
                 self.capture_started = self.sim_now()
                 self._event("capture_started", -1, {"vehicles": len(capturing)})
             tgt = self.target_now()
+            if tgt is None and self.target_from_sensing:
+                tgt = self._estimated_target(capturing)
             self._log_sample(tgt)
+            self._audit_estimates()
             frozen = self.ctx.capture_over.is_set()  # the run is judged on the capture phase only
             if tgt is not None and capturing and not frozen:
                 ids, pos = [], []
@@ -360,12 +429,92 @@ class Supervisor:
                 elapsed = self.sim_now() - self.capture_started
                 judge = self.mon_truth if self.truth is not None and self.mon_truth.last_s else self.mon_est
                 in_phase = any(v.phase is Phase.CAPTURE for v in self.vehicles)
-                if elapsed >= duration or (judge.captured and elapsed >= hold) or not in_phase:
+                self._own_captured = bool(judge.captured and elapsed >= hold)
+                if elapsed >= duration or (self._own_captured and self._peers_captured()) or not in_phase:
                     self._event("capture_over", -1, {"elapsed_s": round(elapsed, 2), "captured": judge.captured})
                     self.ctx.capture_over.set()
             if all(v.phase in TERMINAL for v in self.vehicles):
                 self.ctx.capture_over.set()
                 return
+
+    # ---------------------------------------------------------------------------- peers, sensing
+    def _peer_silent(self, j: int) -> bool:
+        """A peer that no longer counts for the fleet's start and end of capture: silent for longer
+        than twice the link timeout, or never heard once the ready timeout has passed."""
+        assert self.peers is not None
+        box = self.peers.peers[j]
+        if box.value is None:
+            return time.monotonic() - self.t0 > self.ctx.deadline(self.ctx.ready_timeout_s)
+        return box.age_s() > PeerStates.stale_after_s(self.ctx.link_timeout_wall_s())
+
+    def _peers_in_capture(self) -> bool:
+        """Agent: every peer has reached capture (or ended, or is silent): capture time starts for all."""
+        if self.peers is None:
+            return True
+        started = {str(Phase.CAPTURE), str(Phase.HOLD), *(str(p) for p in TERMINAL), str(Phase.END)}
+        return all(
+            self._peer_silent(j) or self.peers.last_phase(j) in started for j in self.peers.peers
+        )
+
+    def _peers_captured(self) -> bool:
+        """Agent: every live peer reports its vehicle captured and held (or has left capture)."""
+        if self.peers is None:
+            return True
+        for j, box in self.peers.peers.items():
+            m = box.value
+            if self._peer_silent(j) or m is None:
+                continue
+            if m.phase == str(Phase.CAPTURE) and not m.captured:
+                return False
+        return True
+
+    def _estimated_target(
+        self, capturing: list[VehicleMission]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        """Without truth: the mean of the usable target estimates (for the telemetry-side monitor)."""
+        if self.sensed is None:
+            return None
+        now = self.sim_now()
+        ests = [e for v in (capturing or self.vehicles) if (e := self.sensed.estimate(v.index, now)) is not None]
+        ests = [e for e in ests if e.usable]
+        if not ests:
+            return None
+        return (
+            np.mean([e.pos_enu_m for e in ests], axis=0),
+            np.mean([e.vel_enu_m_s for e in ests], axis=0),
+            np.mean([e.acc_enu_m_s2 for e in ests], axis=0),
+        )
+
+    def _audit_estimates(self) -> None:
+        """Sensing: each vehicle's target estimate against the simulator's truth (when there is one):
+        errors beyond b_v, b_a become events; estimates go to the flight log."""
+        if self.sensed is None:
+            return
+        tt = self.truth.target.value if self.truth is not None else None
+        if tt is not None and self.truth is not None and self.truth.target.age_s() * self.speed < 1.0:
+            for vid, ev in self.sensed.audit(tt):
+                self._event(ev.kind, vid, dict(ev.detail))
+        fl = self.flightlog
+        if fl is None:
+            return
+        now = self.sim_now()
+        for v in self.vehicles:
+            est = self.sensed.estimate(v.index, now)
+            if est is None:
+                continue
+            fl.write(
+                f"/vehicle/{v.index}/estimate",
+                now,
+                {
+                    "target_pos_enu_m": est.pos_enu_m.tolist(),
+                    "target_vel_enu_m_s": est.vel_enu_m_s.tolist(),
+                    "target_acc_enu_m_s2": est.acc_enu_m_s2.tolist(),
+                    "track": est.track.name,
+                    "bound_vel_m_s": _finite(est.bound_vel_m_s),
+                    "bound_acc_m_s2": _finite(est.bound_acc_m_s2),
+                    "age_s": _finite(est.age_s),
+                },
+            )
 
     def _log_sample(self, tgt: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> None:
         fl = self.flightlog
@@ -522,6 +671,14 @@ class Supervisor:
             },
             "telemetry_estimate": self.mon_est.summary(),
             "target_stale_ticks": self.stats.target_stale_ticks,
+            "estimation": self.sensed.summary()
+            if self.sensed is not None
+            else {"source": "truth", "errors": self.mission.estimation.errors},
+            "neighbors": self.mission.sensing.neighbors,
+            "target_lost_ticks": {f"uav{k}": n for k, n in sorted(self.stats.lost_target_ticks.items())},
+            "owned": list(self.owned),
+            "agent": self.agent,
+            "peers_heard": self.peers.heard() if self.peers is not None else None,
             "zenoh_rejected": self.truth.rejected() if self.truth is not None else 0,
             "mqtt": None
             if self.telemetry is None
@@ -580,26 +737,43 @@ async def _signals(sup: Supervisor) -> AsyncIterator[None]:
 async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
     mission = sup.mission
     urls = vehicle_urls(mission)
+    for i, url in sup.opts.vehicle_urls.items():
+        urls[i] = url
     sysids: list[int] = []
     for i in range(sup.n):
         given = mission.vehicles[i].sysid if mission.vehicles else None
         sysids.append(given if given is not None else i + 1)
     prefix = f"{mission.zenoh.prefix.rstrip('/')}/{mission.name}"
-    zc = list(mission.zenoh.connect) + zenoh_connect
-    bus = ZenohBus(
-        list(mission.zenoh.listen), zc, mode=mission.zenoh.mode, multicast_scouting=mission.zenoh.multicast_scouting
-    )
+    zc = list(mission.zenoh.connect) + zenoh_connect + list(sup.opts.zenoh_connect)
+    listen = list(mission.zenoh.listen)
+    if sup.agent and mission.zenoh.mode == "peer" and not listen:
+        # Peers that only connect to a hub never get each other's samples (docs/zenoh.md §4): an
+        # agent also listens (loopback, any port) so gossip links it to the other agents directly.
+        listen = ["tcp/127.0.0.1:0"]
+    bus = ZenohBus(listen, zc, mode=mission.zenoh.mode, multicast_scouting=mission.zenoh.multicast_scouting)
     with bus:
         sup.truth = TruthCache(bus, prefix, sup.n)
         async with contextlib.AsyncExitStack() as stack:
             conns: dict[str, MavlinkConnection] = {}
-            for url in urls:
-                if url not in conns:
-                    conns[url] = await stack.enter_async_context(MavlinkConnection(url, name=url))
+            for i in sup.owned:
+                if urls[i] not in conns:
+                    conns[urls[i]] = await stack.enter_async_context(MavlinkConnection(urls[i], name=urls[i]))
             sup.vehicles = [
-                VehicleMission(index=i, sysid=sysids[i], conn=conns[urls[i]], ctx=sup.ctx) for i in range(sup.n)
+                VehicleMission(index=i, sysid=sysids[i], conn=conns[urls[i]], ctx=sup.ctx) for i in sup.owned
             ]
-            if mission.mqtt is not None:
+            if sup.target_from_sensing or sup.neighbors_from_sensing:
+                sup.sensed = stack.enter_context(
+                    SensedFleet(bus, mission, sup.owned, asyncio.get_running_loop(), sup.sim_now,
+                                on_event=lambda vid, ev: sup._event(ev.kind, vid, dict(ev.detail)))
+                )
+            if sup.agent:
+                sup.peers = PeerStates(bus, prefix, sup.n, sup.owned, sender=f"agent-{'-'.join(map(str, sup.owned))}")
+                stack.callback(sup.peers.close)
+            if mission.mqtt is not None and sup.agent:
+                log.warning("agent mode: [mqtt] is not used (one broker session per fleet, not per agent)")
+                if not sup.opts.json_out:
+                    print("swarmgcs: agent mode: [mqtt] telemetry is off (run it from one process)", file=sys.stderr)
+            elif mission.mqtt is not None:
                 sup.telemetry = await stack.enter_async_context(Telemetry(mission.mqtt, mission.name, range(sup.n)))
             async with asyncio.TaskGroup() as tg:
                 op = None
@@ -637,7 +811,7 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
         c=cap.c,
         alpha=cap.alpha,
         dim=cap.dim,
-        vehicles=list(range(sup.n)),
+        vehicles=list(sup.owned),
         beta=cap.beta,
         gamma=cap.gamma,
         control_rate_hz=mission.control.rate_hz,
@@ -647,7 +821,7 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
     )
     async with _signals(sup):
         try:
-            if mission.sitl is not None:
+            if mission.sitl is not None and not sup.agent:  # an agent never starts a simulator
                 async with SitlProcess(opts.mission_path, run_dir / "sitl.log") as sitl:
                     if not opts.json_out:
                         print(f"swarmgcs: simulator up ({sitl.ready_line})", file=sys.stderr, flush=True)
@@ -660,7 +834,7 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
     fl, sup.flightlog = sup.flightlog, None
     await fl.aclose()
     summary = sup.summary()
-    write_summary_json(run_dir, _jsonable(summary))
+    write_summary_json(run_dir, jsonable(summary))
     if code == 0:
         code = 0 if summary["success"] else 1
     return code, summary
@@ -676,6 +850,9 @@ def _drop_inward(acc: np.ndarray, z: np.ndarray, P: np.ndarray, guard: np.ndarra
     inward = np.minimum(np.einsum("ij,ij->i", acc, n), 0.0)
     return acc - np.where(guard, inward, 0.0)[:, None] * n
 
+
+_AIRBORNE = frozenset({str(Phase.CAPTURE)})
+"""Peers whose shared position enters the neighbour term: those in capture, as in one process."""
 
 _MQTT_STATS = ("published", "dropped", "queued", "reconnects", "connects")
 
@@ -707,16 +884,6 @@ def _finite(x: float) -> float | None:
     return x if math.isfinite(x) else None
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _jsonable(obj.item())
-    return obj
 
 
 def run_mission(mission: Mission, opts: RunOptions) -> int:
@@ -727,7 +894,7 @@ def run_mission(mission: Mission, opts: RunOptions) -> int:
         raise
     code, summary = asyncio.run(_main(mission, opts))
     if opts.json_out:
-        print(json.dumps(_jsonable({k: v for k, v in summary.items() if k != "events"})))
+        print(json.dumps(jsonable({k: v for k, v in summary.items() if k != "events"})))
     else:
         st = summary.get("settle_time_s")
         print(

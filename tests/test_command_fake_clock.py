@@ -10,6 +10,7 @@ The fake autopilot answers from timers on the same clock.
 from __future__ import annotations
 
 import asyncio
+import itertools
 from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
@@ -195,3 +196,51 @@ def test_duplicate_ack_is_ignored_and_does_not_answer_the_next_command() -> None
 
     run_virtual(go())
     assert sender.stats.acks_unmatched >= 1
+
+
+# --------------------------------------------------------------------------------------------
+# SetpointStream: the wire rate is the control rate, and gaps are filled at that rate
+# --------------------------------------------------------------------------------------------
+class _RecordingLink:
+    """The two members of VehicleLink a SetpointStream uses."""
+
+    name = "vehicle1"
+
+    def __init__(self) -> None:
+        self.sent: list[tuple[float, Any]] = []
+
+    def send_setpoint(self, sp: Any) -> None:
+        self.sent.append((asyncio.get_running_loop().time(), sp))
+
+
+def test_setpoint_stream_does_not_add_fill_ins_between_punctual_updates() -> None:
+    from swarmgcs.mavlink import LocalNedSetpoint, SetpointStream
+
+    rate_hz, period = 50.0, 0.02
+    sp = LocalNedSetpoint(vel_ned_m_s=(1.0, 0.0, 0.0), acc_ned_m_s2=(0.0, 0.0, 0.0))
+
+    async def scenario() -> tuple[_RecordingLink, SetpointStream]:
+        link = _RecordingLink()
+        stream = SetpointStream(link, rate_hz=rate_hz, max_age_s=0.1)  # type: ignore[arg-type]
+        async with stream:
+            loop = asyncio.get_running_loop()
+            t0 = loop.time() + 0.011  # the control loop's phase is not the stream's
+            for k in range(100):  # 2 s of updates at the control rate, with ±3 ms jitter
+                await asyncio.sleep(max(0.0, t0 + k * period + (0.003 if k % 2 else -0.003) - loop.time()))
+                stream.update(sp)
+            await asyncio.sleep(0.5)  # virtual time: the control loop stops for 0.5 s
+        return link, stream
+
+    link, stream = run_virtual(scenario())
+    times = [t for t, _ in link.sent]
+    live = [t for t in times if t <= 0.011 + 99 * period + 0.004]
+    # one hold before the first update, then exactly one transmission per update
+    assert len(live) == 1 + 100, f"{len(live)} setpoints on the wire for 100 updates"
+    gaps = [b - a for a, b in itertools.pairwise(times)]
+    assert max(gaps) <= 1.5 * period + 1e-9
+    # after the last update: fill-ins at the rate (50 Hz) while fresh, then holds at the rate
+    after = [(t, s) for t, s in link.sent if t > live[-1]]
+    assert 24 <= len(after) <= 26, len(after)
+    fresh = [s for t, s in after if t - live[-1] <= 0.1]
+    assert fresh and all(s is sp for s in fresh)
+    assert stream.holding and stream.hold_count == len(after) - len(fresh) + 1

@@ -23,7 +23,6 @@ stub run it at speed 1, because a ground station without ``[sitl]`` assumes real
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import os
 import signal
 import socket
@@ -306,11 +305,6 @@ def test_offboard_switch_rejected_is_failed_and_landed(tmp_path: Path) -> None:
 
 
 # ------------------------------------------------------------------ a shared port under load
-@pytest.mark.xfail(
-    reason="known defect, open in issue 5: a udpin port shared by many vehicles (PX4's 14549 for i > 9) "
-    "loses datagrams of a burst while the event loop is busy (the socket receive buffer overflows)",
-    strict=False,
-)
 def test_shared_port_keeps_every_heartbeat_of_a_burst_while_the_loop_is_busy() -> None:
     """91 vehicles on one UDP port (PX4 puts every instance > 9 on 14549): a 0.4 s burst of their
     telemetry (~2000 datagrams, what 91 vehicles at ~60 msg/s send while a control tick or a GC
@@ -344,12 +338,15 @@ def test_shared_port_keeps_every_heartbeat_of_a_burst_while_the_loop_is_busy() -
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
                 for data in burst:  # sent while this coroutine holds the loop: nothing is read yet
                     tx.sendto(data, ("127.0.0.1", port))
-            await asyncio.sleep(0.5)  # the loop is free again: let it read whatever the kernel kept
-            seen = 0
-            for sid in range(10, 10 + n_shared):
-                with contextlib.suppress(Exception):
-                    await conn.wait_vehicle(sid, timeout_s=0.01)
-                    seen += 1
+            # The loop is free again: every heartbeat the kernel kept is parsed within a bounded wait.
+            async def heard(sid: int) -> bool:
+                try:
+                    await conn.wait_vehicle(sid, timeout_s=3.0)
+                except Exception:
+                    return False
+                return True
+
+            seen = sum(await asyncio.gather(*(heard(sid) for sid in range(10, 10 + n_shared))))
             return seen
 
     seen = asyncio.run(run())

@@ -83,6 +83,29 @@ def test_target_kinds_are_consistent() -> None:
     assert np.allclose(p, [20.0, 0.0, 0.0])
 
 
+def test_target_ramp_eases_the_start() -> None:
+    """With ramp_s the speed grows linearly from 0 (acceleration = full speed / ramp_s), the
+    derivatives stay consistent, and after the ramp the path is the unramped one, R/2 later."""
+    from swarmgcs.capture import target_state
+    from swarmgcs.config import Target
+
+    t = np.linspace(0.0, 60.0, 6001)
+    dt = t[1] - t[0]
+    for kw in ({"kind": "line", "vel_enu_m_s": [2.0, 2.0, 0.0]}, {"kind": "circle"}, {"kind": "hypotrochoid"}):
+        ramped = Target(start_time_s=10.0, ramp_s=10.0, **kw)  # type: ignore[arg-type]
+        plain = Target(start_time_s=15.0, **kw)  # type: ignore[arg-type]
+        p, v, a = target_state(ramped, t)
+        smooth = (np.abs(t - 10.0) > 0.05) & (np.abs(t - 20.0) > 0.05)  # the acceleration steps at both ends
+        assert np.allclose(np.gradient(p, dt, axis=0)[smooth][1:-1], v[smooth][1:-1], atol=1e-3)
+        assert np.allclose(np.gradient(v, dt, axis=0)[smooth][1:-1], a[smooth][1:-1], atol=2e-3)
+        assert np.all(np.linalg.norm(v[t <= 10.0], axis=1) == 0.0)
+        after = t >= 20.0
+        p2, v2, a2 = target_state(plain, t[after])
+        assert np.allclose(p[after], p2) and np.allclose(v[after], v2) and np.allclose(a[after], a2)
+    p, v, a = target_state(Target(kind="line", vel_enu_m_s=[2.0, 2.0, 0.0], start_time_s=0.0, ramp_s=10.0), 5.0)
+    assert np.allclose(v, [1.0, 1.0, 0.0]) and np.allclose(a, [0.2, 0.2, 0.0])
+
+
 def test_cli_sim_runs_json_distribution() -> None:
     r = subprocess.run(
         [sys.executable, "-m", "swarmgcs", "sim", "paper_matlab_static", "--runs", "3", "--json"],

@@ -5,6 +5,12 @@ Kinds (``swarmgcs.config.Target``): ``static``; ``line`` (constant velocity from
 x = a1 cos(w1 t) + a2 cos(w2 t), y = a1 sin(w1 t) + a2 sin(w2 t), offset by pos_enu_m);
 ``waypoints`` (piecewise linear at speed_m_s, stopping at the last). Motion starts at
 ``start_time_s``; before it the target rests at its t = 0 position.
+
+``ramp_s`` > 0 eases the start: the path is followed in warped time σ(τ) (τ = time since start),
+σ = τ²/(2R) for τ < R and τ − R/2 after, so the speed grows linearly from 0 to the path's own over
+R seconds instead of jumping (a sensing-based estimator, like a real one, cannot follow a velocity
+step; with R = 10 s the paper's 2.83 m/s target accelerates at 0.28 m/s², inside b_a = 0.3).
+Velocity and acceleration follow by the chain rule: v = f'(σ)σ', a = f''(σ)σ'² + f'(σ)σ''.
 """
 
 from __future__ import annotations
@@ -23,6 +29,19 @@ def target_state(spec: Target, t_s: float | np.ndarray) -> tuple[np.ndarray, np.
     """(pos_enu_m, vel_enu_m_s, acc_enu_m_s2), each (3,) for scalar t or (T, 3) for an array."""
     t = np.asarray(t_s, dtype=float)
     tau = np.maximum(t - spec.start_time_s, 0.0)
+    ramp = spec.ramp_s
+    if ramp > 0:
+        in_ramp = tau < ramp
+        sigma = np.where(in_ramp, tau * tau / (2.0 * ramp), tau - ramp / 2.0)
+        dsig = np.where(in_ramp, tau / ramp, 1.0)
+        ddsig = np.where(in_ramp & (t > spec.start_time_s), 1.0 / ramp, 0.0)
+        pos, vel, acc = _path_state(spec, t, sigma)
+        return pos, vel * dsig[..., None], acc * (dsig * dsig)[..., None] + vel * ddsig[..., None]
+    return _path_state(spec, t, tau)
+
+
+def _path_state(spec: Target, t: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The path at path-time ``tau`` (derivatives with respect to tau)."""
     moving = (t > spec.start_time_s).astype(float)
     shape = (*t.shape, 3)
     p0 = np.asarray(spec.pos_enu_m, dtype=float)

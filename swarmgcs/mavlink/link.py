@@ -1061,6 +1061,9 @@ def _param_value(msg: MavMessage) -> ParamValue:
 # --------------------------------------------------------------------------------------------
 # SetpointStream
 # --------------------------------------------------------------------------------------------
+_FIRST_FILL_PERIODS: Final = 1.5
+
+
 class SetpointStream:
     """Keeps a vehicle's offboard setpoints flowing at ``rate_hz`` without repeating stale ones.
 
@@ -1082,6 +1085,7 @@ class SetpointStream:
         self._latest: LocalNedSetpoint | None = None
         self._latest_t = -math.inf
         self._last_tx_t = -math.inf
+        self._last_was_fill = False
         self._task: asyncio.Task[None] | None = None
         self._stopping = False
         self.holding = True
@@ -1104,6 +1108,7 @@ class SetpointStream:
         loop_t = asyncio.get_running_loop().time()
         self._latest, self._latest_t = setpoint, loop_t
         self._transmit(setpoint, loop_t)
+        self._last_was_fill = False
         if self.holding:
             _log.info("%s: setpoint stream live", self._link.name)
             self.holding = False
@@ -1133,29 +1138,36 @@ class SetpointStream:
             raise RuntimeError(f"{self._link.name}: setpoint stream failed") from task.exception()
 
     async def _run(self) -> None:
+        # Fill-ins are timed from the last transmission, whatever sent it: while ``update`` keeps
+        # the rate the stream task only wakes and goes back to sleep, so the wire rate is the
+        # control rate, never twice it. The first fill-in after an update waits 1.5 periods (the
+        # control loop's jitter must not let a fill-in slip in just before a punctual update);
+        # later ones keep the period.
         loop = asyncio.get_running_loop()
-        next_t = loop.time()
         try:
             while not self._stopping:
                 now = loop.time()
-                if now - self._last_tx_t >= 0.75 * self._period_s:
-                    if self._latest is not None and now - self._latest_t <= self._max_age_s:
-                        self._transmit(self._latest, now)
-                    else:
-                        if not self.holding:
-                            _log.warning(
-                                "%s: no setpoint for %.2f s: holding (zero velocity)",
-                                self._link.name,
-                                now - self._latest_t,
-                            )
-                            self.holding = True
-                        hold = self._latest.hold() if self._latest is not None else self._DEFAULT_HOLD
-                        self._transmit(hold, now)
-                        self.hold_count += 1
-                next_t += self._period_s
-                if next_t < now:
-                    next_t = now + self._period_s  # fell behind: do not burst
-                await asyncio.sleep(next_t - loop.time())
+                slack = 1.0 if self._last_was_fill else _FIRST_FILL_PERIODS
+                due = self._last_tx_t + slack * self._period_s
+                if now < due:
+                    await asyncio.sleep(due - now)
+                    continue
+                if self._latest is not None and now - self._latest_t <= self._max_age_s:
+                    self._transmit(self._latest, now)
+                else:
+                    if not self.holding:
+                        _log.warning(
+                            "%s: no setpoint for %.2f s: holding (zero velocity)",
+                            self._link.name,
+                            now - self._latest_t,
+                        )
+                        self.holding = True
+                    hold = self._latest.hold() if self._latest is not None else self._DEFAULT_HOLD
+                    self._transmit(hold, now)
+                    self.hold_count += 1
+                self._last_was_fill = True
+                if now - due > self._period_s:
+                    self._last_tx_t = now  # fell behind (loop stalled): do not burst to catch up
         except LinkClosed as exc:
             self.error = exc
             _log.warning("%s: setpoint stream stopped: %s", self._link.name, exc)

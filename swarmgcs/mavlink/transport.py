@@ -310,10 +310,53 @@ async def _resolve(host: str, port: int) -> tuple[int, Address]:
     return int(family), tuple(sockaddr)
 
 
+UDP_RCVBUF_BYTES: Final = 4 * 1024 * 1024
+"""Receive buffer asked for on UDP sockets. Linux's default (212 kB) holds ~280 small MAVLink
+datagrams; one port shared by 91 PX4 instances (every instance > 9 sends to 14549) delivers
+~5000 datagrams/s, so a 100 ms pause of the event loop (a control tick, a GC pass) overflows
+the default and the kernel drops whole heartbeats. 4 MB holds > 2 s of that traffic."""
+
+
+def _grow_rcvbuf(sock: socket.socket | None, want: int, endpoint: Endpoint) -> int:
+    """Enlarge ``sock``'s receive buffer towards ``want`` bytes; return what the kernel granted.
+
+    ``SO_RCVBUF`` is capped by ``net.core.rmem_max``; a privileged process can pass the cap with
+    ``SO_RCVBUFFORCE``. A buffer below ``want`` is logged once with the sysctl to raise.
+    """
+    if sock is None:
+        return 0
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, want)
+    # Linux reports twice the requested value (book-keeping overhead included).
+    granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    force = getattr(socket, "SO_RCVBUFFORCE", None)
+    if granted < want and force is not None:
+        with contextlib.suppress(OSError):
+            sock.setsockopt(socket.SOL_SOCKET, force, want)
+        granted = sock.getsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF)
+    if granted < want:
+        _log.warning(
+            "%s: UDP receive buffer is %d bytes (asked %d); bursts from many vehicles on this port may be "
+            "dropped by the kernel: raise it with `sysctl -w net.core.rmem_max=%d`",
+            endpoint,
+            granted,
+            want,
+            want,
+        )
+    return int(granted)
+
+
 class _UdpTransportBase(Transport):
-    def __init__(self, endpoint: Endpoint, **kwargs: Any) -> None:
+    def __init__(self, endpoint: Endpoint, *, rcvbuf_bytes: int = UDP_RCVBUF_BYTES, **kwargs: Any) -> None:
         super().__init__(endpoint, **kwargs)
         self._dtransport: asyncio.DatagramTransport | None = None
+        self._rcvbuf_want = rcvbuf_bytes
+        self.rcvbuf_bytes = 0
+        """Receive buffer the kernel granted (0 until open)."""
+
+    def _after_open(self) -> None:
+        assert self._dtransport is not None
+        self.rcvbuf_bytes = _grow_rcvbuf(self._dtransport.get_extra_info("socket"), self._rcvbuf_want, self.endpoint)
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         self._feed(data, addr)
@@ -373,6 +416,7 @@ class UdpInTransport(_UdpTransportBase):
             )
         except OSError as exc:
             raise ConnectionError(f"{self.endpoint}: cannot bind: {exc}") from exc
+        self._after_open()
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         if addr != self._last_remote:
@@ -417,6 +461,7 @@ class UdpOutTransport(_UdpTransportBase):
             )
         except OSError as exc:
             raise ConnectionError(f"{self.endpoint}: cannot open: {exc}") from exc
+        self._after_open()
 
     def send(self, data: bytes, addr: Address | None = None) -> bool:
         self._check_open()

@@ -1,0 +1,157 @@
+"""Capture from relative sensing alone, end to end through the stub (issue 6, acceptance 1-3).
+
+The missions (``config/missions/sensing_*.toml``) take the target only from each vehicle's own
+UVDAR-like measurements (``estimation.source = "sensing"``, a Kalman filter per vehicle) and the
+neighbour term only from sensed neighbours (``sensing.neighbors = "sensing"``), with 10 % of the
+detections dropped and one 3 s outage per vehicle at a random time of the capture phase. The
+stub simulates the sensor (sitl_stub/sensing.py) and publishes it on Zenoh; the ground station
+never reads ``target/truth`` for control (its monitor and estimate audit do).
+
+Judged like tests/test_e2e.py, on the stub's truth recorded independently; and the estimate's
+errors against truth are either within the mission's b_v, b_a or reported as events.
+
+Default suite: the flower (3 vehicles) in one process, and the same mission flown as one
+``swarmgcs agent`` process per vehicle. Opt-in (``-m soak``): the MRS 5 and 4 runs and the other
+comparison scenarios (each ~2.5 min of wall time at speed 1), whose figures are in docs/results.md.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import pytest
+from gcs_e2e_util import (
+    F450_BODY_SPAN_M,
+    RunResult,
+    TruthCapture,
+    analyse_capture,
+    bundled,
+    finish_run,
+    gcs_with_truth,
+    sitl_rtf,
+    stub_ports,
+    wait_ports_free,
+    write_mission,
+)
+
+pytestmark = [pytest.mark.e2e, pytest.mark.network]
+
+SPEED = float(os.environ.get("SWARMGCS_E2E_SENSING_SPEED", "1"))
+FLIGHT_TIMEOUT_S = 420.0  # wall: ~25 s to capture, ~110 s of capture at most, landing
+
+SCENARIOS = {
+    # name: (bundled mission, port offset)
+    "flower3": ("sensing_flower3", 1000),
+    "mrs5": ("sensing_mrs5", 1050),
+    "mrs4": ("sensing_mrs4", 1100),
+    "static6": ("sensing_static6", 1150),
+    "circle6": ("sensing_circle6", 1200),
+    "circle6_split": ("sensing_circle6_split", 1250),
+    "flower3_agents": ("sensing_flower3", 1300),
+}
+
+
+def _context(r: RunResult) -> str:
+    s = r.summary
+    keys = ("captured", "settle_time_s", "min_ellipsoidal_distance", "distancing_violations", "min_separation_m",
+            "vehicles_lost", "vehicles_failed", "judged_on", "agent_exit_codes")
+    events = [e for e in s.get("events", []) if e.get("kind") not in ("phase",)][:16]
+    est = s.get("estimation")
+    return (f"exit {r.code}; {sitl_rtf(r.run_dir)}; " + ", ".join(f"{k}={s.get(k)}" for k in keys)
+            + f"\nestimation {est}\nevents {events}\nstderr tail: {r.stderr[-8:]}")
+
+
+def _fly(name: str, offset: int, tmp_path: Path, *extra: str) -> tuple[RunResult, TruthCapture, dict[str, Any]]:
+    base = bundled(name)
+    mission = {**base, "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset}}
+    path = write_mission(tmp_path / f"{name}.toml", mission)
+    n = int(mission["fleet"]["count"])
+    if not wait_ports_free(stub_ports(offset, n), 120.0):
+        pytest.fail(f"UDP ports of offset {offset} still busy after 120 s (another run holds them)")
+    cap = mission["capture"]
+    with gcs_with_truth(path, tmp_path, *extra) as (ch, rec):
+        r = finish_run(ch, tmp_path, FLIGHT_TIMEOUT_S)
+        truth = analyse_capture(rec, n, cap["P"], float(cap["c"]), int(cap.get("dim", 3)))
+    return r, truth, mission
+
+
+def _check(r: RunResult, truth: TruthCapture, mission: dict[str, Any]) -> None:
+    c = float(mission["capture"]["c"])
+    s = r.summary
+    ctx = _context(r)
+    tctx = f"{truth}\n{ctx}"
+    assert s["judged_on"] == "truth", ctx
+    assert r.code == 0 and s["success"] is True and s["captured"] is True, ctx
+    assert s["distancing_violations"] == 0 and s["vehicles_lost"] == 0 and s["vehicles_failed"] == 0, ctx
+    assert s["min_ellipsoidal_distance"] > 1.0, ctx
+    assert all(1.0 < v <= c**2 for v in s["final_ellipsoidal_distance"].values()), ctx
+    # independent truth: never inside the distancing ellipse, never closer than the body span
+    assert truth.ticks > 20 and truth.min_s > 1.0, tctx
+    assert truth.min_separation_m > F450_BODY_SPAN_M, tctx
+    assert truth.settle_time_s is not None, tctx
+    assert all(1.0 < v <= c**2 for v in truth.final_s.values()), tctx
+    # the capture phase outlasted the target's start, its ramp and the outage window
+    assert truth.t_end_s - truth.t_start_s >= 60.0, tctx
+
+
+def _estimation_outcome(est: dict[str, Any], events: list[dict[str, Any]], b_v: float, b_a: float) -> None:
+    """Acceptance 2: the estimator's errors against truth stay within b_v, b_a, or the excess is an event."""
+    assert est["source"] == "sensing" and est["audited_samples"] > 100, est
+    excess = [e for e in events if e.get("kind") == "estimate_error_exceeded"]
+    within = est["max_vel_err_m_s"] <= b_v and est["max_acc_err_m_s2"] <= b_a
+    assert within or len(excess) == est["excess_episodes"] > 0, (est, excess)
+    for e in excess:
+        assert e["vel_err_m_s"] > b_v or e["acc_err_m_s2"] > b_a, e
+
+
+def _sensing_was_real(r: RunResult) -> None:
+    """The run really flew on degraded sensing: detections were dropped and every vehicle's sensor
+    had its outage (the stub's publisher counts silent frames; the ground station coasted)."""
+    per = r.summary["estimation"]["vehicles"]
+    for name, v in per.items():
+        st = v["stats"]
+        assert st["no_detection"] > 0, (name, st)  # ~10 % dropouts arrive as valid = false
+        assert st["target_accepted"] > 200, (name, st)
+
+
+def test_sensing_capture_flower3(tmp_path: Path) -> None:
+    name, offset = SCENARIOS["flower3"]
+    r, truth, mission = _fly(name, offset, tmp_path)
+    _check(r, truth, mission)
+    _sensing_was_real(r)
+    cap = mission["capture"]
+    _estimation_outcome(r.summary["estimation"], r.summary["events"], float(cap["b_v"]), float(cap["b_a"]))
+    print(f"\nsensing {name}: settle {r.summary['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
+          f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, "
+          f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s, {sitl_rtf(r.run_dir)}")
+
+
+@pytest.mark.soak
+@pytest.mark.parametrize("scenario", ["mrs5", "mrs4", "static6", "circle6", "circle6_split"])
+def test_sensing_capture_paper_scenarios(tmp_path: Path, scenario: str) -> None:
+    name, offset = SCENARIOS[scenario]
+    r, truth, mission = _fly(name, offset, tmp_path)
+    _check(r, truth, mission)
+    _sensing_was_real(r)
+    cap = mission["capture"]
+    _estimation_outcome(r.summary["estimation"], r.summary["events"], float(cap["b_v"]), float(cap["b_a"]))
+    print(f"\nsensing {name}: settle {r.summary['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
+          f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, "
+          f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s, {sitl_rtf(r.run_dir)}")
+
+
+def test_sensing_capture_as_one_agent_process_per_vehicle(tmp_path: Path) -> None:
+    """Decentralised (acceptance 3): the flower flown by 3 `swarmgcs agent` processes, each with its
+    own vehicle, target estimate and sensed neighbours, connected only through Zenoh."""
+    name, offset = SCENARIOS["flower3_agents"]
+    r, truth, mission = _fly(name, offset, tmp_path, "--agents")
+    s = r.summary
+    assert s["agents"] == 3 and s["agent_exit_codes"] == {"uav0": 0, "uav1": 0, "uav2": 0}, _context(r)
+    _check(r, truth, mission)
+    for i in range(3):
+        part = s["estimation"][f"uav{i}"]
+        assert part["source"] == "sensing" and list(part["vehicles"]) == [f"uav{i}"], part
+    print(f"\nsensing {name} as agents: settle {s['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
+          f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, {sitl_rtf(r.run_dir)}")
