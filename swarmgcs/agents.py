@@ -17,6 +17,7 @@ import contextlib
 import ctypes
 import json
 import logging
+import os
 import signal
 import sys
 import time
@@ -24,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from swarmgcs.config import Mission, vehicle_urls
+from swarmgcs.console import say
 from swarmgcs.flightlog import jsonable, write_summary_json
 from swarmgcs.mission import END_TIMEOUT_S
 from swarmgcs.sitlproc import SitlError, SitlProcess
@@ -132,16 +134,15 @@ async def _run(mission: Mission, mission_path: Path, run_dir: Path, duration_s: 
 
     def on_signal(name: str) -> None:
         if stopping:
-            print("swarmgcs: exiting now", file=sys.stderr, flush=True)
-            import os
-
-            os._exit(130)
+            if name == "SIGINT":  # a second Ctrl-C: out now (the agents still land: SIGTERM on our death)
+                say("swarmgcs: exiting now")
+                os._exit(130)
+            return
         stopping.append(name)
-        print(f"\nswarmgcs: {name}: every agent lands its vehicle (again to exit at once)", file=sys.stderr,
-              flush=True)
         main.cancel()
+        say(f"\nswarmgcs: {name}: every agent lands its vehicle (again to exit at once)")
 
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         loop.add_signal_handler(sig, on_signal, sig.name)
     parts: dict[int, dict[str, Any] | None] = {}
     codes: dict[int, int] = {}
@@ -153,10 +154,9 @@ async def _run(mission: Mission, mission_path: Path, run_dir: Path, duration_s: 
                 sitl = await stack.enter_async_context(SitlProcess(mission_path, run_dir / "sitl.log"))
                 zenoh.append(sitl.zenoh_endpoint)
                 if not json_out:
-                    print(f"swarmgcs: simulator up ({sitl.ready_line})", file=sys.stderr, flush=True)
+                    say(f"swarmgcs: simulator up ({sitl.ready_line})")
             if not json_out:
-                print(f"swarmgcs: {n} agents, one process per vehicle (logs: {run_dir}/agent<i>.log)",
-                      file=sys.stderr, flush=True)
+                say(f"swarmgcs: {n} agents, one process per vehicle (logs: {run_dir}/agent<i>.log)")
             tasks: dict[int, asyncio.Task[tuple[int, dict[str, Any] | None]]] = {}
             try:
                 async with asyncio.TaskGroup() as tg:
@@ -174,10 +174,10 @@ async def _run(mission: Mission, mission_path: Path, run_dir: Path, duration_s: 
                 else:
                     codes[i], parts[i] = 3, None
     except SitlError as err:
-        print(f"swarmgcs: error: {err}", file=sys.stderr)
+        say(f"swarmgcs: error: {err}")
         code = 3
     finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             loop.remove_signal_handler(sig)
     summary = merge_summaries(mission.name, parts or {i: None for i in range(n)}, codes or {i: 3 for i in range(n)})
     summary["run_dir"] = str(run_dir)
@@ -199,15 +199,16 @@ def run_agents(mission: Mission, mission_path: Path, runs_dir: Path, duration_s:
     run_dir.mkdir(parents=True)
     code, summary = asyncio.run(_run(mission, mission_path, run_dir, duration_s, json_out))
     if json_out:
-        print(json.dumps(jsonable(summary)))
+        say(json.dumps(jsonable(summary)), err=False)
     else:
         st = summary.get("settle_time_s")
-        print(
+        say(
             f"swarmgcs: {summary['mission']} ({summary['agents']} agents):"
             f" {'CAPTURED' if summary['captured'] else 'NOT captured'} (judged on {summary['judged_on']}),"
             f" settle {st if st is not None else '-'} s, min s {summary['min_ellipsoidal_distance']},"
             f" violations {summary['distancing_violations']}, lost {summary['vehicles_lost']},"
-            f" failed {summary['vehicles_failed']}, agent exit codes {list(summary['agent_exit_codes'].values())}"
+            f" failed {summary['vehicles_failed']}, agent exit codes {list(summary['agent_exit_codes'].values())}",
+            err=False,
         )
-        print(f"swarmgcs: run folder: {run_dir}")
+        say(f"swarmgcs: run folder: {run_dir}", err=False)
     return code

@@ -45,6 +45,7 @@ class SensedTargets:
     vel_enu_m_s: np.ndarray  # (k, d)
     acc_enu_m_s2: np.ndarray  # (k, d)
     usable: np.ndarray  # (k,) bool: TRACKING or COASTING; False means hold the vehicle
+    bound_vel_m_s: np.ndarray  # (k,) the filter's own online bound on its velocity error (inf if unusable)
 
 
 class SensedFleet:
@@ -98,13 +99,15 @@ class SensedFleet:
         k = len(ids)
         pos, vel, acc = np.zeros((k, d)), np.zeros((k, d)), np.zeros((k, d))
         usable = np.zeros(k, dtype=bool)
+        bound_v = np.full(k, np.inf)
         for row, vid in enumerate(ids):
             est = self.estimate(vid, t_s)
             if est is None or not est.usable:
                 continue
             pos[row], vel[row], acc[row] = est.pos_enu_m[:d], est.vel_enu_m_s[:d], est.acc_enu_m_s2[:d]
             usable[row] = True
-        return SensedTargets(pos, vel, acc, usable)
+            bound_v[row] = est.bound_vel_m_s
+        return SensedTargets(pos, vel, acc, usable, bound_v)
 
     def neighbor_offsets(self, ids: Sequence[int], t_s: float) -> tuple[np.ndarray, np.ndarray]:
         """((k, K, d) offsets z_i − z_j, (k, K) valid) for ``interaction_from_offsets``."""

@@ -47,6 +47,7 @@ from swarmgcs.capture import (
 from swarmgcs.capture.errors import BoundedErrors
 from swarmgcs.capture.reference import feedback_setpoint, limit_norm, reference_step
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
+from swarmgcs.console import say
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
 from swarmgcs.frames import Geodetic, LocalFrame
 from swarmgcs.inputs import PeerStates, SensedFleet
@@ -162,7 +163,7 @@ class Supervisor:
             # the operator is told why on the console, not only in gcs.log / summary.json
             name = f"uav{vid}"
             where = f" in {detail['phase']}" if "phase" in detail else ""
-            print(f"swarmgcs: {name} FAILED{where}: {detail.get('error')}", file=sys.stderr, flush=True)
+            say(f"swarmgcs: {name} FAILED{where}: {detail.get('error')}")
 
     def _takeoff_alt(self, frame: LocalFrame) -> float:
         tz = self.altitude_enu_m if self.altitude_enu_m is not None else target_state(self.mission.target, 0.0)[0][2]
@@ -264,9 +265,13 @@ class Supervisor:
             vs = [vs[row] for row in keep.tolist()]
             meas = [meas[row] for row in keep.tolist()]
             pT, vhat, ahat = est.pos_enu_m[keep], est.vel_enu_m_s[keep], est.acc_enu_m_s2[keep]
+            # The closing-speed guard must hold for the true target velocity: tighten it by the
+            # larger of the mission's b_v and the filter's own online bound on its velocity error.
+            guard_b_v: float | np.ndarray = np.maximum(self.mission.capture.b_v, est.bound_vel_m_s[keep])
         x = np.array([m[0][:d] for m in meas])
         vel = np.array([m[1][:d] for m in meas])
         if tgt is not None:
+            guard_b_v = self.mission.capture.b_v
             idx = np.array([v.index for v in vs])
             pT, vT, aT = (a[:d] for a in tgt)
             ev_all, ea_all = self.errors.step(
@@ -284,7 +289,7 @@ class Supervisor:
                 xr, vr0, u, p.mass_kg, dt_sim, x, vel, ctl.reanchor_gain, ctl.max_speed_m_s, ctl.max_accel_m_s2
             )
             w, guard = closing_speed_guard(
-                x - pT, vr - vhat, p.P, cap_cfg.closing_rate_s, cap_cfg.closing_margin_m, cap_cfg.b_v
+                x - pT, vr - vhat, p.P, cap_cfg.closing_rate_s, cap_cfg.closing_margin_m, guard_b_v
             )
             vr = vhat + w
             vcmd = vr
@@ -297,7 +302,7 @@ class Supervisor:
                 vel, u, p.mass_kg, ctl.feedback_tau_s, ctl.max_speed_m_s, ctl.max_accel_m_s2
             )
             w, guard = closing_speed_guard(
-                x - pT, vcmd - vhat, p.P, cap_cfg.closing_rate_s, cap_cfg.closing_margin_m, cap_cfg.b_v
+                x - pT, vcmd - vhat, p.P, cap_cfg.closing_rate_s, cap_cfg.closing_margin_m, guard_b_v
             )
             vcmd, _ = limit_norm(vhat + w, ctl.max_speed_m_s)
             acc = _drop_inward(acc, x - pT, p.P, guard)
@@ -604,15 +609,20 @@ class Supervisor:
             while not await _wait_event(self.missions_done, 1.0):
                 line = " ".join(f"{v.name}:{v.phase}" for v in self.vehicles)
                 if line != last and not self.opts.json_out:
-                    print(f"[{self.sim_now():7.1f} s] {line}", file=sys.stderr, flush=True)
+                    say(f"[{self.sim_now():7.1f} s] {line}")
                     last = line
             return
         from rich.live import Live
 
-        with Live(self._table(), refresh_per_second=4, transient=False) as lv:
-            while not await _wait_event(self.missions_done, 0.25):
+        try:
+            with Live(self._table(), refresh_per_second=4, transient=False) as lv:
+                while not await _wait_event(self.missions_done, 0.25):
+                    lv.update(self._table())
                 lv.update(self._table())
-            lv.update(self._table())
+        except (OSError, ValueError) as exc:  # the terminal went away: the flight goes on without a view
+            log.warning("live view stopped: %s", exc)
+            while not await _wait_event(self.missions_done, 1.0):
+                pass
 
     def _table(self) -> Any:
         from rich.table import Table
@@ -709,19 +719,23 @@ async def _signals(sup: Supervisor) -> AsyncIterator[None]:
     count = {"n": 0}
 
     def on_signal(signame: str) -> None:
+        # Stop first, talk after: the console may be gone (SIGHUP: the terminal or SSH session
+        # closed), and nothing said to it may keep the vehicles from landing.
         count["n"] += 1
         if count["n"] == 1:
-            print(f"\nswarmgcs: {signame}: landing every vehicle (again to exit at once)", file=sys.stderr, flush=True)
             sup.ctx.land_all = True
-            sup._event("shutdown", -1, {"signal": signame})
             sup.ctx.stop.set()
             sup.ctx.capture_over.set()
-        else:
-            print("swarmgcs: exiting now", file=sys.stderr, flush=True)
+            sup._event("shutdown", -1, {"signal": signame})
+            say(f"\nswarmgcs: {signame}: landing every vehicle (again to exit at once)")
+        elif signame == "SIGINT":  # a second Ctrl-C: the operator wants out now
+            say("swarmgcs: exiting now")
             os._exit(130)
+        else:  # a repeated SIGTERM / SIGHUP: the landing goes on (it is bounded)
+            log.warning("%s while landing: ignored (a second Ctrl-C exits at once)", signame)
 
     installed = []
-    for sig in (signal.SIGINT, signal.SIGTERM):
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         try:
             loop.add_signal_handler(sig, on_signal, sig.name)
             installed.append(sig)
@@ -772,7 +786,7 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
             if mission.mqtt is not None and sup.agent:
                 log.warning("agent mode: [mqtt] is not used (one broker session per fleet, not per agent)")
                 if not sup.opts.json_out:
-                    print("swarmgcs: agent mode: [mqtt] telemetry is off (run it from one process)", file=sys.stderr)
+                    say("swarmgcs: agent mode: [mqtt] telemetry is off (run it from one process)")
             elif mission.mqtt is not None:
                 sup.telemetry = await stack.enter_async_context(Telemetry(mission.mqtt, mission.name, range(sup.n)))
             async with asyncio.TaskGroup() as tg:
@@ -824,12 +838,12 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
             if mission.sitl is not None and not sup.agent:  # an agent never starts a simulator
                 async with SitlProcess(opts.mission_path, run_dir / "sitl.log") as sitl:
                     if not opts.json_out:
-                        print(f"swarmgcs: simulator up ({sitl.ready_line})", file=sys.stderr, flush=True)
+                        say(f"swarmgcs: simulator up ({sitl.ready_line})")
                     await _fly(sup, [sitl.zenoh_endpoint], live)
             else:
                 await _fly(sup, [], live)
         except SitlError as err:
-            print(f"swarmgcs: error: {err}", file=sys.stderr)
+            say(f"swarmgcs: error: {err}")
             code = 3
     fl, sup.flightlog = sup.flightlog, None
     await fl.aclose()
@@ -894,14 +908,15 @@ def run_mission(mission: Mission, opts: RunOptions) -> int:
         raise
     code, summary = asyncio.run(_main(mission, opts))
     if opts.json_out:
-        print(json.dumps(jsonable({k: v for k, v in summary.items() if k != "events"})))
+        say(json.dumps(jsonable({k: v for k, v in summary.items() if k != "events"})), err=False)
     else:
         st = summary.get("settle_time_s")
-        print(
+        say(
             f"swarmgcs: {summary['mission']}: {'CAPTURED' if summary['captured'] else 'NOT captured'}"
             f" (judged on {summary['judged_on']}), settle {st if st is not None else '-'} s,"
             f" min s {summary['min_ellipsoidal_distance']}, violations {summary['distancing_violations']},"
-            f" lost {summary['vehicles_lost']}, failed {summary['vehicles_failed']}"
+            f" lost {summary['vehicles_lost']}, failed {summary['vehicles_failed']}",
+            err=False,
         )
-        print(f"swarmgcs: run folder: {summary['run_dir']}")
+        say(f"swarmgcs: run folder: {summary['run_dir']}", err=False)
     return code

@@ -17,7 +17,11 @@ comparison scenarios (each ~2.5 min of wall time at speed 1), whose figures are 
 
 from __future__ import annotations
 
+import json
 import os
+import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -63,7 +67,61 @@ def _context(r: RunResult) -> str:
             + f"\nestimation {est}\nevents {events}\nstderr tail: {r.stderr[-8:]}")
 
 
-def _fly(name: str, offset: int, tmp_path: Path, *extra: str) -> tuple[RunResult, TruthCapture, dict[str, Any]]:
+@contextmanager
+def _junk_publisher(connect: str, prefix: str, vid: int, clock: Any) -> Iterator[dict[str, int]]:
+    """Bad Zenoh input on vehicle ``vid``'s sensing topics for the whole flight (acceptance 4):
+    undecodable bytes, a wrong schema version, another vehicle's id, timestamps 100 s in the future
+    and 50 s stale, and every 5 s a flood of 300 stale samples. Returns the counts sent."""
+    import zenoh
+
+    from swarmgcs import schema
+    from swarmgcs.bus import zenoh_config
+
+    sent = {"malformed": 0, "wrong_version": 0, "wrong_id": 0, "future": 0, "stale": 0, "flood": 0}
+    stop = threading.Event()
+
+    def body(t: float, **kw: Any) -> bytes:
+        msg = {"t_s": t, "sender": "junk", "id": vid, "rel_pos_enu_m": [1.0, 2.0, 0.0], "range_sigma_m": 0.1,
+               "bearing_sigma_rad": 0.01, "valid": True, "v": schema.SCHEMA_VERSION, **kw}
+        return json.dumps(msg).encode()
+
+    def run() -> None:
+        with zenoh.open(zenoh_config([], [connect])) as session:
+            tgt = session.declare_publisher(schema.key_sense_target(prefix, vid))
+            nbr = session.declare_publisher(schema.key_sense_neighbors(prefix, vid))
+            k = 0
+            while not stop.wait(0.5):
+                now = clock()
+                if now is None:
+                    continue
+                tgt.put(b"\x00\xffnot json")
+                nbr.put(b'{"t_s": "soon"}')
+                sent["malformed"] += 2
+                tgt.put(body(now, v=99))
+                sent["wrong_version"] += 1
+                tgt.put(body(now, id=vid + 1))
+                sent["wrong_id"] += 1
+                tgt.put(body(now + 100.0))
+                sent["future"] += 1
+                tgt.put(body(now - 50.0))
+                sent["stale"] += 1
+                k += 1
+                if k % 10 == 0:
+                    for _ in range(300):
+                        tgt.put(body(now - 50.0))
+                    sent["flood"] += 300
+
+    th = threading.Thread(target=run, name="junk-publisher", daemon=True)
+    th.start()
+    try:
+        yield sent
+    finally:
+        stop.set()
+        th.join(10.0)
+
+
+def _fly(name: str, offset: int, tmp_path: Path, *extra: str, junk_vehicle: int | None = None) -> tuple[
+        RunResult, TruthCapture, dict[str, Any]]:
     base = bundled(name)
     mission = {**base, "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset}}
     path = write_mission(tmp_path / f"{name}.toml", mission)
@@ -72,7 +130,16 @@ def _fly(name: str, offset: int, tmp_path: Path, *extra: str) -> tuple[RunResult
         pytest.fail(f"UDP ports of offset {offset} still busy after 120 s (another run holds them)")
     cap = mission["capture"]
     with gcs_with_truth(path, tmp_path, *extra) as (ch, rec):
-        r = finish_run(ch, tmp_path, FLIGHT_TIMEOUT_S)
+        def sim_now() -> float | None:
+            latest = rec.latest()
+            return max(v.t_s for v in latest.values()) if latest else None
+
+        if junk_vehicle is None:
+            r = finish_run(ch, tmp_path, FLIGHT_TIMEOUT_S)
+        else:
+            with _junk_publisher(rec.connect, rec.prefix, junk_vehicle, sim_now) as sent:
+                r = finish_run(ch, tmp_path, FLIGHT_TIMEOUT_S)
+            mission["_junk_sent"] = sent
         truth = analyse_capture(rec, n, cap["P"], float(cap["c"]), int(cap.get("dim", 3)))
     return r, truth, mission
 
@@ -117,10 +184,20 @@ def _sensing_was_real(r: RunResult) -> None:
 
 
 def test_sensing_capture_flower3(tmp_path: Path) -> None:
+    """The flower on sensing alone, with bad input injected on vehicle 0's sensing topics all along:
+    every bad sample is rejected and counted by reason, and the capture is unaffected."""
     name, offset = SCENARIOS["flower3"]
-    r, truth, mission = _fly(name, offset, tmp_path)
+    r, truth, mission = _fly(name, offset, tmp_path, junk_vehicle=0)
     _check(r, truth, mission)
     _sensing_was_real(r)
+    sent = mission["_junk_sent"]
+    st = r.summary["estimation"]["vehicles"]["uav0"]["stats"]
+    assert sent["malformed"] > 100 and sent["flood"] >= 300, sent
+    for reason in ("malformed", "wrong_version", "wrong_id", "future"):
+        assert st[reason] > 0, (reason, st, sent)
+    # stale junk is rejected as stale or, once newer samples were applied, as out of order
+    assert st["stale"] + st["out_of_order"] + st["dropped_oldest"] + st["dropped_handover"] > 0, st
+    assert st["target_accepted"] > 200, st
     cap = mission["capture"]
     _estimation_outcome(r.summary["estimation"], r.summary["events"], float(cap["b_v"]), float(cap["b_a"]))
     print(f"\nsensing {name}: settle {r.summary['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "

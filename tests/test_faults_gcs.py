@@ -352,3 +352,100 @@ def test_shared_port_keeps_every_heartbeat_of_a_burst_while_the_loop_is_busy() -
     seen = asyncio.run(run())
     lost = n_shared - seen
     assert lost == 0, f"heartbeats of {lost} of {n_shared} vehicles lost in a {len(burst)}-datagram burst"
+
+
+# ------------------------------------------------------------------------------ agent killed
+def test_killing_one_agent_process_fails_safe_only_its_vehicle(tmp_path: Path) -> None:
+    """`swarmgcs start --agents` (one process per vehicle, neighbours from the agents' shared state):
+    SIGKILL of vehicle 1's agent mid-capture makes only vehicle 1 fail safe; the other agents keep
+    their vehicles in OFFBOARD and captured, and the launcher reports the dead agent."""
+    offset, n, victim = 1450, 3, 1
+    mission = _base("fault_agentkill", n, settle_hold_s=15.0, duration_s=60.0)
+    mission["sitl"] = {"airframe": "f450", "speed": 1.0, "port_offset": offset}
+    path = write_mission(tmp_path / "agentkill.toml", mission)
+    assert wait_ports_free(stub_ports(offset, n), 120.0)
+    with gcs_with_truth(path, tmp_path, "--agents") as (ch, rec):
+        assert rec.wait_for(_flying_offboard(n), 90.0), f"{rec.latest()}\n{ch.tail()}"
+        t_all = max(v.t_s for v in rec.latest().values())
+        assert rec.wait_for(lambda lt: min(v.t_s for v in lt.values()) > t_all + 5.0, 15.0)
+        agents = {}
+        for pid in child_pids(ch.pid):
+            with open(f"/proc/{pid}/cmdline", "rb") as fh:
+                argv = fh.read().split(b"\0")
+            if b"agent" in argv:
+                agents[int(argv[argv.index(b"--id") + 1])] = pid
+        assert sorted(agents) == list(range(n)), agents
+        t_kill = max(v.t_s for v in rec.latest().values())
+        os.kill(agents[victim], signal.SIGKILL)
+        r = finish_run(ch, tmp_path, 240.0)
+        assert rec.wait_for(lambda lt: not lt[victim].armed and lt[victim].on_ground, 20.0), rec.latest()
+        tracks = {i: rec.of(i) for i in range(n)}
+    s = r.summary
+    ctx = f"exit {r.code}; {sitl_rtf(r.run_dir)}; {s.get('agent_exit_codes')}; stderr {r.stderr[-6:]}"
+    assert s["agent_exit_codes"][f"uav{victim}"] == -signal.SIGKILL, ctx
+    assert all(s["agent_exit_codes"][f"uav{i}"] == 0 for i in range(n) if i != victim), ctx
+    assert s["agents_without_summary"] == [victim] and s["success"] is False and r.code == 1, ctx
+    # the killed agent's vehicle: PX4's offboard-loss failsafe, down in place, disarmed
+    print(_assert_failed_safe(tracks[victim], t_kill, f"uav{victim}"))
+    # the others: still in OFFBOARD for the next 10 s, their own verdicts captured with no violation
+    for i in range(n):
+        if i == victim:
+            continue
+        during = [m for m in tracks[i] if t_kill <= m.t_s <= t_kill + 10.0]
+        assert during and all(m.mode == "OFFBOARD" and m.armed for m in during), f"uav{i} left OFFBOARD\n{ctx}"
+        assert s["vehicles"][f"uav{i}"]["final_phase"] == "DONE", ctx
+    assert s["distancing_violations"] == 0, ctx
+    assert all(1.0 < v <= float(mission["capture"]["c"]) ** 2
+               for k, v in s["final_ellipsoidal_distance"].items()), ctx
+
+
+# ------------------------------------------------------------------------- console gone, SIGHUP
+def test_console_gone_then_sighup_still_lands_every_vehicle(tmp_path: Path) -> None:
+    """The operator's terminal goes away mid-capture (its pipes close, then SIGHUP, as when an SSH
+    session drops): writing to the console must not break anything; the SIGHUP lands every vehicle
+    like SIGTERM and the ground station exits."""
+    import re
+    import subprocess
+
+    from gcs_e2e_util import stub_zenoh_from_ready
+
+    offset, n = 1500, 2
+    mission = _base("fault_sighup", n)
+    mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset}
+    path = write_mission(tmp_path / "sighup.toml", mission)
+    assert wait_ports_free(stub_ports(offset, n), 120.0)
+    proc = subprocess.Popen([*SWARMGCS, "start", str(path), "--no-live"], cwd=tmp_path, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True, start_new_session=True)
+    try:
+        assert proc.stderr is not None and proc.stdout is not None
+        ready = None
+        for line in proc.stderr:  # bounded: the ground station reports its simulator within seconds
+            m = re.search(r"simulator up \((.*)\)\s*$", line)
+            if m:
+                ready = m.group(1)
+                break
+        assert ready is not None
+        zp = stub_zenoh_from_ready(ready)
+        assert zp is not None
+        with TruthRecorder(prefix=zp[1], connect=zp[0]) as rec:
+            assert rec.wait_for(_flying_offboard(n), 90.0), rec.latest()
+            proc.stdout.close()  # the terminal is gone: every later write gets EPIPE
+            proc.stderr.close()  # (the SIGHUP handler's own message is then the first write to fail)
+            t_hup = max(v.t_s for v in rec.latest().values())
+            proc.send_signal(signal.SIGHUP)
+            code = proc.wait(timeout=45.0)
+            assert rec.wait_for(_landed_disarmed(n), 10.0), rec.latest()
+            tracks = {i: rec.of(i) for i in range(n)}
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(10.0)
+    runs = sorted((tmp_path / "runs").glob("*"))
+    summary = (runs[-1] / "summary.json").read_text()
+    assert '"signal": "SIGHUP"' in summary, summary[-2000:]
+    assert "Traceback" not in (runs[-1] / "gcs.log").read_text()
+    assert code == 1  # interrupted before the capture was held: not a success, but a clean exit
+    for i, tr in tracks.items():
+        modes = {m.mode for m in tr if m.t_s > t_hup}
+        assert "AUTO_LAND" in modes, f"uav{i} modes after SIGHUP: {modes}"
+    print(f"SIGHUP with the console gone: exit {code}, every vehicle AUTO_LAND and disarmed")

@@ -182,7 +182,8 @@ def capture_control(
 
 
 def closing_speed_guard(
-    z: np.ndarray, w: np.ndarray, P: np.ndarray, rate_s: float, margin_m: float = 0.0, b_v: float = 0.0
+    z: np.ndarray, w: np.ndarray, P: np.ndarray, rate_s: float, margin_m: float = 0.0,
+    b_v: float | np.ndarray = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Limit how fast an agent may close on the distancing ellipsoid (a velocity-level barrier).
 
@@ -200,7 +201,7 @@ def closing_speed_guard(
     tightened by b_v so that it holds for the true target velocity too.
 
     z: (..., d) position relative to the target; w: (..., d) velocity relative to the (estimated)
-    target velocity. Returns (limited w, active mask (...)).
+    target velocity; ``b_v`` a scalar or one bound per agent (...). Returns (limited w, active mask (...)).
     """
     if rate_s <= 0.0:
         return w, np.zeros(w.shape[:-1], dtype=bool)
