@@ -477,16 +477,28 @@ def _text(run: RunData, figures: Sequence[Path]) -> str:
     )
     lines.append(f"target: {run.target_source}")
     lines.append("")
-    lines.append("vehicle   samples   min s    final s   final |x_i - x_T| [m]   s<=1 samples")
+    t_a = run.capture_start_s if run.capture_start_s is not None else -math.inf
+    t_b = run.capture_end_s if run.capture_end_s is not None else math.inf
+    lines.append(
+        "capture phase "
+        + (f"{t_a:.1f}–{t_b:.1f} s" if math.isfinite(t_a) and math.isfinite(t_b) else "(no capture events: whole log)")
+        + "; s ≤ 1 outside it (take-off, landing under a moving target) is not a violation"
+    )
+    lines.append("vehicle   samples   min s    s<=1   end s   |x_i - x_T| at end [m]   min s whole log")
     for vid, v in run.vehicles.items():
         s, _ = _s_series(run, v)
         tgt = _target_at(run, v.t_s)
-        fin_err = float(np.linalg.norm(v.pos_enu_m[-1] - tgt[-1])) if tgt is not None and len(tgt) else math.nan
         ok = np.isfinite(s)
-        min_s = float(np.min(s[ok])) if ok.any() else math.nan
-        fin_s = float(s[ok][-1]) if ok.any() else math.nan
-        n_viol = int(np.sum(s[ok] <= 1.0))
-        lines.append(f"{vid:>7}   {v.t_s.size:7d}   {min_s:6.3f}   {fin_s:7.3f}   {fin_err:21.2f}   {n_viol:12d}")
+        phase = ok & (v.t_s >= t_a) & (v.t_s <= t_b)
+        min_all = float(np.min(s[ok])) if ok.any() else math.nan
+        min_s = float(np.min(s[phase])) if phase.any() else math.nan
+        n_viol = int(np.sum(s[phase] <= 1.0))
+        k_end = int(np.flatnonzero(phase)[-1]) if phase.any() else (int(np.flatnonzero(ok)[-1]) if ok.any() else -1)
+        fin_s = float(s[k_end]) if k_end >= 0 else math.nan
+        fin_err = (float(np.linalg.norm(v.pos_enu_m[k_end] - tgt[k_end]))
+                   if tgt is not None and len(tgt) and k_end >= 0 else math.nan)
+        lines.append(f"{vid:>7}   {v.t_s.size:7d}   {min_s:6.3f}   {n_viol:4d}   {fin_s:5.3f}   {fin_err:22.2f}"
+                     f"   {min_all:15.3f}")
     if run.events:
         lines.append("")
         lines.append("events: " + ", ".join(f"{k} × {n}" for k, n in sorted(run.events.items())))

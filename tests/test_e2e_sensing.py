@@ -54,6 +54,7 @@ SCENARIOS = {
     "circle6": ("sensing_circle6", 1200),
     "circle6_split": ("sensing_circle6_split", 1250),
     "flower3_agents": ("sensing_flower3", 1300),
+    "mrs5_agents": ("sensing_mrs5", 1350),
 }
 
 
@@ -219,16 +220,18 @@ def test_sensing_capture_paper_scenarios(tmp_path: Path, scenario: str) -> None:
           f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s, {sitl_rtf(r.run_dir)}")
 
 
-def test_sensing_capture_as_one_agent_process_per_vehicle(tmp_path: Path) -> None:
-    """Decentralised (acceptance 3): the flower flown by 3 `swarmgcs agent` processes, each with its
-    own vehicle, target estimate and sensed neighbours, connected only through Zenoh."""
-    name, offset = SCENARIOS["flower3_agents"]
+@pytest.mark.parametrize("scenario", ["flower3_agents", pytest.param("mrs5_agents", marks=pytest.mark.soak)])
+def test_sensing_capture_as_one_agent_process_per_vehicle(tmp_path: Path, scenario: str) -> None:
+    """Decentralised (acceptance 3): the mission flown by one `swarmgcs agent` process per vehicle,
+    each with its own vehicle, target estimate and sensed neighbours, connected only through Zenoh."""
+    name, offset = SCENARIOS[scenario]
     r, truth, mission = _fly(name, offset, tmp_path, "--agents")
     s = r.summary
-    assert s["agents"] == 3 and s["agent_exit_codes"] == {"uav0": 0, "uav1": 0, "uav2": 0}, _context(r)
+    n = int(mission["fleet"]["count"])
+    assert s["agents"] == n and s["agent_exit_codes"] == {f"uav{i}": 0 for i in range(n)}, _context(r)
     _check(r, truth, mission)
-    for i in range(3):
+    for i in range(n):
         part = s["estimation"][f"uav{i}"]
         assert part["source"] == "sensing" and list(part["vehicles"]) == [f"uav{i}"], part
-    print(f"\nsensing {name} as agents: settle {s['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
+    print(f"\nsensing {name} as {n} agents: settle {s['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
           f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, {sitl_rtf(r.run_dir)}")
