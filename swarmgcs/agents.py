@@ -14,13 +14,11 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import ctypes
 import json
 import logging
 import os
 import signal
 import sys
-import time
 from pathlib import Path
 from typing import Any
 
@@ -28,20 +26,13 @@ from swarmgcs.config import Mission, vehicle_urls
 from swarmgcs.console import say
 from swarmgcs.flightlog import jsonable, write_summary_json
 from swarmgcs.mission import END_TIMEOUT_S
-from swarmgcs.sitlproc import SitlError, SitlProcess
+from swarmgcs.rundir import make_run_dir
+from swarmgcs.sitlproc import SitlError, SitlProcess, signal_on_parent_death
 
 __all__ = ["merge_summaries", "run_agents"]
 
 log = logging.getLogger("swarmgcs.agents")
-_PR_SET_PDEATHSIG = 1
-
-
-def _term_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-    except OSError:
-        pass
+_term_with_parent = signal_on_parent_death(signal.SIGTERM)  # an orphaned agent still lands its vehicle
 
 
 def merge_summaries(name: str, parts: dict[int, dict[str, Any] | None], codes: dict[int, int]) -> dict[str, Any]:
@@ -190,13 +181,7 @@ async def _run(mission: Mission, mission_path: Path, run_dir: Path, duration_s: 
 
 def run_agents(mission: Mission, mission_path: Path, runs_dir: Path, duration_s: float | None, json_out: bool) -> int:
     """Fly the mission as one agent process per vehicle; print the outcome; return the exit status."""
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    run_dir = runs_dir / f"{stamp}-{mission.name}-agents"
-    k = 1
-    while run_dir.exists():
-        run_dir = runs_dir / f"{stamp}-{mission.name}-agents-{k}"
-        k += 1
-    run_dir.mkdir(parents=True)
+    run_dir = make_run_dir(runs_dir, f"{mission.name}-agents")
     code, summary = asyncio.run(_run(mission, mission_path, run_dir, duration_s, json_out))
     if json_out:
         say(json.dumps(jsonable(summary)), err=False)

@@ -14,11 +14,12 @@ import ctypes
 import signal
 import socket
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import IO
 
-__all__ = ["SitlError", "SitlProcess", "free_tcp_port"]
+__all__ = ["SitlError", "SitlProcess", "free_tcp_port", "signal_on_parent_death"]
 
 _PR_SET_PDEATHSIG = 1
 
@@ -33,12 +34,20 @@ def free_tcp_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL)
-    except OSError:
-        pass
+def signal_on_parent_death(sig: int) -> Callable[[], None]:
+    """A ``preexec_fn`` (Linux): the kernel sends the child ``sig`` when its parent dies."""
+
+    def preexec() -> None:  # runs in the child between fork and exec
+        try:
+            libc = ctypes.CDLL("libc.so.6", use_errno=True)
+            libc.prctl(_PR_SET_PDEATHSIG, sig)
+        except OSError:
+            pass
+
+    return preexec
+
+
+_die_with_parent = signal_on_parent_death(signal.SIGKILL)
 
 
 class SitlProcess:

@@ -54,6 +54,7 @@ from swarmgcs.inputs import PeerStates, SensedFleet
 from swarmgcs.mavlink import CommandError, LinkClosed, LocalNedSetpoint, MavlinkConnection, WaitTimeout
 from swarmgcs.mission import TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
+from swarmgcs.rundir import make_run_dir
 from swarmgcs.sitlproc import SitlError, SitlProcess
 from swarmgcs.telemetry import OperatorCommand, Telemetry
 
@@ -702,15 +703,6 @@ class Supervisor:
 
 
 # ------------------------------------------------------------------------------------ entry
-def _run_dir(base: Path, name: str) -> Path:
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    d = base / f"{stamp}-{name}"
-    k = 1
-    while d.exists():
-        d = base / f"{stamp}-{name}-{k}"
-        k += 1
-    d.mkdir(parents=True)
-    return d
 
 
 @contextlib.asynccontextmanager
@@ -809,7 +801,7 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
 
 
 async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]]:
-    run_dir = _run_dir(opts.runs_dir, mission.name)
+    run_dir = make_run_dir(opts.runs_dir, mission.name)
     logging.basicConfig(
         filename=run_dir / "gcs.log", level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
