@@ -752,9 +752,10 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
     prefix = f"{mission.zenoh.prefix.rstrip('/')}/{mission.name}"
     zc = list(mission.zenoh.connect) + zenoh_connect + list(sup.opts.zenoh_connect)
     listen = list(mission.zenoh.listen)
-    if sup.agent and mission.zenoh.mode == "peer" and not listen:
-        # Peers that only connect to a hub never get each other's samples (docs/zenoh.md §4): an
-        # agent also listens (loopback, any port) so gossip links it to the other agents directly.
+    if mission.zenoh.mode == "peer" and not listen:
+        # Peers that only connect to a hub never get each other's samples (docs/zenoh.md §4): the
+        # ground station (and every agent) also listens on loopback, any port, so that gossip links
+        # it directly to the other agents and to any other publisher connected to the same hub.
         listen = ["tcp/127.0.0.1:0"]
     bus = ZenohBus(listen, zc, mode=mission.zenoh.mode, multicast_scouting=mission.zenoh.multicast_scouting)
     with bus:

@@ -87,7 +87,8 @@ def _junk_publisher(connect: str, prefix: str, vid: int, clock: Any) -> Iterator
         return json.dumps(msg).encode()
 
     def run() -> None:
-        with zenoh.open(zenoh_config([], [connect])) as session:
+        # it listens too: peers that only connect to the same hub never see each other (docs/zenoh.md §4)
+        with zenoh.open(zenoh_config(["tcp/127.0.0.1:0"], [connect])) as session:
             tgt = session.declare_publisher(schema.key_sense_target(prefix, vid))
             nbr = session.declare_publisher(schema.key_sense_neighbors(prefix, vid))
             k = 0
