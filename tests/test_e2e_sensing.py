@@ -204,7 +204,9 @@ def test_sensing_capture_flower3(tmp_path: Path) -> None:
     _estimation_outcome(r.summary["estimation"], r.summary["events"], float(cap["b_v"]), float(cap["b_a"]))
     print(f"\nsensing {name}: settle {r.summary['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
           f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, "
-          f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s, {sitl_rtf(r.run_dir)}")
+          f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s "
+          f"(p99 {r.summary['estimation']['p99_vel_err_m_s']}, {r.summary['estimation']['excess_episodes']} "
+          f"excess events), max |a_T err| {r.summary['estimation']['max_acc_err_m_s2']} m/s², {sitl_rtf(r.run_dir)}")
 
 
 @pytest.mark.soak
@@ -218,7 +220,9 @@ def test_sensing_capture_paper_scenarios(tmp_path: Path, scenario: str) -> None:
     _estimation_outcome(r.summary["estimation"], r.summary["events"], float(cap["b_v"]), float(cap["b_a"]))
     print(f"\nsensing {name}: settle {r.summary['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
           f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, "
-          f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s, {sitl_rtf(r.run_dir)}")
+          f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s "
+          f"(p99 {r.summary['estimation']['p99_vel_err_m_s']}, {r.summary['estimation']['excess_episodes']} "
+          f"excess events), max |a_T err| {r.summary['estimation']['max_acc_err_m_s2']} m/s², {sitl_rtf(r.run_dir)}")
 
 
 @pytest.mark.parametrize("scenario", ["flower3_agents", pytest.param("mrs5_agents", marks=pytest.mark.soak)])
