@@ -122,10 +122,11 @@ def _junk_publisher(connect: str, prefix: str, vid: int, clock: Any) -> Iterator
         th.join(10.0)
 
 
-def _fly(name: str, offset: int, tmp_path: Path, *extra: str, junk_vehicle: int | None = None) -> tuple[
-        RunResult, TruthCapture, dict[str, Any]]:
+def _fly(name: str, offset: int, tmp_path: Path, *extra: str, junk_vehicle: int | None = None,
+         control: dict[str, Any] | None = None) -> tuple[RunResult, TruthCapture, dict[str, Any]]:
     base = bundled(name)
-    mission = {**base, "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset}}
+    mission = {**base, "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset},
+               "control": {**base["control"], **(control or {})}}
     path = write_mission(tmp_path / f"{name}.toml", mission)
     n = int(mission["fleet"]["count"])
     if not wait_ports_free(stub_ports(offset, n), 120.0):
@@ -146,7 +147,7 @@ def _fly(name: str, offset: int, tmp_path: Path, *extra: str, junk_vehicle: int 
     return r, truth, mission
 
 
-def _check(r: RunResult, truth: TruthCapture, mission: dict[str, Any]) -> None:
+def _check(r: RunResult, truth: TruthCapture, mission: dict[str, Any], min_capture_s: float = 60.0) -> None:
     c = float(mission["capture"]["c"])
     s = r.summary
     ctx = _context(r)
@@ -161,8 +162,8 @@ def _check(r: RunResult, truth: TruthCapture, mission: dict[str, Any]) -> None:
     assert truth.min_separation_m > F450_BODY_SPAN_M, tctx
     assert truth.settle_time_s is not None, tctx
     assert all(1.0 < v <= c**2 for v in truth.final_s.values()), tctx
-    # the capture phase outlasted the target's start, its ramp and the outage window
-    assert truth.t_end_s - truth.t_start_s >= 60.0, tctx
+    # the capture phase outlasted the target's start and its ramp (60 s: and the outage window)
+    assert truth.t_end_s - truth.t_start_s >= min_capture_s, tctx
 
 
 def _estimation_outcome(est: dict[str, Any], events: list[dict[str, Any]], b_v: float, b_a: float) -> None:
@@ -230,11 +231,14 @@ def test_sensing_capture_as_one_agent_process_per_vehicle(tmp_path: Path, scenar
     """Decentralised (acceptance 3): the mission flown by one `swarmgcs agent` process per vehicle,
     each with its own vehicle, target estimate and sensed neighbours, connected only through Zenoh."""
     name, offset = SCENARIOS[scenario]
-    r, truth, mission = _fly(name, offset, tmp_path, "--agents")
+    # In the default suite the agents capture for 35 s (through the target's start and half its
+    # ramp, not the outages: the one-process flower covers those); the soak run flies it all.
+    short = scenario == "flower3_agents"
+    r, truth, mission = _fly(name, offset, tmp_path, "--agents", control={"settle_hold_s": 35.0} if short else None)
     s = r.summary
     n = int(mission["fleet"]["count"])
     assert s["agents"] == n and s["agent_exit_codes"] == {f"uav{i}": 0 for i in range(n)}, _context(r)
-    _check(r, truth, mission)
+    _check(r, truth, mission, min_capture_s=30.0 if short else 60.0)
     for i in range(n):
         part = s["estimation"][f"uav{i}"]
         assert part["source"] == "sensing" and list(part["vehicles"]) == [f"uav{i}"], part
