@@ -18,6 +18,7 @@ comparison scenarios (each ~2.5 min of wall time at speed 1), whose figures are 
 from __future__ import annotations
 
 import json
+import math
 import os
 import threading
 from collections.abc import Iterator
@@ -244,3 +245,41 @@ def test_sensing_capture_as_one_agent_process_per_vehicle(tmp_path: Path, scenar
         assert part["source"] == "sensing" and list(part["vehicles"]) == [f"uav{i}"], part
     print(f"\nsensing {name} as {n} agents: settle {s['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
           f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, {sitl_rtf(r.run_dir)}")
+
+
+def test_sensing_outage_beyond_coast_holds_then_recaptures(tmp_path: Path) -> None:
+    """A 6 s sensor outage for every vehicle (coast_s = 3.5): each filter coasts, then declares the
+    target lost (an event), the vehicle holds (zero velocity) until the sensor is back, re-acquires
+    the target and the capture goes on with no violation."""
+    base = bundled("sensing_static6")
+    t0, t1 = 35.0, 41.0
+    mission = {
+        **base,
+        "name": "sensing_outage",
+        "fleet": {**base["fleet"], "count": 2},
+        "sensing": {**base["sensing"], "random_outage_s": 0.0, "outages_s": [[t0, t1]]},
+        "control": {**base["control"], "settle_hold_s": 25.0},
+        "sitl": {"airframe": "f450", "speed": 2.0, "port_offset": 1400},
+    }
+    path = write_mission(tmp_path / "outage.toml", mission)
+    assert wait_ports_free(stub_ports(1400, 2), 120.0)
+    with gcs_with_truth(path, tmp_path) as (ch, rec):
+        r = finish_run(ch, tmp_path, FLIGHT_TIMEOUT_S)
+        truth = analyse_capture(rec, 2, base["capture"]["P"], float(base["capture"]["c"]), 2)
+        tracks = {i: rec.of(i) for i in range(2)}
+    s = r.summary
+    ctx = _context(r)
+    coast = float(base["sensing"]["coast_s"])
+    for i in range(2):
+        lost = [e for e in s["events"] if e["kind"] == "target_lost" and e["vehicle"] == i and e["t_s"] < t1 + 1]
+        assert lost and t0 + coast - 0.3 <= lost[0]["t_s"] <= t0 + coast + 0.5, (i, lost, ctx)
+        back = [e for e in s["events"] if e["kind"] == "target_regained" and e["vehicle"] == i and e["t_s"] > t0]
+        assert back and back[0]["t_s"] < t1 + 1.0, (i, back, ctx)
+        assert s["target_lost_ticks"][f"uav{i}"] > 0, ctx
+        # holding: the vehicle stopped while it had no estimate
+        held = [m for m in tracks[i] if t0 + coast + 0.5 <= m.t_s <= t1 - 0.2]
+        assert held and max(math.hypot(m.vel_enu_m_s[0], m.vel_enu_m_s[1]) for m in held) < 0.3, (i, held[-1:])
+    assert s["captured"] and s["distancing_violations"] == 0 and r.code == 0, ctx
+    assert truth.min_s > 1.0 and truth.t_end_s > t1 + 5.0, f"{truth}\n{ctx}"
+    print(f"\noutage {t1 - t0:.0f} s > coast {coast} s: lost at +{lost[0]['t_s'] - t0:.2f} s, held, regained; "
+          f"min s {truth.min_s:.3f}")
