@@ -13,8 +13,15 @@ Sides (each a process of its own, so its CPU is measured alone; a fresh stub for
 
 - ``start``: ``swarmgcs start MISSION --no-live --duration D`` on a generated mission with
   ``[[vehicles]]`` URLs (the product: supervisor, per-vehicle missions, monitors on Zenoh truth,
-  MCAP flight log always on). Rates are counted from ``flight.mcap`` over the capture window,
+  MCAP flight log on, MQTT off). Rates are counted from ``flight.mcap`` over the capture window,
   jitter from ``summary.json`` (whole run), CPU from /proc over the capture window;
+- ``start-mqtt``: the same with an ``[mqtt]`` table (state 5 Hz per vehicle, events) publishing to
+  a mosquitto the benchmark starts on a free loopback port (password file, no anonymous access),
+  with one subscriber on ``vehicle/+/state`` counting what arrives (the broker's and the
+  subscriber's CPU are not the ground station's and are not counted);
+- ``start-nolog`` / ``start-nolog-mqtt``: ``swarmgcs start --no-log`` (no ``flight.mcap``; rates
+  from ``summary.json`` ``setpoint_rate_hz``, each vehicle's first to last capture setpoint),
+  without / with MQTT: with ``start`` and ``start-mqtt`` the 2×2 of flight log and MQTT on/off;
 - ``direct`` / ``direct-log``: ``swarmgcs.mavlink`` (MavlinkConnection, VehicleLink,
   SetpointStream) plus one vectorised capture tick, without / with an MCAP ``FlightLog`` writing
   each vehicle's telemetry and setpoint every tick (what the supervisor logs);
@@ -32,8 +39,12 @@ SYS_STATUS / EXTENDED_SYS_STATE 2 Hz, GPS_RAW_INT 1 Hz, HOME_POSITION / BATTERY_
 HEARTBEAT 1 Hz, the rest off; the same for every side. MAVSDK may raise rates it wants itself.
 
 Reproduce:  /work/venv/bin/python benchmarks/gcs_scale.py [--n 10 50 100] [--duration 20]
-            [--sides start,direct,direct-log,mavsdk,mavsdk-sync] [--port-offset 2000]
-The last line printed is one JSON object with every figure and the MAVSDK/swarmgcs ratios.
+            [--sides start,start-mqtt,start-nolog,start-nolog-mqtt,direct,direct-log,mavsdk,mavsdk-sync]
+            [--port-offset 3000] [--repeat K]
+The last line printed is one JSON object with every figure and the MAVSDK/swarmgcs ratios; each
+run carries the machine's 1-minute load before and after it. On a shared machine jitter p99 moves
+with the load more than with anything compared here: ``--repeat K`` runs K rounds per N (the sides
+interleaved) and prints each side's median.
 """
 
 from __future__ import annotations
@@ -86,7 +97,8 @@ def onboard_port(i: int, offset: int) -> int:
     return 14540 + offset + min(i, 9)
 
 
-def mission_dict(n: int, offset: int, duration_s: float, zenoh: str | None, with_sitl: bool) -> dict[str, Any]:
+def mission_dict(n: int, offset: int, duration_s: float, zenoh: str | None, with_sitl: bool,
+                 mqtt: dict[str, Any] | None = None) -> dict[str, Any]:
     spawn, tgt, P = scene(n)
     m: dict[str, Any] = {
         "name": f"gcs_scale_{n}",
@@ -105,6 +117,8 @@ def mission_dict(n: int, offset: int, duration_s: float, zenoh: str | None, with
         m["vehicles"] = [{"url": f"udpin://127.0.0.1:{onboard_port(i, offset)}", "sysid": i + 1} for i in range(n)]
     if zenoh is not None:
         m["zenoh"] = {"connect": [zenoh]}
+    if mqtt is not None:
+        m["mqtt"] = mqtt
     return m
 
 
@@ -212,6 +226,84 @@ def stub_rtf(p: Proc) -> str:
     lines = [x for x in p.err if "stopped at t=" in x]
     m = re.search(r"\(rtf [^)]*\)", lines[-1]) if lines else None
     return m.group(0) if m else "?"
+
+
+MQTT_USER, MQTT_PASS = "gcs", "gcs-bench-secret"
+MQTT_STATE_HZ = 5.0
+
+
+@contextlib.contextmanager
+def mqtt_broker(workdir: Path) -> Iterator[int]:
+    """A mosquitto on 127.0.0.1:<free port> with a password file (no anonymous clients); yields the port."""
+    import getpass
+    import shutil
+
+    exe = shutil.which("mosquitto") or "/usr/sbin/mosquitto"
+    pw_exe = shutil.which("mosquitto_passwd") or "/usr/bin/mosquitto_passwd"
+    if not (os.path.exists(exe) and os.path.exists(pw_exe)):
+        raise RuntimeError("mosquitto / mosquitto_passwd not installed (apt-get install mosquitto)")
+    d = workdir / "mosquitto"
+    d.mkdir(parents=True, exist_ok=True)
+    pw = d / "passwd"
+    subprocess.run([pw_exe, "-b", "-c", str(pw), MQTT_USER, MQTT_PASS], check=True, timeout=10)
+    port = free_tcp()
+    conf = d / "mosquitto.conf"
+    conf.write_text(f"listener {port} 127.0.0.1\nallow_anonymous false\npassword_file {pw}\npersistence false\n"
+                    f"set_tcp_nodelay true\nuser {getpass.getuser()}\nlog_dest stderr\n")
+    with open(d / "mosquitto.log", "ab") as log:
+        p = subprocess.Popen([exe, "-c", str(conf)], stdout=log, stderr=log, stdin=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 10.0
+        while True:  # ready when the listener accepts TCP
+            if p.poll() is not None:
+                raise RuntimeError(f"mosquitto exited: {(d / 'mosquitto.log').read_text()[-500:]}")
+            try:
+                with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                    break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise RuntimeError("mosquitto did not listen within 10 s") from None
+                time.sleep(0.02)
+        yield port
+    finally:
+        p.terminate()
+        try:
+            p.wait(5)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(5)
+
+
+class StateCounter:
+    """An MQTT subscriber (paho, its own thread) counting ``vehicle/+/state`` messages."""
+
+    def __init__(self, port: int, mission: str) -> None:
+        import paho.mqtt.client as mqtt
+
+        self.count = 0
+        self.vehicles: set[str] = set()
+        self._c = mqtt.Client(mqtt.CallbackAPIVersion.VERSION2, client_id=f"gcs-scale-sub-{os.getpid()}")
+        self._c.username_pw_set(MQTT_USER, MQTT_PASS)
+        topic = f"swarmgcs/{mission}/vehicle/+/state"
+        self._c.on_connect = lambda c, _u, _f, _rc, _p: c.subscribe(topic, qos=0)
+        self._c.on_message = self._on_message
+        self._c.connect("127.0.0.1", port, keepalive=30)
+        self._c.loop_start()
+
+    def _on_message(self, _c: Any, _u: Any, msg: Any) -> None:
+        self.count += 1
+        self.vehicles.add(msg.topic.rsplit("/", 2)[-2])
+
+    def close(self) -> None:
+        self._c.disconnect()
+        self._c.loop_stop()
+
+
+def start_supports_no_log() -> bool:
+    """Whether this swarmgcs has ``swarmgcs start --no-log`` (no flight log)."""
+    out = subprocess.run([sys.executable, "-c", "from swarmgcs.cli import main; main()", "start", "--help"],
+                         check=False, capture_output=True, text=True, timeout=60)
+    return "--no-log" in out.stdout
 
 
 def trim_streams(n: int, offset: int, timeout_s: float = 30.0) -> int:
@@ -595,28 +687,48 @@ async def run_mavsdk(n: int, offset: int, duration_s: float, sync_setpoints: boo
 
 
 # ------------------------------------------------------------------------------ start side
-def run_start(n: int, offset: int, duration_s: float, workdir: Path) -> dict[str, Any]:
+def run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool = True,
+              mqtt: bool = False) -> dict[str, Any]:
+    with contextlib.ExitStack() as stack:
+        cfg = None
+        if mqtt:
+            port = stack.enter_context(mqtt_broker(workdir))
+            cfg = {"host": "127.0.0.1", "port": port, "username": MQTT_USER, "password": MQTT_PASS,
+                   "state_rate_hz": MQTT_STATE_HZ, "queue_size": 1000}
+        return _run_start(n, offset, duration_s, workdir, log, cfg)
+
+
+def _run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool,
+               mqtt: dict[str, Any] | None) -> dict[str, Any]:
     from swarmgcs.flightlog import read_flightlog
 
+    if not log and not start_supports_no_log():
+        raise RuntimeError("this swarmgcs has no `swarmgcs start --no-log` (needed for the log-off sides)")
     zenoh = f"tcp/127.0.0.1:{free_tcp()}"
     stub_m = write_toml(workdir / f"stub_{n}.toml", mission_dict(n, offset, duration_s, None, True))
-    gcs_m = write_toml(workdir / f"gcs_{n}.toml", mission_dict(n, offset, duration_s, zenoh, False))
+    gcs_m = write_toml(workdir / f"gcs_{n}.toml", mission_dict(n, offset, duration_s, zenoh, False, mqtt))
+    sub = StateCounter(int(mqtt["port"]), f"gcs_scale_{n}") if mqtt is not None else None
+    states = 0
     with stub(n, offset, stub_m, zenoh) as sp:
         trimmed = trim_streams(n, offset)
-        g = Proc([sys.executable, "-c", "from swarmgcs.cli import main; main()", "start", str(gcs_m), "--no-live",
-                  "--duration", str(duration_s), "--runs-dir", str(workdir / "runs")], cwd=workdir)
+        argv = [sys.executable, "-c", "from swarmgcs.cli import main; main()", "start", str(gcs_m), "--no-live",
+                "--duration", str(duration_s), "--runs-dir", str(workdir / "runs")]
+        g = Proc(argv + ([] if log else ["--no-log"]), cwd=workdir)
         try:
             # every vehicle in CAPTURE, or out of the mission (LOST/FAILED/FAILSAFE): the capture phase runs
             all_cap = r"^\[\s*[\d.]+ s\] " + " ".join(
                 f"uav{i}:(CAPTURE|LOST|FAILED|FAILSAFE)" for i in range(n)) + r"\s*$"
             if g.wait_line(all_cap, 240.0) is None:
                 raise RuntimeError(f"not every vehicle reached CAPTURE: {g.err[-3:]}")
-            c0, w0 = cpu_s(g.p.pid), time.monotonic()
+            c0, w0, s0 = cpu_s(g.p.pid), time.monotonic(), sub.count if sub else 0
             g.wait_line(r"uav\d+:END", duration_s + 60.0)
-            c1, w1 = cpu_s(g.p.pid), time.monotonic()
+            c1, w1, s1 = cpu_s(g.p.pid), time.monotonic(), sub.count if sub else 0
+            states = s1 - s0
             g.p.wait(240.0)
         finally:
             g.stop()
+            if sub is not None:
+                sub.close()
     m = None
     for line in g.out:
         m = re.search(r"run folder: (.+)$", line) or m
@@ -627,15 +739,26 @@ def run_start(n: int, offset: int, duration_s: float, workdir: Path) -> dict[str
     summary = json.loads((run / "summary.json").read_text())
     ev = {e["kind"]: e["t_s"] for e in summary["events"] if e["kind"] in ("capture_started", "capture_over")}
     t0, t1 = ev["capture_started"], ev["capture_over"]
-    log = read_flightlog(run / "flight.mcap", topics=lambda t: t.endswith("/setpoint"))
-    fresh = [sum(1 for t, _ in log.get(f"/vehicle/{i}/setpoint", []) if t0 <= t <= t1) / (t1 - t0) for i in range(n)]
-    return {"fresh_hz": fresh, "jitter_ms_p50": summary["loop_jitter_ms_p50"],
-            "jitter_ms_p99": summary["loop_jitter_ms_p99"], "cpu_cores": (c1 - c0) / (w1 - w0), "window_s": t1 - t0,
-            "trimmed_vehicles": trimmed, "lost": summary["vehicles_lost"], "failed": summary["vehicles_failed"],
-            "stub": stub_rtf(sp)}
+    if log:
+        flog = read_flightlog(run / "flight.mcap", topics=lambda t: t.endswith("/setpoint"))
+        fresh = [sum(1 for t, _ in flog.get(f"/vehicle/{i}/setpoint", []) if t0 <= t <= t1) / (t1 - t0)
+                 for i in range(n)]
+    else:  # no log: each vehicle's own capture-setpoint rate (first to last setpoint), from summary.json
+        fresh = [float(summary["setpoint_rate_hz"].get(f"uav{i}", 0.0)) for i in range(n)]
+    res = {"fresh_hz": fresh, "jitter_ms_p50": summary["loop_jitter_ms_p50"],
+           "jitter_ms_p99": summary["loop_jitter_ms_p99"], "cpu_cores": (c1 - c0) / (w1 - w0), "window_s": t1 - t0,
+           "trimmed_vehicles": trimmed, "lost": summary["vehicles_lost"], "failed": summary["vehicles_failed"],
+           "stub": stub_rtf(sp), "flight_log": log}
+    if mqtt is not None:
+        res["mqtt"] = summary.get("mqtt")
+        res["mqtt_states_received_hz_per_vehicle"] = states / (w1 - w0) / n
+    return res
 
 
 # ------------------------------------------------------------------------------ driver
+START_SIDES = ("start", "start-mqtt", "start-nolog", "start-nolog-mqtt")
+
+
 def worker(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> None:
     if side in ("direct", "direct-log"):
         log = workdir / f"direct_{n}.mcap" if side == "direct-log" else None
@@ -647,8 +770,8 @@ def worker(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> 
 
 
 def run_side(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> dict[str, Any]:
-    if side == "start":
-        res = run_start(n, offset, duration_s, workdir)
+    if side in START_SIDES:
+        res = run_start(n, offset, duration_s, workdir, log="nolog" not in side, mqtt="mqtt" in side)
     else:
         stub_m = write_toml(workdir / f"stub_{n}.toml", mission_dict(n, offset, duration_s, None, True))
         with stub(n, offset, stub_m, None) as sp:
@@ -668,19 +791,31 @@ def run_side(side: str, n: int, offset: int, duration_s: float, workdir: Path) -
             res["trimmed_vehicles"] = trimmed
         res["stub"] = stub_rtf(sp)
     f = np.asarray(res.pop("fresh_hz"))
-    if side == "start":
+    if side in START_SIDES:
         res["flying"] = n - int(res["lost"]) - int(res["failed"])
     res.update(rate_hz_min=float(f.min()), rate_hz_median=float(np.median(f)),
                cpu_pct_per_vehicle=100.0 * res["cpu_cores"] / max(int(res.get("flying", n)), 1))
     return res
 
 
+def result_line(label: str, n: int, res: dict[str, Any]) -> str:
+    mq = res.get("mqtt_states_received_hz_per_vehicle")
+    load = res.get("load_1min", [math.nan, math.nan])
+    return (f"{label:18s} N={n:4d}  rate min/median {res['rate_hz_min']:5.1f}/{res['rate_hz_median']:5.1f} Hz"
+            f"  jitter p50/p99 {res['jitter_ms_p50']:5.2f}/{res['jitter_ms_p99']:6.2f} ms"
+            f"  CPU {res['cpu_cores']:.2f} cores ({res['cpu_pct_per_vehicle']:.2f} %/vehicle)"
+            f"  flying {res.get('flying', n)}/{n}  stub {res.get('stub', '?')}  load {load[0]:.1f}->{load[1]:.1f}"
+            + (f"  mqtt states {mq:.2f} Hz/vehicle received" if mq is not None else ""))
+
+
 def main(argv: Sequence[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     ap.add_argument("--n", type=int, nargs="+", default=[10, 50, 100])
     ap.add_argument("--duration", type=float, default=20.0, help="streaming window per run [s]")
-    ap.add_argument("--sides", default="start,direct,direct-log,mavsdk,mavsdk-sync")
-    ap.add_argument("--port-offset", type=int, default=2000)
+    ap.add_argument("--sides", default=",".join((*START_SIDES, "direct", "direct-log", "mavsdk", "mavsdk-sync")))
+    ap.add_argument("--port-offset", type=int, default=3000,
+                    help="PX4 port offset (UDP 14540+offset...); keep it apart from tests' offsets (< 2000)")
+    ap.add_argument("--repeat", type=int, default=1, help="rounds per N (sides interleaved); medians printed")
     ap.add_argument("--keep", default=None, metavar="DIR", help="work in DIR and keep run folders and logs")
     ap.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--workdir", default=None, help=argparse.SUPPRESS)
@@ -697,20 +832,35 @@ def main(argv: Sequence[str] | None = None) -> None:
         else:
             tmp = stack.enter_context(tempfile.TemporaryDirectory(prefix="gcs_scale_"))
         for n in args.n:
-            for side in sides:
-                key = f"{side}@{n}"
-                try:
-                    res = run_side(side, n, args.port_offset, args.duration, Path(tmp))
-                except Exception as err:  # one failed side must not lose the others' figures
-                    res = {"error": f"{type(err).__name__}: {err}"}
-                results[key] = res
-                if "error" in res:
-                    print(f"{side:11s} N={n:4d}  ERROR {res['error']}", flush=True)
-                else:
-                    print(f"{side:11s} N={n:4d}  rate min/median {res['rate_hz_min']:5.1f}/{res['rate_hz_median']:5.1f}"
-                          f" Hz  jitter p50/p99 {res['jitter_ms_p50']:5.2f}/{res['jitter_ms_p99']:6.2f} ms"
-                          f"  CPU {res['cpu_cores']:.2f} cores ({res['cpu_pct_per_vehicle']:.2f} %/vehicle)"
-                          f"  flying {res.get('flying', n)}/{n}  stub {res.get('stub', '?')}", flush=True)
+            for rep in range(args.repeat):  # rounds interleave the sides, so slow drifts of load hit all
+                for side in sides:
+                    key = f"{side}@{n}" if args.repeat == 1 else f"{side}@{n}#{rep + 1}"
+                    load0 = os.getloadavg()[0]
+                    try:
+                        res = run_side(side, n, args.port_offset, args.duration, Path(tmp))
+                    except Exception as err:  # one failed side must not lose the others' figures
+                        res = {"error": f"{type(err).__name__}: {err}"}
+                    res["load_1min"] = [round(load0, 2), round(os.getloadavg()[0], 2)]  # before, after
+                    results[key] = res
+                    label = side if args.repeat == 1 else f"{side}#{rep + 1}"
+                    if "error" in res:
+                        print(f"{label:18s} N={n:4d}  ERROR {res['error']}", flush=True)
+                        continue
+                    print(result_line(label, n, res), flush=True)
+            if args.repeat > 1:
+                for side in sides:
+                    runs = [results[f"{side}@{n}#{r + 1}"] for r in range(args.repeat)]
+                    ok = [r for r in runs if "error" not in r]
+                    if not ok:
+                        continue
+                    keys = ("jitter_ms_p50", "jitter_ms_p99", "cpu_cores", "rate_hz_min", "rate_hz_median")
+                    med = {k: float(np.median([r[k] for r in ok])) for k in keys}
+                    p99s = [round(r["jitter_ms_p99"], 2) for r in ok]
+                    flying = min(int(r.get("flying", n)) for r in ok)
+                    results[f"{side}@{n}"] = {**med, "runs": len(ok), "flying": flying, "jitter_ms_p99_all": p99s}
+                    print(f"{side + ' median':18s} N={n:4d}  rate min {med['rate_hz_min']:5.1f} Hz  jitter p50/p99"
+                          f" {med['jitter_ms_p50']:5.2f}/{med['jitter_ms_p99']:6.2f} ms"
+                          f"  CPU {med['cpu_cores']:.2f} cores  ({len(ok)} runs; p99s {p99s})", flush=True)
     ratios: dict[str, float] = {}
     for n in args.n:
         for ours in ("start", "direct"):

@@ -161,6 +161,7 @@ def cmd_start(args: argparse.Namespace) -> int:
         json_out=args.json,
         runs_dir=Path(args.runs_dir),
         live=False if args.no_live else None,
+        flight_log=not args.no_log,
     )
     return run_mission(mission, opts)
 
@@ -250,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--no-live", action="store_true", help="plain progress lines instead of the live view")
     st.add_argument("--agents", action="store_true",
                     help="one `swarmgcs agent` process per vehicle (decentralised) instead of one process")
+    st.add_argument(
+        "--no-log", action="store_true", help="write no flight.mcap (for measurements; `report` needs the log)"
+    )
     st.set_defaults(func=cmd_start)
 
     ag = sub.add_parser("agent", help="one vehicle's capture task alone (decentralised: one per companion computer)")

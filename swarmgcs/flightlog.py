@@ -53,9 +53,15 @@ statistics) exists only after a clean :meth:`FlightLog.close`. The reader stream
 start and never needs the summary: it stops cleanly at a torn tail.
 
 Cost on the caller: :meth:`FlightLog.write` encodes the dict to JSON (msgspec, a snapshot — the
-caller may reuse the dict) and appends to a bounded deque; measured ~1–2 µs per message for a
-telemetry record (see docs/telemetry.md). MCAP framing, compression and file I/O run on the writer
-thread; zstd and ``write()`` release the GIL.
+caller may reuse the dict), frames the complete MCAP message record and appends that one ``bytes``
+to a bounded deque (~1–2 µs per telemetry record; no object the garbage collector tracks stays
+queued). The writer thread never holds the GIL for long: per batch of up to 512 records it only
+reads each record's channel id and time (for the message indexes), then joins the batch and
+compresses it into the open chunk's zstd frame; zstd, ``crc32`` and ``write()`` release the GIL.
+(The ``mcap`` package's ``Writer.add_message`` costs several µs of pure Python per record; on the
+writer thread that meant ~0.1 s/s of GIL-holding Python at 100 vehicles, and the event loop waited
+up to the 5 ms switch interval for the GIL after every wake-up: 15 ms p99 tick jitter.)
+The summary (schemas, channels, statistics, chunk indexes) is written with ``mcap.records``.
 """
 
 from __future__ import annotations
@@ -67,10 +73,12 @@ import math
 import os
 import re
 import struct
+import sys
 import tempfile
 import threading
 import time
 import zlib
+from array import array
 from collections import deque
 from collections.abc import Callable, Collection, Iterator, Mapping, Sequence
 from dataclasses import dataclass
@@ -79,7 +87,8 @@ from typing import IO, Any, Literal
 
 import msgspec
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from mcap.data_stream import RecordBuilder
+from mcap.records import Channel, ChunkIndex, DataEnd, Header, Schema, Statistics, SummaryOffset
 
 __all__ = [
     "FlightLog",
@@ -233,6 +242,18 @@ def schema_for_topic(topic: str) -> tuple[str, dict[str, Any]]:
 # ---------------------------------------------------------------------------------------------
 
 
+_MSG_REC = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log_time, publish_time
+_MSG_KEY = struct.Struct("<HIQ")  # channel id, sequence, log_time (at offset 9 of a message record)
+_CHUNK_HEAD = struct.Struct("<BQQQQI")  # opcode, record length, start, end, uncompressed size, crc
+_INDEX_HEAD = struct.Struct("<BQHI")  # MESSAGE_INDEX opcode, record length, channel id, array bytes
+_U32 = struct.Struct("<I")
+_U64 = struct.Struct("<Q")
+_OP_MESSAGE_INDEX = 0x07
+_BATCH = 512  # records framed per slice of the writer thread (bounds how long it holds the GIL: ~0.2 ms)
+_MAX_CHUNK_BYTES = 8 << 20  # a chunk is also closed when this much uncompressed data is pending
+_BIG_ENDIAN = sys.byteorder == "big"
+
+
 @dataclass(frozen=True, slots=True)
 class FlightLogStats:
     """Counters of a :class:`FlightLog` (a snapshot)."""
@@ -247,7 +268,55 @@ class FlightLogStats:
     error: str | None  # the writer thread's fatal I/O error, if any
 
 
-_Item = tuple[str, int, int, bytes]
+def _record(rec: Schema | Channel | Header | DataEnd | SummaryOffset | Statistics | ChunkIndex) -> bytes:
+    b = RecordBuilder()
+    rec.write(b)
+    out: bytes = b.end()
+    return out
+
+
+class _Compressor:
+    """Streaming compression of one chunk's records (one zstd or lz4 frame per chunk).
+
+    The codecs' C calls release the GIL, so the event loop runs while a batch is compressed.
+    """
+
+    def __init__(self, kind: Literal["zstd", "lz4", "none"], level: int) -> None:
+        self.kind = kind
+        self.name = "" if kind == "none" else kind
+        self._level = level
+        self._zstd: Any = None
+        self._obj: Any = None
+        if kind == "zstd":
+            import zstandard
+
+            self._zstd = zstandard.ZstdCompressor(level=level)
+
+    def begin(self) -> list[bytes]:
+        if self.kind == "zstd":
+            self._obj = self._zstd.compressobj()
+            return []
+        if self.kind == "lz4":
+            import importlib
+
+            self._obj = importlib.import_module("lz4.frame").LZ4FrameCompressor(
+                compression_level=self._level, content_checksum=False
+            )
+            return [self._obj.begin()]
+        return []
+
+    def compress(self, data: bytes) -> bytes:
+        if self.kind == "none":
+            return data
+        out: bytes = self._obj.compress(data)
+        return out
+
+    def finish(self) -> bytes:
+        if self.kind == "none":
+            return b""
+        out: bytes = self._obj.flush()
+        self._obj = None
+        return out
 
 
 class FlightLog:
@@ -255,9 +324,13 @@ class FlightLog:
 
     :meth:`write` never blocks and never raises: it returns False when a record is refused
     (queue full → counted in ``dropped``; bad ``t_s`` or an un-encodable message → ``rejected``).
-    Call it from one thread (the event loop's). A writer thread named ``flightlog-writer``
-    frames, compresses and writes; :meth:`close` (or :meth:`aclose` from async code) drains the
-    queue, writes the MCAP summary and joins the thread.
+    Call it from one thread (the event loop's). It encodes the message and frames the whole
+    MCAP message record (one ``bytes``, not tracked by the garbage collector) into a bounded
+    queue. A writer thread named ``flightlog-writer`` takes the queue in batches: joins them,
+    compresses the batch into the current chunk's frame (C calls that release the GIL) and at each
+    flush writes the chunk, its message indexes and flushes the file; per record it only reads
+    the channel id and time. :meth:`close` (or :meth:`aclose` from async code) drains the queue,
+    writes the MCAP summary (schemas, channels, statistics, chunk indexes) and joins the thread.
 
     Args:
         path: the ``.mcap`` file to create (parent directories are created).
@@ -267,6 +340,7 @@ class FlightLog:
         fsync_interval_s: how often the file is fsync'ed (guards against power loss; SIGKILL
             does not need it); ``None`` for never (close still fsyncs).
         compression: chunk compression.
+        compression_level: zstd level (1..22; 3 is zstd's default) or lz4 frame level.
     """
 
     def __init__(
@@ -277,23 +351,29 @@ class FlightLog:
         queue_size: int = 200_000,
         fsync_interval_s: float | None = 5.0,
         compression: Literal["zstd", "lz4", "none"] = "zstd",
+        compression_level: int = 3,
     ) -> None:
         if not flush_interval_s > 0.0:
             raise ValueError("flush_interval_s must be > 0")
         if queue_size < 1:
             raise ValueError("queue_size must be >= 1")
+        if compression not in ("zstd", "lz4", "none"):
+            raise ValueError(f"unknown compression {compression!r}")
         self.path = Path(path)
         self._flush_interval_s = flush_interval_s
         self._poll_s = min(0.05, flush_interval_s / 2.0)
         self._queue_size = queue_size
         self._fsync_interval_s = fsync_interval_s
-        self._compression = {
-            "zstd": CompressionType.ZSTD,
-            "lz4": CompressionType.LZ4,
-            "none": CompressionType.NONE,
-        }[compression]
-        self._q: deque[_Item] = deque()
+        self._compression: Literal["zstd", "lz4", "none"] = compression
+        self._compression_level = compression_level
+        self._q: deque[bytes] = deque()
         self._enc = msgspec.json.Encoder(enc_hook=_enc_hook)
+        # channels and schemas are registered by write() (the caller's thread); the records go
+        # into the data stream in front of the channel's first message, and into the summary
+        self._cids: dict[str, int] = {}
+        self._sids: dict[str, int] = {}
+        self._schema_recs: list[bytes] = []
+        self._channel_recs: list[bytes] = []
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._file: IO[bytes] | None = None
@@ -313,17 +393,17 @@ class FlightLog:
         """Create the file, write the MCAP header and start the writer thread (raises OSError)."""
         if self._thread is not None or self._closed:
             raise RuntimeError("FlightLog.open() called twice")
+        comp = _Compressor(self._compression, self._compression_level)  # raises if the codec is missing
         self.path.parent.mkdir(parents=True, exist_ok=True)
         f = open(self.path, "wb", buffering=1 << 20)  # noqa: SIM115 - owned by the writer thread
-        writer = Writer(
-            f,
-            chunk_size=64 << 20,  # chunks are closed by time (flush_interval_s), not by size
-            compression=self._compression,
-        )
-        writer.start(profile="", library="swarmgcs")
-        writer.flush()
+        try:
+            f.write(_MAGIC + _record(Header(profile="", library="swarmgcs")))
+            f.flush()
+        except BaseException:
+            f.close()
+            raise
         self._file = f
-        self._thread = threading.Thread(target=self._run, args=(writer, f), name="flightlog-writer", daemon=True)
+        self._thread = threading.Thread(target=self._run, args=(f, comp), name="flightlog-writer", daemon=True)
         self._thread.start()
         return self
 
@@ -373,8 +453,27 @@ class FlightLog:
                 self._last_drop_log = now
                 _log.warning("flight log %s: queue full, %d records dropped so far", self.path, self._dropped)
             return False
-        q.append((topic, int(t_s * 1e9), time.time_ns(), data))
+        cid = self._cids.get(topic)
+        if cid is None:  # the channel's (and maybe the schema's) record go just before its first message
+            cid, prefix = self._register(topic)
+            q.append(prefix + _MSG_REC.pack(_OP_MESSAGE, 22 + len(data), cid, 0, int(t_s * 1e9), time.time_ns()) + data)
+        else:
+            q.append(_MSG_REC.pack(_OP_MESSAGE, 22 + len(data), cid, 0, int(t_s * 1e9), time.time_ns()) + data)
         return True
+
+    def _register(self, topic: str) -> tuple[int, bytes]:
+        """Assign ``topic`` a channel (and its schema one if new): (channel id, their records)."""
+        name, schema = schema_for_topic(topic)
+        prefix = b""
+        sid = self._sids.get(name)
+        if sid is None:
+            sid = self._sids[name] = len(self._sids) + 1
+            prefix = _record(Schema(id=sid, name=name, encoding="jsonschema", data=msgspec.json.encode(schema)))
+            self._schema_recs.append(prefix)
+        cid = self._cids[topic] = len(self._cids) + 1
+        crec = _record(Channel(id=cid, topic=topic, message_encoding="json", metadata={}, schema_id=sid))
+        self._channel_recs.append(crec)
+        return cid, prefix + crec
 
     def write_meta(
         self,
@@ -421,60 +520,126 @@ class FlightLog:
 
     # -- writer thread ----------------------------------------------------------------------
 
-    def _run(self, writer: Writer, f: IO[bytes]) -> None:
-        channels: dict[str, int] = {}
-        schemas: dict[str, int] = {}
+    def _run(self, f: IO[bytes], comp: _Compressor) -> None:
+        q = self._q
+        pos = f.tell()  # file offset of the next byte written
+        chunk_indexes: list[ChunkIndex] = []
+        counts: dict[int, int] = {}
+        t_first = t_last = -1
+        # the open chunk
+        pieces: list[bytes] = comp.begin()  # compressed output so far
+        index: dict[int, array[int]] = {}  # channel id -> [log_time, offset, log_time, offset, ...]
+        usize = 0  # uncompressed bytes
+        crc = 0
+        t_min = t_max = -1
         next_flush = time.monotonic() + self._flush_interval_s
         next_fsync = time.monotonic() + self._fsync_interval_s if self._fsync_interval_s is not None else math.inf
-        dirty = False
-        q = self._q
 
-        def flush() -> None:
-            nonlocal dirty
+        def take(batch: list[bytes]) -> None:
+            """Add a batch of framed records to the open chunk (the only per-record Python)."""
+            nonlocal usize, crc, t_min, t_max
+            unpack = _MSG_KEY.unpack_from
+            off = usize
+            lo, hi = t_min, t_max
+            for rec in batch:
+                moff = 0
+                while rec[moff] != _OP_MESSAGE:  # a schema/channel record in front of a first message
+                    moff += 9 + _U64.unpack_from(rec, moff + 1)[0]
+                cid, _seq, t = unpack(rec, moff + 9)
+                ix = index.get(cid)
+                if ix is None:
+                    ix = index[cid] = array("Q")
+                ix.append(t)
+                ix.append(off + moff)
+                if lo < 0 or t < lo:
+                    lo = t
+                hi = max(hi, t)
+                off += len(rec)
+            t_min, t_max = lo, hi
+            blob = b"".join(batch)
+            crc = zlib.crc32(blob, crc)
+            out = comp.compress(blob)
+            if out:
+                pieces.append(out)
+            usize = off
+            self._written += len(batch)
+
+        def flush_chunk() -> None:
+            """Write the open chunk and its message indexes, flush the file, start a new chunk."""
+            nonlocal pos, pieces, index, usize, crc, t_min, t_max, t_first, t_last
             t0 = time.perf_counter()
-            writer.flush()
+            if index:
+                tail = comp.finish()
+                if tail:
+                    pieces.append(tail)
+                csize = sum(len(p) for p in pieces)
+                name = comp.name.encode()
+                body_len = 8 + 8 + 8 + 4 + 4 + len(name) + 8 + csize
+                start = pos
+                f.write(
+                    _CHUNK_HEAD.pack(_OP_CHUNK, body_len, t_min, t_max, usize, crc)
+                    + _U32.pack(len(name))
+                    + name
+                    + _U64.pack(csize)
+                )
+                for p in pieces:
+                    f.write(p)
+                pos += 9 + body_len
+                offsets: dict[int, int] = {}
+                ipos = pos
+                for cid, ix in index.items():
+                    if _BIG_ENDIAN:
+                        ix.byteswap()
+                    raw = ix.tobytes()
+                    f.write(_INDEX_HEAD.pack(_OP_MESSAGE_INDEX, 6 + len(raw), cid, len(raw)) + raw)
+                    offsets[cid] = ipos
+                    ipos += 15 + len(raw)
+                    counts[cid] = counts.get(cid, 0) + len(ix) // 2
+                chunk_indexes.append(
+                    ChunkIndex(
+                        message_start_time=t_min,
+                        message_end_time=t_max,
+                        chunk_start_offset=start,
+                        chunk_length=9 + body_len,
+                        message_index_offsets=offsets,
+                        message_index_length=ipos - pos,
+                        compression=comp.name,
+                        compressed_size=csize,
+                        uncompressed_size=usize,
+                    )
+                )
+                pos = ipos
+                t_first = t_min if t_first < 0 else min(t_first, t_min)
+                t_last = max(t_last, t_max)
+                pieces, index, usize, crc, t_min, t_max = comp.begin(), {}, 0, 0, -1, -1
+            f.flush()
             self._max_flush_s = max(self._max_flush_s, time.perf_counter() - t0)
             self._flushes += 1
-            self._bytes = f.tell()
-            dirty = False
+            self._bytes = pos
 
         try:
             while True:
                 stopping = self._stop.wait(self._poll_s)
-                while True:
-                    try:
-                        topic, t_ns, pub_ns, data = q.popleft()
-                    except IndexError:
-                        break
-                    if self._error is not None:
-                        continue
-                    cid = channels.get(topic)
-                    if cid is None:
-                        name, schema = schema_for_topic(topic)
-                        sid = schemas.get(name)
-                        if sid is None:
-                            sid = writer.register_schema(name, "jsonschema", msgspec.json.encode(schema))
-                            schemas[name] = sid
-                        cid = writer.register_channel(topic, "json", sid)
-                        channels[topic] = cid
-                    writer.add_message(cid, t_ns, data, pub_ns)
-                    self._written += 1
-                    dirty = True
-                    if self._written % 4096 == 0 and time.monotonic() >= next_flush:
-                        flush()
+                while q and self._error is None:
+                    n = min(len(q), _BATCH)
+                    popleft = q.popleft
+                    take([popleft() for _ in range(n)])
+                    if usize >= _MAX_CHUNK_BYTES or (usize and time.monotonic() >= next_flush):
+                        flush_chunk()
                         next_flush = time.monotonic() + self._flush_interval_s
                 if stopping:
                     break
                 now = time.monotonic()
                 if now >= next_flush:
-                    if dirty:
-                        flush()
+                    if index:
+                        flush_chunk()
                     next_flush = now + self._flush_interval_s
                 if now >= next_fsync:
                     os.fsync(f.fileno())
                     next_fsync = now + (self._fsync_interval_s or math.inf)
-            writer.finish()
-            f.flush()
+            if index:
+                flush_chunk()
+            self._finish(f, pos, chunk_indexes, counts, t_first, t_last)
             self._bytes = f.tell()
             os.fsync(f.fileno())
         except Exception as err:  # disk full, I/O error: record, stop writing, keep the caller safe
@@ -485,6 +650,53 @@ class FlightLog:
         finally:
             with contextlib.suppress(OSError):
                 f.close()
+
+    def _finish(
+        self,
+        f: IO[bytes],
+        pos: int,
+        chunk_indexes: list[ChunkIndex],
+        counts: dict[int, int],
+        t_first: int,
+        t_last: int,
+    ) -> None:
+        """Data end, then the summary (what indexed readers such as Foxglove use), footer, magic."""
+        data_end = _record(DataEnd(data_section_crc=0))
+        summary_start = pos + len(data_end)
+        groups: list[tuple[int, bytes]] = [
+            (_OP_SCHEMA, b"".join(self._schema_recs)),
+            (_OP_CHANNEL, b"".join(self._channel_recs)),
+            (
+                0x0B,  # STATISTICS
+                _record(
+                    Statistics(
+                        message_count=sum(counts.values()),
+                        schema_count=len(self._schema_recs),
+                        channel_count=len(self._channel_recs),
+                        attachment_count=0,
+                        metadata_count=0,
+                        chunk_count=len(chunk_indexes),
+                        message_start_time=max(t_first, 0),
+                        message_end_time=max(t_last, 0),
+                        channel_message_counts=dict(counts),
+                    )
+                ),
+            ),
+            (0x08, b"".join(_record(ci) for ci in chunk_indexes)),  # CHUNK_INDEX
+        ]
+        summary = bytearray()
+        offsets = bytearray()
+        for op, data in groups:
+            offsets += _record(
+                SummaryOffset(group_opcode=op, group_start=summary_start + len(summary), group_length=len(data))
+            )
+            summary += data
+        summary_offset_start = summary_start + len(summary)
+        summary += offsets
+        footer_head = struct.pack("<BQQQ", _OP_FOOTER, 8 + 8 + 4, summary_start, summary_offset_start)
+        summary_crc = zlib.crc32(footer_head, zlib.crc32(summary))
+        f.write(data_end + bytes(summary) + footer_head + _U32.pack(summary_crc) + _MAGIC)
+        f.flush()
 
 
 # ---------------------------------------------------------------------------------------------

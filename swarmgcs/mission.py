@@ -87,7 +87,9 @@ class MissionContext:
     land_all: bool = False  # set with stop when the stop means "land" whatever end_action says
     stream_rates_hz: tuple[tuple[int, float], ...] = (
         (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0),
-        (mavlink2.MAVLINK_MSG_ID_ATTITUDE, 10.0),
+        # nothing on the ground station reads ATTITUDE; at 100 vehicles 10 Hz of it was ~14 % of
+        # the datagrams on PX4's shared port 14549 (benchmarks/gcs_scale.py)
+        (mavlink2.MAVLINK_MSG_ID_ATTITUDE, 0.0),
         (mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 0.0),  # 0 = stop
         (mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU, 0.0),
         (mavlink2.MAVLINK_MSG_ID_ODOMETRY, 0.0),

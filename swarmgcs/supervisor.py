@@ -70,6 +70,7 @@ class RunOptions:
     json_out: bool = False
     runs_dir: Path = Path("runs")
     live: bool | None = None  # None: live view when stdout is a terminal
+    flight_log: bool = True  # False (``--no-log``): no flight.mcap (measurements; `swarmgcs report` needs it)
     owned: tuple[int, ...] | None = None
     """Vehicles this process flies (None: the whole fleet). ``swarmgcs agent`` flies one; the
     others are peers heard on Zenoh (``uav/<id>/state``)."""
@@ -810,22 +811,23 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
     live = opts.live if opts.live is not None else (sys.stdout.isatty() and not opts.json_out)
     code = 0
     cap = mission.capture
-    sup.flightlog = FlightLog(run_dir / "flight.mcap").open()
-    sup.flightlog.write_meta(
-        0.0,
-        mission=mission.name,
-        P=cap.P,
-        c=cap.c,
-        alpha=cap.alpha,
-        dim=cap.dim,
-        vehicles=list(sup.owned),
-        beta=cap.beta,
-        gamma=cap.gamma,
-        control_rate_hz=mission.control.rate_hz,
-        setpoint_mode=mission.control.setpoint_mode,
-        target_kind=mission.target.kind,
-        start_unix_s=time.time(),
-    )
+    if opts.flight_log:
+        sup.flightlog = FlightLog(run_dir / "flight.mcap").open()
+        sup.flightlog.write_meta(
+            0.0,
+            mission=mission.name,
+            P=cap.P,
+            c=cap.c,
+            alpha=cap.alpha,
+            dim=cap.dim,
+            vehicles=list(sup.owned),
+            beta=cap.beta,
+            gamma=cap.gamma,
+            control_rate_hz=mission.control.rate_hz,
+            setpoint_mode=mission.control.setpoint_mode,
+            target_kind=mission.target.kind,
+            start_unix_s=time.time(),
+        )
     async with _signals(sup):
         try:
             if mission.sitl is not None and not sup.agent:  # an agent never starts a simulator
@@ -839,7 +841,8 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
             say(f"swarmgcs: error: {err}")
             code = 3
     fl, sup.flightlog = sup.flightlog, None
-    await fl.aclose()
+    if fl is not None:
+        await fl.aclose()
     summary = sup.summary()
     write_summary_json(run_dir, jsonable(summary))
     if code == 0:

@@ -283,21 +283,6 @@ class Transport(abc.ABC):
         """Close the socket/device; idempotent."""
 
 
-class _DatagramProtocol(asyncio.DatagramProtocol):
-    def __init__(self, owner: _UdpTransportBase) -> None:
-        self._owner = owner
-
-    def datagram_received(self, data: bytes, addr: Address) -> None:
-        self._owner._on_datagram(data, addr)
-
-    def error_received(self, exc: Exception) -> None:
-        self._owner._errors += 1
-        _log.debug("%s socket error: %r", self._owner.endpoint, exc)
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._owner._mark_closed(f"socket closed ({exc!r})" if exc else "closed")
-
-
 _MAX_REMOTES: Final = 64
 
 
@@ -346,40 +331,79 @@ def _grow_rcvbuf(sock: socket.socket | None, want: int, endpoint: Endpoint) -> i
     return int(granted)
 
 
+UDP_READ_BATCH: Final = 256
+"""Datagrams read per readiness callback. asyncio's datagram transport reads one per event-loop
+iteration; one shared port carrying ~5 000 datagrams/s then costs ~5 000 loop iterations (an
+``epoll_wait`` and a GIL release/re-acquire each) per second, and a loop that also runs control
+ticks and foreign-thread callbacks (Zenoh) falls behind the kernel's buffer (issue 5)."""
+
+
 class _UdpTransportBase(Transport):
+    """A non-blocking UDP socket read by ``loop.add_reader``: up to UDP_READ_BATCH datagrams per
+    readiness callback; sends go straight to ``sendto`` (UDP: a full kernel buffer drops, counted)."""
+
     def __init__(self, endpoint: Endpoint, *, rcvbuf_bytes: int = UDP_RCVBUF_BYTES, **kwargs: Any) -> None:
         super().__init__(endpoint, **kwargs)
-        self._dtransport: asyncio.DatagramTransport | None = None
+        self._sock: socket.socket | None = None
+        self._connected = False
         self._rcvbuf_want = rcvbuf_bytes
         self.rcvbuf_bytes = 0
         """Receive buffer the kernel granted (0 until open)."""
 
-    def _after_open(self) -> None:
-        assert self._dtransport is not None
-        self.rcvbuf_bytes = _grow_rcvbuf(self._dtransport.get_extra_info("socket"), self._rcvbuf_want, self.endpoint)
+    def _open_socket(self, family: int, *, bind: Address | None = None, connect: Address | None = None) -> None:
+        sock = socket.socket(family, socket.SOCK_DGRAM)
+        try:
+            sock.setblocking(False)
+            self.rcvbuf_bytes = _grow_rcvbuf(sock, self._rcvbuf_want, self.endpoint)
+            if bind is not None:
+                sock.bind(bind)
+            if connect is not None:
+                sock.connect(connect)
+                self._connected = True
+            asyncio.get_running_loop().add_reader(sock.fileno(), self._read_ready)
+        except BaseException:
+            sock.close()
+            raise
+        self._sock = sock
+
+    def _read_ready(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
+        recvfrom = sock.recvfrom
+        on_datagram = self._on_datagram
+        for _ in range(UDP_READ_BATCH):
+            try:
+                data, addr = recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:  # e.g. ECONNREFUSED after an ICMP port-unreachable on a connected socket
+                self._errors += 1
+                _log.debug("%s socket error: %r", self.endpoint, exc)
+                return
+            on_datagram(data, addr)
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         self._feed(data, addr)
 
     @property
     def local_address(self) -> Address | None:
-        if self._dtransport is None:
+        if self._sock is None:
             return None
-        sockname: Address | None = self._dtransport.get_extra_info("sockname")
+        sockname: Address = self._sock.getsockname()
         return sockname
 
     def _sendto(self, data: bytes, addr: Address | None) -> bool:
-        tr = self._dtransport
-        if tr is None or tr.is_closing():
+        sock = self._sock
+        if sock is None or self._closed:
             raise TransportClosed(self._close_reason)
-        buffered: int = getattr(tr, "get_write_buffer_size", lambda: 0)()
-        if buffered > self._tx_buffer_limit:
-            return self._drop_tx()
         try:
-            if addr is None:
-                tr.sendto(data)
+            if self._connected or addr is None:
+                sock.send(data)
             else:
-                tr.sendto(data, addr)
+                sock.sendto(data, addr)
+        except (BlockingIOError, InterruptedError):
+            return self._drop_tx()
         except OSError as exc:
             self._errors += 1
             _log.debug("%s sendto %s failed: %r", self.endpoint, addr, exc)
@@ -388,8 +412,11 @@ class _UdpTransportBase(Transport):
         return True
 
     async def aclose(self) -> None:
-        if self._dtransport is not None:
-            self._dtransport.close()
+        sock, self._sock = self._sock, None
+        if sock is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(sock.fileno())
+            sock.close()
         self._mark_closed("closed")
 
 
@@ -407,16 +434,14 @@ class UdpInTransport(_UdpTransportBase):
         self._remotes: dict[Address, float] = {}
         self._last_remote: Address | None = None
         self._loop = asyncio.get_running_loop()
+        self._next_prune = 0.0
 
     async def _open(self) -> None:
         try:
             family, sockaddr = await _resolve(self.endpoint.host, self.endpoint.port)
-            self._dtransport, _ = await self._loop.create_datagram_endpoint(
-                lambda: _DatagramProtocol(self), local_addr=sockaddr, family=family
-            )
+            self._open_socket(family, bind=sockaddr)
         except OSError as exc:
             raise ConnectionError(f"{self.endpoint}: cannot bind: {exc}") from exc
-        self._after_open()
 
     def _on_datagram(self, data: bytes, addr: Address) -> None:
         if addr != self._last_remote:
@@ -425,7 +450,10 @@ class UdpInTransport(_UdpTransportBase):
             self._last_remote = addr
         now = self._loop.time()
         self._remotes[addr] = now
-        if len(self._remotes) > _MAX_REMOTES:  # e.g. junk from many source ports: forget stale ones
+        # junk from many source ports: forget stale remotes, at most once a second (one port shared
+        # by 91 PX4 instances has 91 live remotes: pruning per datagram would cost O(remotes) each)
+        if len(self._remotes) > _MAX_REMOTES and now >= self._next_prune:
+            self._next_prune = now + 1.0
             self._remotes = {a: t for a, t in self._remotes.items() if now - t <= self._remote_timeout_s}
         self._feed(data, addr)
 
@@ -453,15 +481,11 @@ class UdpOutTransport(_UdpTransportBase):
     """UDP socket connected to a fixed remote; ``addr`` in ``send`` is ignored."""
 
     async def _open(self) -> None:
-        loop = asyncio.get_running_loop()
         try:
             family, sockaddr = await _resolve(self.endpoint.host, self.endpoint.port)
-            self._dtransport, _ = await loop.create_datagram_endpoint(
-                lambda: _DatagramProtocol(self), remote_addr=sockaddr, family=family
-            )
+            self._open_socket(family, connect=sockaddr)
         except OSError as exc:
             raise ConnectionError(f"{self.endpoint}: cannot open: {exc}") from exc
-        self._after_open()
 
     def send(self, data: bytes, addr: Address | None = None) -> bool:
         self._check_open()
