@@ -80,7 +80,8 @@ class RunOptions:
 
 @dataclass
 class _Stats:
-    tick_jitter_s: list[float] = field(default_factory=list)
+    tick_jitter_s: list[float] = field(default_factory=list)  # ticks with vehicles in capture
+    all_tick_jitter_s: list[float] = field(default_factory=list)  # every tick (start-up and landing too)
     ticks: int = 0
     target_stale_ticks: int = 0
     lost_target_ticks: dict[int, int] = field(default_factory=dict)  # sensing: ticks held without an estimate
@@ -140,6 +141,7 @@ class Supervisor:
         self.flightlog: FlightLog | None = None
         self.telemetry: Telemetry | None = None
         self.missions_done = asyncio.Event()
+        self._ticked = asyncio.Event()  # set by the capture loop after each tick (the monitor follows it)
         self._own_captured = False  # agent: our vehicle contained and held (shared with the peers)
 
     # --------------------------------------------------------------------------- time and events
@@ -191,6 +193,7 @@ class Supervisor:
         target_lost_reported = False
         last_sim = self.sim_now()
         while not self.ctx.capture_over.is_set():
+            self._ticked.set()
             nxt += period
             delay = nxt - loop.time()
             if delay > 0:
@@ -200,7 +203,7 @@ class Supervisor:
             if late > period:  # missed ticks are skipped, not bunched
                 nxt = now
             self.stats.ticks += 1
-            self.stats.tick_jitter_s.append(max(late, 0.0))
+            self.stats.all_tick_jitter_s.append(max(late, 0.0))
             sim = self.sim_now()
             # the reference model integrates the simulator's elapsed time (bounded around nominal)
             dt_sim = min(max(sim - last_sim, 0.25 / rate), 4.0 / rate)
@@ -209,6 +212,7 @@ class Supervisor:
             active = [v for v in self.vehicles if v.phase is Phase.CAPTURE and v.stream is not None]
             if not active:
                 continue
+            self.stats.tick_jitter_s.append(max(late, 0.0))  # a tick that controls vehicles
             if self.target_from_sensing:
                 self._tick(active, None, dt_sim)
                 continue
@@ -382,7 +386,7 @@ class Supervisor:
         duration = self.opts.duration_s if self.opts.duration_s is not None else self.mission.control.duration_s
         hold = self.mission.control.settle_hold_s
         while True:
-            await asyncio.sleep(period)
+            await self._between_ticks(period)
             # Vehicles in CAPTURE whose telemetry is still fresh: one whose link has just gone silent is
             # no longer under control (PX4's offboard-loss failsafe has it) and is judged as lost,
             # not as a capture violation, from its last fresh sample on.
@@ -523,6 +527,16 @@ class Supervisor:
                 },
             )
 
+    async def _between_ticks(self, period_s: float) -> None:
+        """Wait about ``period_s``, then until the next capture tick has run (bounded by ``period_s``).
+
+        The monitor (truth checks, the flight-log and MQTT samples of every vehicle: milliseconds
+        at 100 vehicles) then runs in the gap after a tick instead of delaying the next one; with
+        no capture loop running it simply runs every ~1.8 periods."""
+        await asyncio.sleep(0.8 * period_s)
+        self._ticked.clear()
+        await _wait_event(self._ticked, period_s)
+
     def _log_sample(self, tgt: tuple[np.ndarray, np.ndarray, np.ndarray] | None) -> None:
         fl = self.flightlog
         tm = self.telemetry
@@ -661,6 +675,7 @@ class Supervisor:
         lost = [v.index for v in self.vehicles if v.phase is Phase.LOST]
         failed = [v.index for v in self.vehicles if v.phase in (Phase.FAILED, Phase.FAILSAFE)]
         jit = np.asarray(self.stats.tick_jitter_s) * 1000.0
+        jit_all = np.asarray(self.stats.all_tick_jitter_s) * 1000.0
         out: dict[str, Any] = {
             "mission": self.mission.name,
             "judged_on": judged_on,
@@ -671,6 +686,8 @@ class Supervisor:
             "setpoint_rate_hz": {v.name: _rate(v) for v in self.vehicles},
             "loop_jitter_ms_p50": float(np.percentile(jit, 50)) if jit.size else None,
             "loop_jitter_ms_p99": float(np.percentile(jit, 99)) if jit.size else None,
+            "loop_jitter_ms_p99_whole_run": float(np.percentile(jit_all, 99)) if jit_all.size else None,
+            "loop_jitter_ticks": {"capture": int(jit.size), "whole_run": int(jit_all.size)},
             "vehicles": {
                 v.name: {
                     "sysid": v.sysid,

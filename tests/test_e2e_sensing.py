@@ -10,9 +10,10 @@ never reads ``target/truth`` for control (its monitor and estimate audit do).
 Judged like tests/test_e2e.py, on the stub's truth recorded independently; and the estimate's
 errors against truth are either within the mission's b_v, b_a or reported as events.
 
-Default suite: the flower (3 vehicles) in one process, and the same mission flown as one
-``swarmgcs agent`` process per vehicle. Opt-in (``-m soak``): the MRS 5 and 4 runs and the other
-comparison scenarios (each ~2.5 min of wall time at speed 1), whose figures are in docs/results.md.
+Default suite (at speed 2): the flower (3 vehicles) in one process, the same mission flown as one
+``swarmgcs agent`` process per vehicle, and an outage beyond the coast time. Opt-in (``-m soak``, at
+speed 1): the MRS 5 and 4 runs, the other comparison scenarios and MRS 5 as agents (each ~2 min of
+wall time), whose figures are in docs/results.md.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ from gcs_e2e_util import (
 
 pytestmark = [pytest.mark.e2e, pytest.mark.network]
 
-SPEED = float(os.environ.get("SWARMGCS_E2E_SENSING_SPEED", "1"))
+SPEED = float(os.environ.get("SWARMGCS_E2E_SENSING_SPEED", "2"))  # default-suite flights (3 vehicles)
+SOAK_SPEED = float(os.environ.get("SWARMGCS_E2E_SOAK_SPEED", "1"))  # the 4-6 vehicle paper scenarios
 FLIGHT_TIMEOUT_S = 420.0  # wall: ~25 s to capture, ~110 s of capture at most, landing
 
 SCENARIOS = {
@@ -124,9 +126,10 @@ def _junk_publisher(connect: str, prefix: str, vid: int, clock: Any) -> Iterator
 
 
 def _fly(name: str, offset: int, tmp_path: Path, *extra: str, junk_vehicle: int | None = None,
-         control: dict[str, Any] | None = None) -> tuple[RunResult, TruthCapture, dict[str, Any]]:
+         control: dict[str, Any] | None = None, speed: float = SPEED) -> tuple[RunResult, TruthCapture,
+                                                                                 dict[str, Any]]:
     base = bundled(name)
-    mission = {**base, "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset},
+    mission = {**base, "sitl": {"airframe": "f450", "speed": speed, "port_offset": offset},
                "control": {**base["control"], **(control or {})}}
     path = write_mission(tmp_path / f"{name}.toml", mission)
     n = int(mission["fleet"]["count"])
@@ -215,7 +218,7 @@ def test_sensing_capture_flower3(tmp_path: Path) -> None:
 @pytest.mark.parametrize("scenario", ["mrs5", "mrs4", "static6", "circle6", "circle6_split"])
 def test_sensing_capture_paper_scenarios(tmp_path: Path, scenario: str) -> None:
     name, offset = SCENARIOS[scenario]
-    r, truth, mission = _fly(name, offset, tmp_path)
+    r, truth, mission = _fly(name, offset, tmp_path, speed=SOAK_SPEED)
     _check(r, truth, mission)
     _sensing_was_real(r)
     cap = mission["capture"]
@@ -235,7 +238,8 @@ def test_sensing_capture_as_one_agent_process_per_vehicle(tmp_path: Path, scenar
     # In the default suite the agents capture for 35 s (through the target's start and half its
     # ramp, not the outages: the one-process flower covers those); the soak run flies it all.
     short = scenario == "flower3_agents"
-    r, truth, mission = _fly(name, offset, tmp_path, "--agents", control={"settle_hold_s": 35.0} if short else None)
+    r, truth, mission = _fly(name, offset, tmp_path, "--agents", control={"settle_hold_s": 35.0} if short else None,
+                             speed=SPEED if short else SOAK_SPEED)
     s = r.summary
     n = int(mission["fleet"]["count"])
     assert s["agents"] == n and s["agent_exit_codes"] == {f"uav{i}": 0 for i in range(n)}, _context(r)

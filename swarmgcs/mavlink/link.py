@@ -1176,6 +1176,10 @@ class SetpointStream:
 # --------------------------------------------------------------------------------------------
 # MavlinkConnection
 # --------------------------------------------------------------------------------------------
+_RX_BATCH: Final = 32
+"""Datagrams parsed per turn of the receive loop (~15 µs of pymavlink each: ≤ 0.5 ms per turn)."""
+
+
 class MavlinkConnection:
     """One MAVLink transport carrying any number of vehicles (demultiplexed by sysid).
 
@@ -1407,7 +1411,8 @@ class MavlinkConnection:
         datagram = transport.datagram
         try:
             while not self._closed:
-                for data, addr in await transport.recv_batch(128, timeout_s=1.0):
+                batch = await transport.recv_batch(_RX_BATCH, timeout_s=1.0)
+                for data, addr in batch:
                     for msg in codec.decode(data, datagram=datagram):
                         try:
                             self._dispatch(msg, addr)
@@ -1415,6 +1420,12 @@ class MavlinkConnection:
                             self._handler_errors += 1
                             if self._handler_errors <= 10:
                                 _log.exception("%s: error handling %s", self.name, msg.get_type())
+                if len(batch) == _RX_BATCH:
+                    # More is queued: let the loop run (a control tick may be due) before the next
+                    # batch. recv_batch does not suspend while its queue is non-empty, so without
+                    # this a backlog of thousands of datagrams (one port shared by 91 vehicles)
+                    # is parsed in one go, tens of milliseconds with the loop held.
+                    await asyncio.sleep(0)
         except TransportClosed as exc:
             self._mark_closed(f"transport closed: {exc}")
 
