@@ -180,6 +180,16 @@ def _estimation_outcome(est: dict[str, Any], events: list[dict[str, Any]], b_v: 
         assert e["vel_err_m_s"] > b_v or e["acc_err_m_s2"] > b_a, e
 
 
+def _estimation_checked_and_reported(name: str, r: RunResult, truth: TruthCapture, mission: dict[str, Any]) -> None:
+    est = r.summary["estimation"]
+    cap = mission["capture"]
+    _estimation_outcome(est, r.summary["events"], float(cap["b_v"]), float(cap["b_a"]))
+    print(f"\nsensing {name}: settle {r.summary['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
+          f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, "
+          f"max |v_T err| {est['max_vel_err_m_s']} m/s (p99 {est['p99_vel_err_m_s']}, {est['excess_episodes']} "
+          f"excess events), max |a_T err| {est['max_acc_err_m_s2']} m/s², {sitl_rtf(r.run_dir)}")
+
+
 def _sensing_was_real(r: RunResult) -> None:
     """The run really flew on degraded sensing: detections were dropped and every vehicle's sensor
     had its outage (the stub's publisher counts silent frames; the ground station coasted)."""
@@ -205,13 +215,7 @@ def test_sensing_capture_flower3(tmp_path: Path) -> None:
     # stale junk is rejected as stale or, once newer samples were applied, as out of order
     assert st["stale"] + st["out_of_order"] + st["dropped_oldest"] + st["dropped_handover"] > 0, st
     assert st["target_accepted"] > 200, st
-    cap = mission["capture"]
-    _estimation_outcome(r.summary["estimation"], r.summary["events"], float(cap["b_v"]), float(cap["b_a"]))
-    print(f"\nsensing {name}: settle {r.summary['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
-          f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, "
-          f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s "
-          f"(p99 {r.summary['estimation']['p99_vel_err_m_s']}, {r.summary['estimation']['excess_episodes']} "
-          f"excess events), max |a_T err| {r.summary['estimation']['max_acc_err_m_s2']} m/s², {sitl_rtf(r.run_dir)}")
+    _estimation_checked_and_reported(name, r, truth, mission)
 
 
 @pytest.mark.soak
@@ -221,13 +225,7 @@ def test_sensing_capture_paper_scenarios(tmp_path: Path, scenario: str) -> None:
     r, truth, mission = _fly(name, offset, tmp_path, speed=SOAK_SPEED)
     _check(r, truth, mission)
     _sensing_was_real(r)
-    cap = mission["capture"]
-    _estimation_outcome(r.summary["estimation"], r.summary["events"], float(cap["b_v"]), float(cap["b_a"]))
-    print(f"\nsensing {name}: settle {r.summary['settle_time_s']} s (truth {truth.settle_time_s:.1f} s), "
-          f"min s {truth.min_s:.3f}, min separation {truth.min_separation_m:.2f} m, "
-          f"max |v_T err| {r.summary['estimation']['max_vel_err_m_s']} m/s "
-          f"(p99 {r.summary['estimation']['p99_vel_err_m_s']}, {r.summary['estimation']['excess_episodes']} "
-          f"excess events), max |a_T err| {r.summary['estimation']['max_acc_err_m_s2']} m/s², {sitl_rtf(r.run_dir)}")
+    _estimation_checked_and_reported(name, r, truth, mission)
 
 
 @pytest.mark.parametrize("scenario", ["flower3_agents", pytest.param("mrs5_agents", marks=pytest.mark.soak)])
