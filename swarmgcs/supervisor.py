@@ -135,7 +135,7 @@ class Supervisor:
             np.random.default_rng(mission.fleet.seed + 101),
         )
         c = cap.c
-        hold = mission.control.settle_hold_s
+        hold = self.settle_hold_s
         self.mon_est = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
         self.mon_truth = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
         self.flightlog: FlightLog | None = None
@@ -143,6 +143,16 @@ class Supervisor:
         self.missions_done = asyncio.Event()
         self._ticked = asyncio.Event()  # set by the capture loop after each tick (the monitor follows it)
         self._own_captured = False  # agent: our vehicle contained and held (shared with the peers)
+
+    @property
+    def settle_hold_s(self) -> float:
+        """How long every vehicle must stay contained for the capture to count: the mission's
+        ``settle_hold_s``, but at most half the capture phase when ``--duration`` shortens it (a
+        20 s run of a mission that asks for an 80 s hold is judged on holding for 10 s)."""
+        hold = self.mission.control.settle_hold_s
+        if self.opts.duration_s is not None:
+            hold = min(hold, 0.5 * self.opts.duration_s)
+        return hold
 
     # --------------------------------------------------------------------------- time and events
     def sim_now(self) -> float:
@@ -384,7 +394,7 @@ class Supervisor:
     async def monitor_loop(self) -> None:
         period = 0.05 / self.speed  # 20 Hz in sim time
         duration = self.opts.duration_s if self.opts.duration_s is not None else self.mission.control.duration_s
-        hold = self.mission.control.settle_hold_s
+        hold = self.settle_hold_s
         while True:
             await self._between_ticks(period)
             # Vehicles in CAPTURE whose telemetry is still fresh: one whose link has just gone silent is
