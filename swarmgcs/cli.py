@@ -141,11 +141,27 @@ def cmd_sim(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------- start
+def _run_options(args: argparse.Namespace, path: Any, **extra: Any) -> Any:
+    """The RunOptions every flying command shares (``start`` and ``agent``), plus ``extra``."""
+    from pathlib import Path
+
+    from swarmgcs.supervisor import RunOptions
+
+    return RunOptions(
+        mission_path=path,
+        duration_s=args.duration,
+        json_out=args.json,
+        runs_dir=Path(args.runs_dir),
+        live=False if args.no_live else None,
+        **extra,
+    )
+
+
 def cmd_start(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from swarmgcs.config import resolve_mission_path
-    from swarmgcs.supervisor import RunOptions, run_mission
+    from swarmgcs.supervisor import run_mission
 
     path = resolve_mission_path(args.mission)
     mission = load_mission(path)
@@ -155,25 +171,16 @@ def cmd_start(args: argparse.Namespace) -> int:
         from swarmgcs.agents import run_agents
 
         return run_agents(mission, path, Path(args.runs_dir), args.duration, args.json)
-    opts = RunOptions(
-        mission_path=path,
-        duration_s=args.duration,
-        json_out=args.json,
-        runs_dir=Path(args.runs_dir),
-        live=False if args.no_live else None,
-        flight_log=not args.no_log,
-    )
-    return run_mission(mission, opts)
+    return run_mission(mission, _run_options(args, path, flight_log=not args.no_log))
 
 
 # --------------------------------------------------------------------------------------- agent
 def cmd_agent(args: argparse.Namespace) -> int:
     import re
-    from pathlib import Path
 
     from swarmgcs.config import resolve_mission_path
     from swarmgcs.mavlink import parse_url
-    from swarmgcs.supervisor import RunOptions, run_mission
+    from swarmgcs.supervisor import run_mission
 
     path = resolve_mission_path(args.mission)
     mission = load_mission(path)
@@ -189,15 +196,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
             raise ConfigError(f"--zenoh-connect {ep!r}: expected an endpoint like tcp/127.0.0.1:7447")
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ConfigError("--duration must be a positive number of seconds")
-    opts = RunOptions(
-        mission_path=path,
-        duration_s=args.duration,
-        json_out=args.json,
-        runs_dir=Path(args.runs_dir),
-        live=False if args.no_live else None,
-        owned=(args.id,),
-        vehicle_urls={args.id: args.vehicle},
-        zenoh_connect=tuple(args.zenoh_connect),
+    opts = _run_options(
+        args, path, owned=(args.id,), vehicle_urls={args.id: args.vehicle}, zenoh_connect=tuple(args.zenoh_connect)
     )
     return run_mission(mission, opts)
 
