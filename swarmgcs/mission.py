@@ -133,6 +133,9 @@ class VehicleMission:
     land_requested: asyncio.Event = field(default_factory=asyncio.Event)
     first_setpoint_t: float | None = None
     last_setpoint_t: float | None = None
+    _enu_cache: tuple[object, LocalFrame, tuple[np.ndarray, np.ndarray]] | None = field(
+        default=None, init=False, repr=False
+    )
 
     @property
     def name(self) -> str:
@@ -146,14 +149,24 @@ class VehicleMission:
 
     # ------------------------------------------------------------------ telemetry in mission ENU
     def measured_enu(self, max_age_s: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """(pos_enu_m, vel_enu_m_s) from the newest LOCAL_POSITION_NED, None if older than max_age_s."""
+        """(pos_enu_m, vel_enu_m_s) from the newest LOCAL_POSITION_NED, None if older than max_age_s.
+
+        Mapped once per sample (the control loop, the monitor and the log all ask for it): the
+        arrays are shared and read-only."""
         if self.link is None or self.frame is None:
             return None
-        st = self.link.state
-        lp = st.local_position
-        if lp is None or st.t_s - lp.rx_t_s > max_age_s:
+        lp = self.link.local_position
+        if lp is None or self.link.loop_time() - lp.rx_t_s > max_age_s:
             return None
-        return self.frame.pos_to_enu(np.asarray(lp.pos_ned_m)), self.frame.vec_to_enu(np.asarray(lp.vel_ned_m_s))
+        cached = self._enu_cache
+        if cached is not None and cached[0] is lp and cached[1] is self.frame:
+            return cached[2]
+        pos = self.frame.pos_to_enu(np.asarray(lp.pos_ned_m))
+        vel = self.frame.vec_to_enu(np.asarray(lp.vel_ned_m_s))
+        pos.flags.writeable = False
+        vel.flags.writeable = False
+        self._enu_cache = (lp, self.frame, (pos, vel))
+        return pos, vel
 
     # ---------------------------------------------------------------------------------- helpers
     async def _race(self, aw: Awaitable[T]) -> T:

@@ -141,6 +141,7 @@ class Supervisor:
         self.flightlog: FlightLog | None = None
         self.telemetry: Telemetry | None = None
         self.missions_done = asyncio.Event()
+        self._z_ned_cache: dict[int, tuple[LocalFrame, float]] = {}
         self._ticked = asyncio.Event()  # set by the capture loop after each tick (the monitor follows it)
         self._own_captured = False  # agent: our vehicle contained and held (shared with the peers)
 
@@ -322,10 +323,9 @@ class Supervisor:
             )
             vcmd, _ = limit_norm(vhat + w, ctl.max_speed_m_s)
             acc = _drop_inward(acc, x - pT, p.P, guard)
-        for k, v in enumerate(vs):
-            if limited[k]:
-                v.limit_ticks += 1
-            self._send(v, vcmd[k], acc[k])
+        for k in np.flatnonzero(limited).tolist():
+            vs[k].limit_ticks += 1
+        self._send_all(vs, vcmd, acc)
 
     def _interaction(self, vs: list[VehicleMission], x: np.ndarray, now: float) -> np.ndarray:
         """The neighbour term h_i of eq. 5: from sensed neighbours, or from positions (our own
@@ -350,45 +350,60 @@ class Supervisor:
                 z[v.index] = m[0][: self.d] - pT
         return z
 
-    def _send(self, v: VehicleMission, vel: np.ndarray, acc: np.ndarray) -> None:
-        assert v.frame is not None and v.stream is not None
-        if self.d == 2:
-            vel3 = np.array([vel[0], vel[1], 0.0])
-            acc3 = np.array([acc[0], acc[1], 0.0])
-            vn = v.frame.vec_to_ned(vel3)
-            an = v.frame.vec_to_ned(acc3)
-            assert self.altitude_enu_m is not None
-            z_ned = float(v.frame.pos_to_ned(np.array([0.0, 0.0, self.altitude_enu_m]))[2])
-            sp = LocalNedSetpoint(
-                pos_ned_m=(None, None, z_ned),
-                vel_ned_m_s=(float(vn[0]), float(vn[1]), None),
-                acc_ned_m_s2=(float(an[0]), float(an[1]), None),
-            )
-        else:
-            vn = v.frame.vec_to_ned(vel)
-            an = v.frame.vec_to_ned(acc)
-            sp = LocalNedSetpoint(
-                vel_ned_m_s=(float(vn[0]), float(vn[1]), float(vn[2])),
-                acc_ned_m_s2=(float(an[0]), float(an[1]), float(an[2])),
-            )
-        v.stream.update(sp)
-        v.setpoints_sent += 1
+    def _send_all(self, vs: list[VehicleMission], vel_enu: np.ndarray, acc_enu: np.ndarray) -> None:
+        """One tick's setpoints: mapped to each vehicle's NED frame in one operation, then sent
+        (and logged) vehicle by vehicle. Planar capture holds the mission altitude in each frame."""
+        d = self.d
+        k = len(vs)
+        vel3 = np.zeros((k, 3))
+        acc3 = np.zeros((k, 3))
+        vel3[:, :d] = vel_enu
+        acc3[:, :d] = acc_enu
+        R = np.stack([self._R_ned_to_enu(v) for v in vs])  # (k, 3, 3)
+        vel_ned = np.einsum("kji,kj->ki", R, vel3).tolist()  # vec_to_ned: v_ned = v_enu @ R
+        acc_ned = np.einsum("kji,kj->ki", R, acc3).tolist()
+        vel_log = vel3.tolist()
+        acc_log = acc3.tolist()
         now = self.sim_now()
-        if v.first_setpoint_t is None:
-            v.first_setpoint_t = now
-        v.last_setpoint_t = now
-        if self.flightlog is not None:
-            d = self.d
-            self.flightlog.write(
-                f"/vehicle/{v.index}/setpoint",
-                self.sim_now(),
-                {
-                    "vel_enu_m_s": _pad3(vel, d),
-                    "acc_enu_m_s2": _pad3(acc, d),
-                    "pos_enu_m": None if self.altitude_enu_m is None else [None, None, self.altitude_enu_m],
-                    "setpoint_mode": self.mission.control.setpoint_mode,
-                },
-            )
+        fl = self.flightlog
+        mode = self.mission.control.setpoint_mode
+        pos_log = None if self.altitude_enu_m is None else [None, None, self.altitude_enu_m]
+        for row, v in enumerate(vs):
+            assert v.stream is not None
+            vn, an = vel_ned[row], acc_ned[row]
+            if d == 2:
+                sp = LocalNedSetpoint(
+                    pos_ned_m=(None, None, self._z_ned(v)),
+                    vel_ned_m_s=(vn[0], vn[1], None),
+                    acc_ned_m_s2=(an[0], an[1], None),
+                )
+            else:
+                sp = LocalNedSetpoint(vel_ned_m_s=(vn[0], vn[1], vn[2]), acc_ned_m_s2=(an[0], an[1], an[2]))
+            v.stream.update(sp)
+            v.setpoints_sent += 1
+            if v.first_setpoint_t is None:
+                v.first_setpoint_t = now
+            v.last_setpoint_t = now
+            if fl is not None:
+                fl.write(
+                    f"/vehicle/{v.index}/setpoint",
+                    now,
+                    {"vel_enu_m_s": vel_log[row], "acc_enu_m_s2": acc_log[row], "pos_enu_m": pos_log,
+                     "setpoint_mode": mode},
+                )  # fmt: skip
+
+    def _R_ned_to_enu(self, v: VehicleMission) -> np.ndarray:
+        assert v.frame is not None
+        return v.frame.R_ned_to_enu
+
+    def _z_ned(self, v: VehicleMission) -> float:
+        """The planar capture altitude in ``v``'s NED frame (computed once per frame)."""
+        assert v.frame is not None and self.altitude_enu_m is not None
+        cached = self._z_ned_cache.get(v.index)
+        if cached is None or cached[0] is not v.frame:
+            z = float(v.frame.pos_to_ned(np.array([0.0, 0.0, self.altitude_enu_m]))[2])
+            cached = self._z_ned_cache[v.index] = (v.frame, z)
+        return cached[1]
 
     # --------------------------------------------------------------------------------- monitor
     async def monitor_loop(self) -> None:
@@ -910,11 +925,6 @@ async def _wait_event(ev: asyncio.Event, timeout_s: float) -> bool:
     except TimeoutError:
         return False
     return True
-
-
-def _pad3(v: np.ndarray, d: int) -> list[float]:
-    out = [float(x) for x in v[:d]]
-    return out + [0.0] * (3 - d)
 
 
 def _finite(x: float) -> float | None:

@@ -566,6 +566,16 @@ class VehicleLink:
         )
 
     @property
+    def local_position(self) -> LocalPositionNed | None:
+        """The newest LOCAL_POSITION_NED (what ``state.local_position`` gives, without building a
+        whole snapshot: the control loop reads it for every vehicle at every tick)."""
+        return self._local
+
+    def loop_time(self) -> float:
+        """The event-loop clock the ``rx_t_s`` stamps use (``state.t_s``)."""
+        return self._loop.time()
+
+    @property
     def address(self) -> Address | None:
         """Where this vehicle's messages came from last (UDP-in links); None for fixed peers."""
         return self._addr
