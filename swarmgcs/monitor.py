@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial.distance import pdist
 
 from swarmgcs.capture import ellipsoidal_distance
 
@@ -83,17 +84,13 @@ class CaptureMonitor:
         if any_out:
             self._last_out_t = t_s
         if len(ids) > 1:
-            p = np.asarray(pos_enu_m, dtype=float)
-            diff = p[:, None, :] - p[None, :, :]
-            dist = np.linalg.norm(diff, axis=-1)
-            iu = np.triu_indices(len(ids), 1)
-            k = int(np.argmin(dist[iu]))
-            dmin = float(dist[iu][k])
+            dist = pdist(np.asarray(pos_enu_m, dtype=float))  # condensed: pairs (i < j) row by row
+            k = int(np.argmin(dist))
+            dmin = float(dist[k])
             if dmin < self.min_separation_m:
                 if dmin < self.separation_limit_m <= self.min_separation_m:
-                    events.append(
-                        MonitorEvent(t_s, "separation", ids[iu[0][k]], {"other": ids[iu[1][k]], "distance_m": dmin})
-                    )
+                    i, j = _pair(len(ids), k)
+                    events.append(MonitorEvent(t_s, "separation", ids[i], {"other": ids[j], "distance_m": dmin}))
                 self.min_separation_m = dmin
         return events
 
@@ -135,3 +132,12 @@ class CaptureMonitor:
             "min_separation_m": self.min_separation_m if math.isfinite(self.min_separation_m) else None,
             "samples": self._samples,
         }
+
+
+def _pair(n: int, k: int) -> tuple[int, int]:
+    """The (i, j), i < j, of entry ``k`` of a condensed distance vector over ``n`` points."""
+    i = 0
+    while k >= n - 1 - i:
+        k -= n - 1 - i
+        i += 1
+    return i, i + 1 + k

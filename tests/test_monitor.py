@@ -1,0 +1,62 @@
+"""CaptureMonitor: the live invariants the ground station judges a run on (distancing, containment,
+separation, settle time), fed sample by sample as the supervisor does."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from swarmgcs.monitor import CaptureMonitor, _pair
+
+
+def _mon(**kw: float) -> CaptureMonitor:
+    # unit sphere as the distancing set; containment at s <= c^2 = 4
+    return CaptureMonitor(P=np.eye(3), c=2.0, settle_hold_s=kw.get("hold", 1.0),
+                          separation_limit_m=kw.get("sep", 0.5), dim=3)
+
+
+def test_condensed_pair_index_matches_numpy_upper_triangle() -> None:
+    for n in (2, 3, 5, 17, 100):
+        iu = np.triu_indices(n, 1)
+        assert [_pair(n, k) for k in range(len(iu[0]))] == list(zip(iu[0].tolist(), iu[1].tolist(), strict=True))
+
+
+def test_separation_event_names_the_closest_pair_once() -> None:
+    m = _mon(sep=0.5)
+    tgt = np.zeros(3)
+    ids = [10, 11, 12, 13]
+    pos = np.array([[3.0, 0, 0], [0, 3.0, 0], [-3.0, 0, 0], [0, -3.0, 0]])
+    assert m.update(0.0, ids, pos, tgt) == []
+    assert m.min_separation_m == np.float64(np.hypot(3.0, 3.0))
+    pos2 = pos.copy()
+    pos2[3] = [-2.8, 0.1, 0.0]  # vehicle 13 closes on vehicle 12
+    ev = [e for e in m.update(0.1, ids, pos2, tgt) if e.kind == "separation"]
+    assert len(ev) == 1
+    assert (ev[0].vehicle, ev[0].detail["other"]) == (12, 13)
+    assert abs(ev[0].detail["distance_m"] - float(np.linalg.norm(pos2[3] - pos2[2]))) < 1e-12
+    # still below the limit, closer: the minimum follows, no second event
+    pos3 = pos2.copy()
+    pos3[3] = [-2.9, 0.05, 0.0]
+    assert [e for e in m.update(0.2, ids, pos3, tgt) if e.kind == "separation"] == []
+    assert abs(m.min_separation_m - float(np.linalg.norm(pos3[3] - pos3[2]))) < 1e-12
+
+
+def test_violation_containment_and_settle() -> None:
+    m = _mon(hold=1.0)
+    tgt = np.array([1.0, 1.0, 0.0])
+    ids = [0, 1]
+    far = tgt + np.array([[5.0, 0, 0], [0, 5.0, 0]])  # s = 25 > c^2: not contained
+    ring = tgt + np.array([[1.5, 0, 0], [0, -1.5, 0]])  # s = 2.25: contained, outside distancing
+    inner = tgt + np.array([[0.5, 0, 0], [0, -1.5, 0]])  # vehicle 0 at s = 0.25: a violation
+    m.update(0.0, ids, far, tgt)
+    kinds = [(e.kind, e.vehicle) for e in m.update(0.5, ids, ring, tgt)]
+    assert kinds == [("containment_entered", 0), ("containment_entered", 1)]
+    kinds = [(e.kind, e.vehicle) for e in m.update(0.6, ids, inner, tgt)]
+    assert kinds == [("distancing_violation", 0)]
+    m.update(0.7, ids, inner, tgt)  # staying inside is one violation, not two
+    assert m.violations == 1 and abs(m.min_s - 0.25) < 1e-12
+    # settle time = the last sample with a vehicle outside (0.0 here), to the monitor's resolution
+    assert m.settle_time_s == 0.0 and not m.captured  # held 0.7 s of the 1 s asked
+    m.update(0.9, ids, ring, tgt)
+    assert not m.captured
+    m.update(1.0, ids, ring, tgt)
+    assert m.captured and m.summary()["distancing_violations"] == 1
