@@ -566,17 +566,25 @@ class Supervisor:
         fl = self.flightlog
         tm = self.telemetry
         t = self.sim_now()
+        rows: list[tuple[VehicleMission, tuple[np.ndarray, np.ndarray]]] = []
         for v in self.vehicles:
             m = v.measured_enu(max_age_s=math.inf)
             if m is None or v.link is None:
                 continue
-            due = tm is not None and tm.state_due(v.index)
-            if fl is None and not due:
+            if fl is None and not (tm is not None and tm.state_due(v.index)):
                 continue
+            rows.append((v, m))
+        if not rows and fl is None:
+            return
+        s_all: list[float | None] = [None] * len(rows)
+        if tgt is not None and rows:
+            d = self.d
+            z = np.array([m[0][:d] for _, m in rows]) - tgt[0][:d]
+            s_all = ellipsoidal_distance(z, self.params.P).tolist()
+        for (v, m), sval in zip(rows, s_all, strict=True):
+            assert v.link is not None
+            due = tm is not None and tm.state_due(v.index)
             st = v.link.state
-            sval = None
-            if tgt is not None:
-                sval = float(ellipsoidal_distance(m[0][: self.d] - tgt[0][: self.d], self.params.P))
             rec = {
                 "pos_enu_m": m[0].tolist(),
                 "vel_enu_m_s": m[1].tolist(),

@@ -27,7 +27,7 @@ import enum
 import logging
 import math
 from collections.abc import Callable, Collection, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from types import TracebackType
 from typing import Any, Final, Generic, Self, TypeVar
 
@@ -388,6 +388,7 @@ class LocalNedSetpoint:
     acc_ned_m_s2: OptVec3 | None = None
     yaw_rad: float | None = None
     yaw_rate_rad_s: float | None = None
+    _mask: int = field(default=0, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _check_vec("pos_ned_m", self.pos_ned_m)
@@ -397,11 +398,16 @@ class LocalNedSetpoint:
             v = getattr(self, name)
             if v is not None and not math.isfinite(v):
                 raise ValueError(f"{name} must be finite or None, got {v!r}")
-        if self.type_mask & 0x1FF == 0x1FF:
+        mask = self._compute_mask()
+        if mask & 0x1FF == 0x1FF:
             raise ValueError("setpoint controls no position, velocity or acceleration axis")
+        object.__setattr__(self, "_mask", mask)  # frozen: computed once (sent up to 50 times a second)
 
     @property
     def type_mask(self) -> int:
+        return self._mask
+
+    def _compute_mask(self) -> int:
         mask = 0
         for vec, bits in ((self.pos_ned_m, _POS_BITS), (self.vel_ned_m_s, _VEL_BITS), (self.acc_ned_m_s2, _ACC_BITS)):
             for i, bit in enumerate(bits):
