@@ -1,11 +1,13 @@
 """Zenoh on the ground-station side: a session and latest-value mailboxes for truth/target topics.
 
-Sessions are loopback-only by default (multicast scouting off, explicit endpoints). Zenoh calls
-subscriber callbacks on its own threads; for latest-value topics (the target, vehicles' truth)
-the callback decodes the sample there and stores it with a single reference assignment, which
-is atomic under the GIL, so the event loop reads the newest sample with no queue and nothing can
-pile up. Malformed samples, wrong schema versions and out-of-order timestamps are rejected and
-counted (and logged, rate-limited).
+Sessions are loopback-only by default (multicast scouting off, explicit endpoints). Latest-value
+topics (the target, vehicles' truth, peers' states) are pulled, not pushed: each subscription has
+a one-slot ring channel that Zenoh's own threads fill on the Rust side (the newest sample
+replaces the one before), and the event loop takes and decodes the newest sample when it reads
+the value. No Python runs on Zenoh's threads for them: at 100 vehicles a push callback per
+sample was ~2 000 GIL acquisitions a second competing with the control loop
+(benchmarks/gcs_scale.py). Nothing can pile up. Malformed samples, wrong schema versions and
+out-of-order timestamps are rejected and counted (and logged, rate-limited).
 """
 
 from __future__ import annotations
@@ -49,16 +51,41 @@ class _Rejects:
 
 
 class Latest(Generic[T]):
-    """Newest decoded sample of one key, written from Zenoh's thread."""
+    """Newest decoded sample of one key.
 
-    def __init__(self, key: str, kind: type[T]) -> None:
+    With a ``source`` (a Zenoh subscriber on a one-slot ring channel) every read of ``value`` or
+    ``age_s()`` first takes the newest sample waiting there, so the arrival time is known to
+    within the reader's period (the control loop reads the target at every tick, the monitor the
+    vehicles' truth at 20 Hz). ``on_sample`` accepts one sample (decode, version and order checks).
+    ``received`` counts the samples taken (older ones replaced in the slot are never decoded).
+    """
+
+    def __init__(self, key: str, kind: type[T], source: Any = None) -> None:
         self.key = key
         self.kind: type[T] = kind
-        self.value: T | None = None
-        self.rx_monotonic_s = -1.0
+        self._source = source
+        self._value: T | None = None
+        self._rx_monotonic_s = -1.0
         self.received = 0
         self.rejects = _Rejects()
         self._last_log = 0.0
+
+    @property
+    def value(self) -> T | None:
+        self._take()
+        return self._value
+
+    def _take(self) -> None:
+        src = self._source
+        if src is None:
+            return
+        try:
+            sample = src.try_recv()
+        except Exception:  # undeclared at shutdown: keep the last value
+            self._source = None
+            return
+        if sample is not None:
+            self.on_sample(sample)
 
     def on_sample(self, sample: Any) -> None:
         try:
@@ -67,18 +94,19 @@ class Latest(Generic[T]):
             self.rejects.malformed += 1
             self._warn(f"{self.key}: rejected malformed sample: {err}")
             return
-        cur = self.value
+        cur = self._value
         if cur is not None and msg.t_s < cur.t_s:
             self.rejects.out_of_order += 1
             self._warn(f"{self.key}: rejected out-of-order sample t={msg.t_s:.3f} < {cur.t_s:.3f}")
             return
-        self.value = msg
-        self.rx_monotonic_s = time.monotonic()
+        self._value = msg
+        self._rx_monotonic_s = time.monotonic()
         self.received += 1
 
     def age_s(self) -> float:
         """Seconds since the newest sample arrived (inf if none)."""
-        return float("inf") if self.rx_monotonic_s < 0 else time.monotonic() - self.rx_monotonic_s
+        self._take()
+        return float("inf") if self._rx_monotonic_s < 0 else time.monotonic() - self._rx_monotonic_s
 
     def _warn(self, text: str) -> None:
         now = time.monotonic()
@@ -119,10 +147,11 @@ class ZenohBus:
         return self._session
 
     def latest(self, key: str, kind: type[T]) -> Latest[T]:
-        box: Latest[T] = Latest(key, kind)
+        """The newest sample of ``key``, pulled from a one-slot ring channel when read."""
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
         with self._lock:
-            self._subs.append(self.session.declare_subscriber(key, box.on_sample))
-        return box
+            self._subs.append(sub)
+        return Latest(key, kind, sub)
 
     def subscribe(self, key: str, callback: Any) -> None:
         """Raw subscription; ``callback(sample)`` runs on a Zenoh thread."""

@@ -420,3 +420,35 @@ def test_flood_is_bounded_and_counted() -> None:
                 zpub.undeclare()
 
     asyncio.run(asyncio.wait_for(main(), 30.0))
+
+
+@pytest.mark.network
+def test_latest_value_box_pulls_the_newest_sample_and_rejects_bad_ones() -> None:
+    """``ZenohBus.latest``: a one-slot ring channel read by the event loop (no Python on Zenoh's
+    threads). A burst leaves only its newest sample; malformed and out-of-order samples are
+    rejected and counted; the value is kept."""
+
+    def truth(t: float) -> bytes:
+        return schema.encode(schema.TargetTruth(t_s=t, sender="test", pos_enu_m=(t, 0.0, 0.0),
+                                                vel_enu_m_s=(1.0, 0.0, 0.0), acc_enu_m_s2=(0.0, 0.0, 0.0)))
+
+    async def main() -> None:
+        with _peers() as (stub, bus):
+            box = bus.latest("t/target/truth", schema.TargetTruth)
+            assert box.value is None and box.age_s() == math.inf
+            pub = stub.declare_publisher("t/target/truth")
+            await _connect(lambda: pub.put(truth(0.0)), lambda: box.value is not None)
+            taken = box.received
+            for k in range(1, 51):  # a burst between two reads
+                pub.put(truth(float(k)))
+            await _until(lambda: box.value is not None and box.value.t_s == 50.0, 5.0, "the burst's last sample")
+            # the slot keeps the newest: only the samples a read found there were decoded, not all 50
+            assert box.received - taken < 25
+            assert box.age_s() < 1.0
+            pub.put(b"{not json")
+            await _until(lambda: box.value is not None and box.rejects.malformed == 1, 5.0, "malformed rejected")
+            pub.put(truth(10.0))
+            await _until(lambda: box.value is not None and box.rejects.out_of_order == 1, 5.0, "old sample rejected")
+            assert box.value is not None and box.value.t_s == 50.0 and box.value.pos_enu_m == (50.0, 0.0, 0.0)
+
+    asyncio.run(asyncio.wait_for(main(), 20.0))
