@@ -4,10 +4,11 @@ Sessions are loopback-only by default (multicast scouting off, explicit endpoint
 topics (the target, vehicles' truth, peers' states) are pulled, not pushed: each subscription has
 a one-slot ring channel that Zenoh's own threads fill on the Rust side (the newest sample
 replaces the one before), and the event loop takes and decodes the newest sample when it reads
-the value. No Python runs on Zenoh's threads for them: at 100 vehicles a push callback per
-sample was ~2 000 GIL acquisitions a second competing with the control loop
-(benchmarks/gcs_scale.py). Nothing can pile up. Malformed samples, wrong schema versions and
-out-of-order timestamps are rejected and counted (and logged, rate-limited).
+the value. No Python runs on Zenoh's threads for them (except the 10 Hz clock, pushed, which
+other threads read too): at 100 vehicles a push callback per sample was ~2 000 GIL acquisitions
+a second competing with the control loop (benchmarks/gcs_scale.py). Nothing can pile up.
+Malformed samples, wrong schema versions and out-of-order timestamps are rejected and counted
+(and logged, rate-limited).
 """
 
 from __future__ import annotations
@@ -61,6 +62,8 @@ class Latest(Generic[T]):
     """
 
     def __init__(self, key: str, kind: type[T], source: Any = None) -> None:
+        # without a source, on_sample is called from Zenoh's thread and stores with single
+        # reference assignments (atomic under the GIL); readers on any thread see a whole sample
         self.key = key
         self.kind: type[T] = kind
         self._source = source
@@ -146,12 +149,20 @@ class ZenohBus:
             raise RuntimeError("Zenoh session is not open")
         return self._session
 
-    def latest(self, key: str, kind: type[T]) -> Latest[T]:
-        """The newest sample of ``key``, pulled from a one-slot ring channel when read."""
-        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+    def latest(self, key: str, kind: type[T], *, pull: bool = True) -> Latest[T]:
+        """The newest sample of ``key``: pulled from a one-slot ring channel when read (read it
+        from one thread only, the event loop's), or with ``pull=False`` pushed by a callback on
+        Zenoh's thread (any thread may read it; for a low-rate topic read from several threads)."""
+        sub: Any
+        if pull:
+            sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+            box: Latest[T] = Latest(key, kind, sub)
+        else:
+            box = Latest(key, kind)
+            sub = self.session.declare_subscriber(key, box.on_sample)
         with self._lock:
             self._subs.append(sub)
-        return Latest(key, kind, sub)
+        return box
 
     def subscribe(self, key: str, callback: Any) -> None:
         """Raw subscription; ``callback(sample)`` runs on a Zenoh thread."""
@@ -181,7 +192,9 @@ class TruthCache:
         self.vehicles = [
             bus.latest(schema.key_vehicle_truth(prefix, i), schema.VehicleTruth) for i in range(n_vehicles)
         ]
-        self.clock = bus.latest(schema.key_clock(prefix), schema.Clock)
+        # pushed: the time base is also read on Zenoh's threads (the sensing checks), and its
+        # arrival time must be exact (sim now = its t_s + the time since it arrived × speed)
+        self.clock = bus.latest(schema.key_clock(prefix), schema.Clock, pull=False)
 
     def rejected(self) -> int:
         boxes: list[Latest[Any]] = [self.target, self.clock, *self.vehicles]

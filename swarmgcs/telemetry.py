@@ -603,6 +603,10 @@ class Telemetry:
                     self._prio.appendleft(item)
                 raise
             self._published += 1
+            # A QoS 0 publish completes without suspending: without this the states of every
+            # vehicle (due together) went out in one run of ~6 ms at 100 vehicles, and a control
+            # tick falling due meanwhile waited for all of them.
+            await asyncio.sleep(0)
 
 
 def _leaf_message(err: BaseException) -> str:
