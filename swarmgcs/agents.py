@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from swarmgcs.config import Mission, vehicle_urls
-from swarmgcs.console import say
+from swarmgcs.console import say, verdict
 from swarmgcs.flightlog import jsonable, write_summary_json
 from swarmgcs.mission import END_TIMEOUT_S
 from swarmgcs.rundir import make_run_dir
@@ -186,14 +186,7 @@ def run_agents(mission: Mission, mission_path: Path, runs_dir: Path, duration_s:
     if json_out:
         say(json.dumps(jsonable(summary)), err=False)
     else:
-        st = summary.get("settle_time_s")
-        say(
-            f"swarmgcs: {summary['mission']} ({summary['agents']} agents):"
-            f" {'CAPTURED' if summary['captured'] else 'NOT captured'} (judged on {summary['judged_on']}),"
-            f" settle {st if st is not None else '-'} s, min s {summary['min_ellipsoidal_distance']},"
-            f" violations {summary['distancing_violations']}, lost {summary['vehicles_lost']},"
-            f" failed {summary['vehicles_failed']}, agent exit codes {list(summary['agent_exit_codes'].values())}",
-            err=False,
-        )
+        label = f"{summary['mission']} ({summary['agents']} agents)"
+        say(f"{verdict(summary, label)}, agent exit codes {list(summary['agent_exit_codes'].values())}", err=False)
         say(f"swarmgcs: run folder: {run_dir}", err=False)
     return code

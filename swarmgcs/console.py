@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import logging
 import sys
-from typing import TextIO
+from collections.abc import Mapping
+from typing import Any, TextIO
 
-__all__ = ["console_alive", "say"]
+__all__ = ["console_alive", "say", "verdict"]
 
 log = logging.getLogger("swarmgcs.console")
 _dead: set[str] = set()
@@ -38,3 +39,15 @@ def say(text: str, *, err: bool = True) -> bool:
 
 def console_alive(err: bool = True) -> bool:
     return ("stderr" if err else "stdout") not in _dead
+
+
+def verdict(summary: Mapping[str, Any], label: str) -> str:
+    """The one-line outcome of a run (``summary.json`` keys), figures rounded for a reader."""
+    st = summary.get("settle_time_s")
+    min_s = summary.get("min_ellipsoidal_distance")
+    return (
+        f"swarmgcs: {label}: {'CAPTURED' if summary['captured'] else 'NOT captured'}"
+        f" (judged on {summary['judged_on']}), settle {'-' if st is None else f'{st:.1f}'} s,"
+        f" min s {'-' if min_s is None else f'{min_s:.3f}'}, violations {summary['distancing_violations']},"
+        f" lost {summary['vehicles_lost']}, failed {summary['vehicles_failed']}"
+    )

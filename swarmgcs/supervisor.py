@@ -47,7 +47,7 @@ from swarmgcs.capture import (
 from swarmgcs.capture.errors import BoundedErrors
 from swarmgcs.capture.reference import feedback_setpoint, limit_norm, reference_step
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
-from swarmgcs.console import say
+from swarmgcs.console import say, verdict
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
 from swarmgcs.frames import Geodetic, LocalFrame
 from swarmgcs.inputs import PeerStates, SensedFleet
@@ -951,13 +951,6 @@ def run_mission(mission: Mission, opts: RunOptions) -> int:
     if opts.json_out:
         say(json.dumps(jsonable({k: v for k, v in summary.items() if k != "events"})), err=False)
     else:
-        st = summary.get("settle_time_s")
-        say(
-            f"swarmgcs: {summary['mission']}: {'CAPTURED' if summary['captured'] else 'NOT captured'}"
-            f" (judged on {summary['judged_on']}), settle {st if st is not None else '-'} s,"
-            f" min s {summary['min_ellipsoidal_distance']}, violations {summary['distancing_violations']},"
-            f" lost {summary['vehicles_lost']}, failed {summary['vehicles_failed']}",
-            err=False,
-        )
+        say(verdict(summary, summary["mission"]), err=False)
         say(f"swarmgcs: run folder: {summary['run_dir']}", err=False)
     return code

@@ -19,3 +19,15 @@ def test_a_shortened_capture_phase_is_judged_on_half_of_it(tmp_path: Path) -> No
     assert full.settle_hold_s == 80.0 and full.mon_truth.settle_hold_s == 80.0
     long = Supervisor(m, RunOptions(mission_path=Path("x"), duration_s=500.0), tmp_path)
     assert long.settle_hold_s == 80.0
+
+
+def test_verdict_line_rounds_its_figures_and_says_what_is_missing() -> None:
+    from swarmgcs.console import verdict
+
+    s = {"captured": True, "judged_on": "truth", "settle_time_s": 13.921328462001387,
+         "min_ellipsoidal_distance": 1.1809000930506905, "distancing_violations": 0,
+         "vehicles_lost": 0, "vehicles_failed": 1}
+    assert verdict(s, "quickstart") == ("swarmgcs: quickstart: CAPTURED (judged on truth), settle 13.9 s, "
+                                        "min s 1.181, violations 0, lost 0, failed 1")
+    s.update(captured=False, settle_time_s=None, min_ellipsoidal_distance=None)
+    assert verdict(s, "m").startswith("swarmgcs: m: NOT captured (judged on truth), settle - s, min s -,")
