@@ -259,7 +259,10 @@ class Control(_Strict):
     settle_hold_s: NonNegF = 5.0
     end_action: Literal["hold", "land"] = "land"
     ready_timeout_s: PosF = 60.0
-    link_timeout_s: PosF = 2.0
+    # PX4 sends HEARTBEAT at 1 Hz: 3 s (MAVSDK's heartbeat timeout, PX4_FACTS §4) lets one heartbeat
+    # be lost or late without ending that vehicle's mission; 2 s did not (a stub stall of ~1 s
+    # marked 27 of 100 vehicles LOST in benchmarks/gcs_scale.py)
+    link_timeout_s: PosF = 3.0
     geofence_radius_m: PosF = 500.0
 
 

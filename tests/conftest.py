@@ -318,7 +318,7 @@ def e2e_mission(path: Path, *, mqtt: Mqtt | None = None, **tables: dict[str, Any
     """The quickstart mission with a unique port offset, speed ``SPEED`` and optional ``[mqtt]``;
     ``tables`` are merged over that (e.g. ``control={"settle_hold_s": 60.0}``).
 
-    link_timeout_s is raised from 2 to 4 sim-seconds: on a VM shared with other simulator runs the
+    link_timeout_s is raised from 3 to 4 sim-seconds: on a VM shared with other simulator runs the
     stub's heartbeats stall for a second now and then, and a LOST vehicle would be a verdict on the
     VM, not on what these tests check.
     """
