@@ -11,12 +11,14 @@ only.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import pymap3d
 
-__all__ = ["Geodetic", "LocalFrame", "enu_to_ned", "ned_to_enu"]
+__all__ = ["FrameStack", "Geodetic", "LocalFrame", "enu_to_ned", "ned_to_enu"]
 
 _SWAP = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])  # NED <-> ENU (its own inverse)
 
@@ -76,3 +78,32 @@ class LocalFrame:
 
     def vec_to_ned(self, vec_enu: np.ndarray) -> np.ndarray:
         return np.asarray(vec_enu, dtype=float) @ self.R_ned_to_enu
+
+
+
+class FrameStack:
+    """Several vehicles' frames, row k = ``frames[k]``: each one's :meth:`LocalFrame.vec_to_ned`
+    and :meth:`LocalFrame.pos_to_ned` in one numpy operation (the control tick's setpoints)."""
+
+    def __init__(self, frames: Sequence[LocalFrame]) -> None:
+        self.frames = frames
+        self.R_ned_to_enu = np.stack([f.R_ned_to_enu for f in frames])  # (k, 3, 3)
+
+    def same(self, frames: Sequence[LocalFrame]) -> bool:
+        """Whether ``frames`` are this stack's frames, in order (the same objects)."""
+        return len(frames) == len(self.frames) and all(a is b for a, b in zip(frames, self.frames, strict=True))
+
+    @cached_property
+    def t_enu_m(self) -> np.ndarray:
+        return np.stack([f.t_enu_m for f in self.frames])  # (k, 3)
+
+    def vecs_to_ned(self, vec_enu: np.ndarray) -> np.ndarray:
+        """``vec_enu`` (k, 3), or (k, m, 3) for m vectors per vehicle, in each vehicle's NED frame."""
+        v = np.asarray(vec_enu, dtype=float)
+        if v.ndim == 2:
+            return (v[:, None, :] @ self.R_ned_to_enu)[:, 0]
+        return v @ self.R_ned_to_enu
+
+    def points_to_ned(self, pos_enu_m: np.ndarray) -> np.ndarray:
+        """``pos_enu_m`` (k, 3) in each vehicle's NED frame."""
+        return self.vecs_to_ned(np.asarray(pos_enu_m, dtype=float) - self.t_enu_m)

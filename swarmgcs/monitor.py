@@ -89,7 +89,8 @@ class CaptureMonitor:
             dmin = float(dist[k])
             if dmin < self.min_separation_m:
                 if dmin < self.separation_limit_m <= self.min_separation_m:
-                    i, j = _pair(len(ids), k)
+                    iu = np.triu_indices(len(ids), 1)  # pdist's pair order (only when an event is raised)
+                    i, j = int(iu[0][k]), int(iu[1][k])
                     events.append(MonitorEvent(t_s, "separation", ids[i], {"other": ids[j], "distance_m": dmin}))
                 self.min_separation_m = dmin
         return events
@@ -133,11 +134,3 @@ class CaptureMonitor:
             "samples": self._samples,
         }
 
-
-def _pair(n: int, k: int) -> tuple[int, int]:
-    """The (i, j), i < j, of entry ``k`` of a condensed distance vector over ``n`` points."""
-    i = 0
-    while k >= n - 1 - i:
-        k -= n - 1 - i
-        i += 1
-    return i, i + 1 + k

@@ -49,7 +49,7 @@ from swarmgcs.capture.reference import feedback_setpoint, limit_norm, reference_
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
 from swarmgcs.console import say, verdict
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
-from swarmgcs.frames import Geodetic, LocalFrame
+from swarmgcs.frames import FrameStack, Geodetic, LocalFrame
 from swarmgcs.inputs import PeerStates, SensedFleet
 from swarmgcs.mavlink import CommandError, LinkClosed, LocalNedSetpoint, MavlinkConnection, WaitTimeout
 from swarmgcs.mission import TERMINAL, MissionContext, Phase, VehicleMission
@@ -141,7 +141,7 @@ class Supervisor:
         self.flightlog: FlightLog | None = None
         self.telemetry: Telemetry | None = None
         self.missions_done = asyncio.Event()
-        self._z_ned_cache: dict[int, tuple[LocalFrame, float]] = {}
+        self._frames: FrameStack | None = None  # the last tick's vehicles' frames, stacked
         self._ticked = asyncio.Event()  # set by the capture loop after each tick (the monitor follows it)
         self._own_captured = False  # agent: our vehicle contained and held (shared with the peers)
 
@@ -355,25 +355,31 @@ class Supervisor:
         (and logged) vehicle by vehicle. Planar capture holds the mission altitude in each frame."""
         d = self.d
         k = len(vs)
-        vel3 = np.zeros((k, 3))
-        acc3 = np.zeros((k, 3))
-        vel3[:, :d] = vel_enu
-        acc3[:, :d] = acc_enu
-        R = np.stack([self._R_ned_to_enu(v) for v in vs])  # (k, 3, 3)
-        vel_ned = np.einsum("kji,kj->ki", R, vel3).tolist()  # vec_to_ned: v_ned = v_enu @ R
-        acc_ned = np.einsum("kji,kj->ki", R, acc3).tolist()
-        vel_log = vel3.tolist()
-        acc_log = acc3.tolist()
+        vframes = [v.frame for v in vs if v.frame is not None]
+        assert len(vframes) == k
+        frames = self._frames
+        if frames is None or not frames.same(vframes):  # stacked again only when the fleet changes
+            frames = self._frames = FrameStack(vframes)
+        va = np.zeros((k, 2, 3))  # (vehicle, velocity/acceleration, ENU axis)
+        va[:, 0, :d] = vel_enu
+        va[:, 1, :d] = acc_enu
+        va_ned = frames.vecs_to_ned(va).tolist()
+        vel_log = va[:, 0].tolist()
+        acc_log = va[:, 1].tolist()
+        z_ned: list[float] = []
+        if d == 2:
+            assert self.altitude_enu_m is not None
+            z_ned = frames.points_to_ned(np.tile([0.0, 0.0, self.altitude_enu_m], (k, 1)))[:, 2].tolist()
         now = self.sim_now()
         fl = self.flightlog
         mode = self.mission.control.setpoint_mode
         pos_log = None if self.altitude_enu_m is None else [None, None, self.altitude_enu_m]
         for row, v in enumerate(vs):
             assert v.stream is not None
-            vn, an = vel_ned[row], acc_ned[row]
+            vn, an = va_ned[row]
             if d == 2:
                 sp = LocalNedSetpoint(
-                    pos_ned_m=(None, None, self._z_ned(v)),
+                    pos_ned_m=(None, None, z_ned[row]),
                     vel_ned_m_s=(vn[0], vn[1], None),
                     acc_ned_m_s2=(an[0], an[1], None),
                 )
@@ -391,19 +397,6 @@ class Supervisor:
                     {"vel_enu_m_s": vel_log[row], "acc_enu_m_s2": acc_log[row], "pos_enu_m": pos_log,
                      "setpoint_mode": mode},
                 )  # fmt: skip
-
-    def _R_ned_to_enu(self, v: VehicleMission) -> np.ndarray:
-        assert v.frame is not None
-        return v.frame.R_ned_to_enu
-
-    def _z_ned(self, v: VehicleMission) -> float:
-        """The planar capture altitude in ``v``'s NED frame (computed once per frame)."""
-        assert v.frame is not None and self.altitude_enu_m is not None
-        cached = self._z_ned_cache.get(v.index)
-        if cached is None or cached[0] is not v.frame:
-            z = float(v.frame.pos_to_ned(np.array([0.0, 0.0, self.altitude_enu_m]))[2])
-            cached = self._z_ned_cache[v.index] = (v.frame, z)
-        return cached[1]
 
     # --------------------------------------------------------------------------------- monitor
     async def monitor_loop(self) -> None:
@@ -566,24 +559,21 @@ class Supervisor:
         fl = self.flightlog
         tm = self.telemetry
         t = self.sim_now()
-        rows: list[tuple[VehicleMission, tuple[np.ndarray, np.ndarray]]] = []
+        rows: list[tuple[VehicleMission, tuple[np.ndarray, np.ndarray], bool]] = []
         for v in self.vehicles:
             m = v.measured_enu(max_age_s=math.inf)
             if m is None or v.link is None:
                 continue
-            if fl is None and not (tm is not None and tm.state_due(v.index)):
-                continue
-            rows.append((v, m))
-        if not rows and fl is None:
-            return
+            due = tm is not None and tm.state_due(v.index)
+            if fl is not None or due:
+                rows.append((v, m, due))
         s_all: list[float | None] = [None] * len(rows)
         if tgt is not None and rows:
             d = self.d
-            z = np.array([m[0][:d] for _, m in rows]) - tgt[0][:d]
+            z = np.array([m[0][:d] for _, m, _ in rows]) - tgt[0][:d]
             s_all = ellipsoidal_distance(z, self.params.P).tolist()
-        for (v, m), sval in zip(rows, s_all, strict=True):
+        for (v, m, due), sval in zip(rows, s_all, strict=True):
             assert v.link is not None
-            due = tm is not None and tm.state_due(v.index)
             st = v.link.state
             rec = {
                 "pos_enu_m": m[0].tolist(),

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
-from swarmgcs.frames import Geodetic, LocalFrame, enu_to_ned, ned_to_enu
+from swarmgcs.frames import FrameStack, Geodetic, LocalFrame, enu_to_ned, ned_to_enu
 
 HOME = Geodetic(47.397742, 8.545594, 488.0)
 
@@ -42,3 +42,21 @@ def test_vehicle_frame_round_trip_and_geodetic_agreement(de: float, dn: float, d
     assert np.linalg.norm(f.pos_to_ned(enu) - p) < 1e-3
     v = np.array([1.0, -2.0, 0.5])
     assert np.allclose(f.vec_to_ned(f.vec_to_enu(v)), v, atol=1e-9)
+
+
+def test_fleet_conversions_match_each_vehicles_frame() -> None:
+    """FrameStack (the control tick's one-operation form) agrees with each frame's own
+    vec_to_ned / pos_to_ned, row by row."""
+    rng = np.random.default_rng(7)
+    frames = [LocalFrame.from_origins(Geodetic(HOME.lat_deg + 0.01 * k, HOME.lon_deg - 0.02 * k, HOME.alt_m + k), HOME)
+              for k in range(5)]
+    vel, acc, pos = (rng.normal(size=(5, 3)) * 10 for _ in range(3))
+    fs = FrameStack(frames)
+    assert fs.same(list(frames)) and not fs.same(frames[:4]) and not fs.same(frames[::-1])
+    both = fs.vecs_to_ned(np.stack([vel, acc], axis=1))
+    pts = fs.points_to_ned(pos)
+    for k, f in enumerate(frames):
+        assert np.allclose(both[k, 0], f.vec_to_ned(vel[k]), atol=1e-12)
+        assert np.allclose(both[k, 1], f.vec_to_ned(acc[k]), atol=1e-12)
+        assert np.allclose(fs.vecs_to_ned(vel)[k], f.vec_to_ned(vel[k]), atol=1e-12)
+        assert np.allclose(pts[k], f.pos_to_ned(pos[k]), atol=1e-9)

@@ -5,19 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 
-from swarmgcs.monitor import CaptureMonitor, _pair
+from swarmgcs.monitor import CaptureMonitor
 
 
 def _mon(**kw: float) -> CaptureMonitor:
     # unit sphere as the distancing set; containment at s <= c^2 = 4
     return CaptureMonitor(P=np.eye(3), c=2.0, settle_hold_s=kw.get("hold", 1.0),
                           separation_limit_m=kw.get("sep", 0.5), dim=3)
-
-
-def test_condensed_pair_index_matches_numpy_upper_triangle() -> None:
-    for n in (2, 3, 5, 17, 100):
-        iu = np.triu_indices(n, 1)
-        assert [_pair(n, k) for k in range(len(iu[0]))] == list(zip(iu[0].tolist(), iu[1].tolist(), strict=True))
 
 
 def test_separation_event_names_the_closest_pair_once() -> None:
