@@ -27,13 +27,13 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import contextlib
 import logging
 import math
 import random
 import socket
 import struct
 import time
-import typing
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from enum import IntEnum
@@ -197,8 +197,16 @@ class _Faults:
         return s.loss_pct > 0 and self._rng.random() * 100.0 < s.loss_pct
 
 
-class _Link(asyncio.DatagramProtocol):
-    """One UDP link of one vehicle."""
+_READ_BATCH = 256
+"""Datagrams read per readiness callback. asyncio's datagram transport reads one per event-loop
+iteration: while the world catches up (one loop iteration per ``max_batch_wall_s``) that is ~100
+datagrams/s per link, fewer than a ground station streams setpoints at speed 2 or more, so the
+kernel queue filled (~170 datagrams, seconds of setpoint latency, commands ACKed late or dropped).
+PX4's receiver thread, like this, reads everything that is queued."""
+
+
+class _Link:
+    """One UDP link of one vehicle (a non-blocking socket read by ``loop.add_reader``)."""
 
     def __init__(self, vehicle: VehicleEndpoint, kind: LinkKind, local_port: int,
                  default_remote: tuple[str, int], signing_key: bytes | None) -> None:
@@ -206,7 +214,6 @@ class _Link(asyncio.DatagramProtocol):
         self.kind = kind
         self.local_port = local_port
         self.remote = default_remote
-        self.transport: asyncio.DatagramTransport | None = None
         self.sock: socket.socket | None = None
         self.stats = LinkStats()
         mav = mavlink2.MAVLink(None, vehicle.sysid, COMPID)
@@ -223,17 +230,22 @@ class _Link(asyncio.DatagramProtocol):
         self._text_next_t = 0.0
         self.param_cursor: int | None = None
 
-    # -- asyncio protocol
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        # (the selector datagram transport is not a DatagramTransport subclass in 3.11)
-        self.transport = typing.cast(asyncio.DatagramTransport, transport)
-
-    def error_received(self, exc: Exception) -> None:
-        # e.g. ECONNREFUSED when nobody listens on the remote port: harmless for UDP
-        self.stats.tx_errors += 1
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self.transport = None
+    # -- input
+    def read_ready(self) -> None:
+        """Everything queued on the socket (up to _READ_BATCH datagrams), in order."""
+        sock = self.sock
+        if sock is None:
+            return
+        recvfrom = sock.recvfrom
+        for _ in range(_READ_BATCH):
+            try:
+                data, addr = recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. ECONNREFUSED reported for an earlier send (nobody listening): harmless
+                self.stats.tx_errors += 1
+                return
+            self.datagram_received(data, addr)
 
     def datagram_received(self, data: bytes, addr: tuple[str | int, ...]) -> None:
         try:
@@ -335,8 +347,7 @@ class _Link(asyncio.DatagramProtocol):
         self.send_raw(buf)
 
     def send_raw(self, buf: bytes) -> None:
-        tr = self.transport
-        if tr is None:
+        if self.sock is None:
             return
         hub = self.vehicle.hub
         faults = self.vehicle.faults
@@ -353,7 +364,7 @@ class _Link(asyncio.DatagramProtocol):
         # straight to the non-blocking socket (the transport's write path costs more than the syscall);
         # a full send buffer drops the datagram, as a UDP link would
         sock = self.sock
-        if sock is None or self.transport is None:
+        if sock is None:
             return
         try:
             sock.sendto(buf, self.remote)
@@ -451,12 +462,15 @@ class VehicleEndpoint:
                 raise OSError(err.errno, f"vehicle {self.index} {link.kind.name.lower()} link: cannot bind UDP "
                                          f"{link.local_port}: {err.strerror}") from None
             link.sock = sock
-            await loop.create_datagram_endpoint(lambda lk=link: lk, sock=sock)  # type: ignore[misc]
+            loop.add_reader(sock.fileno(), link.read_ready)
 
     def close(self) -> None:
         for link in self.links.values():
-            if link.transport is not None:
-                link.transport.close()
+            sock, link.sock = link.sock, None
+            if sock is not None:
+                with contextlib.suppress(Exception):  # the loop may already be closed
+                    self.hub.loop.remove_reader(sock.fileno())
+                sock.close()
 
     # -- text
     def statustext(self, severity: int, text: str) -> None:

@@ -162,6 +162,9 @@ class MavClient:
             data, addr = self.sock.recvfrom(65535)
         except TimeoutError:
             return []
+        return self._parse(data, addr)
+
+    def _parse(self, data: bytes, addr: tuple[str, int]) -> list[mavlink2.MAVLink_message]:
         out = []
         for m in self.rx.parse_buffer(data) or []:
             if isinstance(m, mavlink2.MAVLink_bad_data):
@@ -171,6 +174,25 @@ class MavClient:
                 self.last_heartbeat[m.get_srcSystem()] = m
             out.append(m)
         return out
+
+    def newest_queued(self, mtype: str, sysid: int) -> mavlink2.MAVLink_message | None:
+        """Read everything already queued on the socket (without waiting) and return the newest
+        ``mtype`` from ``sysid`` in it: what the vehicle sent last before now, however far behind
+        this reader was."""
+        newest = None
+        self.sock.setblocking(False)
+        try:
+            while True:
+                try:
+                    data, addr = self.sock.recvfrom(65535)
+                except BlockingIOError:
+                    break
+                for m in self._parse(data, addr):
+                    if m.get_type() == mtype and m.get_srcSystem() == sysid:
+                        newest = m
+        finally:
+            self.sock.setblocking(True)
+        return newest
 
     def wait(self, pred: Callable[[mavlink2.MAVLink_message], bool], timeout: float) -> mavlink2.MAVLink_message | None:
         deadline = time.monotonic() + timeout

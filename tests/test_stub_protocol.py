@@ -573,8 +573,10 @@ def test_offboard_rules_and_offboard_loss_failsafe(stub: tuple[StubProcess, list
         assert math.hypot(lp.vx, lp.vy) < 0.3
         z_air = lp.z
     # stream stopped: after COM_OF_LOSS_T (1 s) the PX4 v1.16 no-RC fallback: POSCTL shown, descend,
-    # land, auto-disarm, then OFFBOARD shown again (PX4_FACTS §7 item 9)
-    t_stop = c.wait_type("ATTITUDE", 1, 2)
+    # land, auto-disarm, then OFFBOARD shown again (PX4_FACTS §7 item 9). The loss starts at the
+    # newest ATTITUDE already sent when the stream has stopped (not the next one read: on a loaded
+    # machine this reader lags, and an old queued sample would make the failsafe look slower).
+    t_stop = c.newest_queued("ATTITUDE", 2) or c.wait_type("ATTITUDE", 1, 2)
     assert t_stop is not None
     landing = c.wait_type("EXTENDED_SYS_STATE", 3, 2, lambda m: m.landed_state == 4)
     t_fs = c.wait_type("ATTITUDE", 1, 2)
@@ -589,3 +591,37 @@ def test_offboard_rules_and_offboard_loss_failsafe(stub: tuple[StubProcess, list
     assert abs(_local(c, 2).z) < 0.1
 
 
+
+
+# ------------------------------------------------------------------------------------------ a stub behind
+def test_commands_answered_while_behind_and_streamed_at() -> None:
+    """A stub that cannot keep its speed (it steps the world in catch-up batches) still reads every
+    datagram that is queued: with each vehicle streamed setpoints at 300 Hz (a ground station at
+    50 Hz × speed 6), commands are answered within MAVSDK's 0.5 s per try instead of sitting behind
+    seconds of queued setpoints (found in the ground station's link-cut test at speed 6)."""
+    n, speed = 4, 100.0
+    k = free_port_offset(n)
+    clients = [MavClient(14540 + k + i) for i in range(n)]
+    try:
+        with run_stub(["--vehicles", str(n), "--speed", str(speed), "--ready-delay", "1", "--no-gcs-link"],
+                      n_vehicles=n, port_offset=k) as sp:
+            for i, c in enumerate(clients):
+                _hb(c, i + 1)
+                c.heartbeat(i + 1)
+            streamers = [SetpointStreamer(c, i + 1, rate_hz=300.0, type_mask=VEL_ONLY_MASK)
+                         for i, c in enumerate(clients)]
+            for st in streamers:
+                st.__enter__()
+            try:
+                _, sim_s, wall_s = clients[0].collect_sim(2.0, 1, timeout_s=20)
+                assert sim_s / wall_s < 0.8 * speed, f"the stub keeps up ({sim_s / wall_s:.1f}x): no test"
+                clients[0].collect(1.0)  # a second of streaming: the old one-datagram reader was seconds behind
+                late = [cmd for cmd in range(31000, 31010) if clients[0].ack_result(1, cmd, wait_s=0.5) is None]
+                assert not late, f"no ACK within 0.5 s for {late} (rtf {sim_s / wall_s:.1f})"
+            finally:
+                for st in streamers:
+                    st.__exit__(None, None, None)
+            assert sp.alive()
+    finally:
+        for c in clients:
+            c.close()
