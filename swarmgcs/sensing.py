@@ -118,20 +118,23 @@ def _version_of(raw: bytes) -> int | None:
 class SimClock:
     """"Now" in the simulator's timebase, from its ``clock`` topic (a :class:`swarmgcs.bus.Latest`).
 
-    now = newest clock t_s + wall seconds since it arrived × its speed (None before the first
-    sample). Against real sensors stamped in UTC use ``time.time`` as the clock instead.
+    now = newest clock t_s + wall seconds since it arrived × its speed, but at most ``max_ahead_s``
+    of sim time beyond that sample (None before the first sample). The stub publishes its clock
+    every 0.1 s of sim time: when the next sample is late the simulator is behind its speed factor
+    or stalled, and "now" must not run ahead of it (a target estimate predicted to a "now" 1 s
+    ahead of the simulator is metres off). Against real sensors stamped in UTC use ``time.time``
+    as the clock instead.
     """
 
-    def __init__(self, box: Latest[schema.Clock], max_extrapolation_s: float = 2.0) -> None:
+    def __init__(self, box: Latest[schema.Clock], max_ahead_s: float = 0.15) -> None:
         self.box = box
-        self.max_extrapolation_s = max_extrapolation_s
+        self.max_ahead_s = max_ahead_s
 
     def now(self) -> float | None:
         msg = self.box.value
         if msg is None:
             return None
-        ahead = min(self.box.age_s(), self.max_extrapolation_s) * msg.speed
-        return msg.t_s + ahead
+        return msg.t_s + min(self.box.age_s() * msg.speed, self.max_ahead_s)
 
 
 @dataclass(frozen=True, slots=True)

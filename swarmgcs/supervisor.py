@@ -55,6 +55,7 @@ from swarmgcs.mavlink import CommandError, LinkClosed, LocalNedSetpoint, Mavlink
 from swarmgcs.mission import TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
 from swarmgcs.rundir import make_run_dir
+from swarmgcs.sensing import SimClock
 from swarmgcs.sitlproc import SitlError, SitlProcess
 from swarmgcs.telemetry import OperatorCommand, Telemetry
 
@@ -105,7 +106,8 @@ class Supervisor:
         self.sensed: SensedFleet | None = None
         self.peers: PeerStates | None = None
         self.stats = _Stats()
-        self.truth: TruthCache | None = None
+        self._truth: TruthCache | None = None
+        self._sim_clock: SimClock | None = None
         self.t0 = time.monotonic()
         self.capture_started: float | None = None
         altitude = None
@@ -156,13 +158,26 @@ class Supervisor:
         return hold
 
     # --------------------------------------------------------------------------- time and events
+    @property
+    def truth(self) -> TruthCache | None:
+        """The simulator's truth and clock on Zenoh (set when the mission has a simulator)."""
+        return self._truth
+
+    @truth.setter
+    def truth(self, truth: TruthCache | None) -> None:
+        self._truth = truth
+        self._sim_clock = SimClock(truth.clock) if truth is not None else None
+
     def sim_now(self) -> float:
         """Mission time in sim seconds: the simulator's own clock (Zenoh ``clock``) when it publishes
-        one, extrapolated from the newest sample; else wall time × the declared speed. (A simulator
-        that cannot keep up with its speed factor must not make the ground station's clock run ahead.)"""
-        clock = self.truth.clock if self.truth is not None else None
-        if clock is not None and clock.value is not None and clock.age_s() < 1.0:
-            return clock.value.t_s + clock.age_s() * self.speed
+        one, extrapolated from the newest sample by at most 0.15 s (:class:`SimClock`); else wall
+        time × the declared speed. (A simulator that cannot keep up with its speed factor, or stalls,
+        must not make the ground station's clock run ahead.)"""
+        clock = self._sim_clock
+        if clock is not None:
+            now = clock.now()
+            if now is not None and clock.box.age_s() < 1.0:
+                return now
         return (time.monotonic() - self.t0) * self.speed
 
     def _event(self, kind: str, vid: int, detail: dict[str, Any]) -> None:

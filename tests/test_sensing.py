@@ -139,7 +139,7 @@ def test_neighbor_offsets_feed_the_repulsion_term() -> None:
     assert h[0] < 0.0 and h[1] == 0.0  # pushed west
 
 
-def test_sim_clock_follows_the_clock_topic() -> None:
+def test_sim_clock_follows_the_clock_topic(monkeypatch: pytest.MonkeyPatch) -> None:
     box: Latest[schema.Clock] = Latest("k", schema.Clock)
     clock = SimClock(box)
     assert clock.now() is None
@@ -157,7 +157,16 @@ def test_sim_clock_follows_the_clock_topic() -> None:
 
     box.on_sample(_Sample(schema.encode(schema.Clock(t_s=12.0, sender="s", speed=2.0))))
     now = clock.now()
-    assert now is not None and 12.0 <= now < 12.5
+    assert now is not None and 12.0 <= now <= 12.0 + clock.max_ahead_s
+    # no newer sample: the simulator is behind its speed (or stalled); "now" stops one period on
+    with monkeypatch.context() as mp:
+        mp.setattr(box, "age_s", lambda: 0.05)  # 0.1 s of sim time at speed 2: on time
+        assert clock.now() == pytest.approx(12.1)
+        mp.setattr(box, "age_s", lambda: 0.5)  # 1 s of sim time at speed 2 without a sample
+        assert clock.now() == pytest.approx(12.0 + clock.max_ahead_s)
+    box.on_sample(_Sample(schema.encode(schema.Clock(t_s=12.1, sender="s", speed=2.0))))
+    now = clock.now()
+    assert now is not None and 12.1 <= now < 12.1 + clock.max_ahead_s
 
 
 # ------------------------------------------------------------------------------------------- Zenoh
