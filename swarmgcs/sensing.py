@@ -120,13 +120,15 @@ class SimClock:
 
     now = newest clock t_s + wall seconds since it arrived × its speed, but at most ``max_ahead_s``
     of sim time beyond that sample (None before the first sample). The stub publishes its clock
-    every 0.1 s of sim time: when the next sample is late the simulator is behind its speed factor
-    or stalled, and "now" must not run ahead of it (a target estimate predicted to a "now" 1 s
-    ahead of the simulator is metres off). Against real sensors stamped in UTC use ``time.time``
-    as the clock instead.
+    every 0.1 s of sim time: when samples stop the simulator is behind its speed factor or
+    stalled, and "now" must not run on without it (a target estimate predicted to a "now" seconds
+    ahead of the simulator is metres off). The bound leaves room for late delivery: 0.15 s made
+    "now" stand still whenever a clock sample came > 50 ms late at speed 1 (the ground station's
+    loop busy at 100 vehicles), and the time-scheduled work (flight log, telemetry) then bunched.
+    Against real sensors stamped in UTC use ``time.time`` as the clock instead.
     """
 
-    def __init__(self, box: Latest[schema.Clock], max_ahead_s: float = 0.15) -> None:
+    def __init__(self, box: Latest[schema.Clock], max_ahead_s: float = 0.5) -> None:
         self.box = box
         self.max_ahead_s = max_ahead_s
 

@@ -170,7 +170,7 @@ class Supervisor:
 
     def sim_now(self) -> float:
         """Mission time in sim seconds: the simulator's own clock (Zenoh ``clock``) when it publishes
-        one, extrapolated from the newest sample by at most 0.15 s (:class:`SimClock`); else wall
+        one, extrapolated from the newest sample by at most 0.5 s (:class:`SimClock`); else wall
         time × the declared speed. (A simulator that cannot keep up with its speed factor, or stalls,
         must not make the ground station's clock run ahead.)"""
         clock = self._sim_clock
