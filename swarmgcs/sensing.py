@@ -122,9 +122,9 @@ class SimClock:
     of sim time beyond that sample (None before the first sample). The stub publishes its clock
     every 0.1 s of sim time: when samples stop the simulator is behind its speed factor or
     stalled, and "now" must not run on without it (a target estimate predicted to a "now" seconds
-    ahead of the simulator is metres off). The bound leaves room for late delivery: 0.15 s made
-    "now" stand still whenever a clock sample came > 50 ms late at speed 1 (the ground station's
-    loop busy at 100 vehicles), and the time-scheduled work (flight log, telemetry) then bunched.
+    ahead of the simulator is metres off). The bound leaves room for late delivery: with 0.15 s,
+    "now" would stand still whenever a clock sample came > 50 ms late at speed 1, as it can at
+    100 vehicles, and what is scheduled on sim time (flight log, telemetry) would bunch.
     Against real sensors stamped in UTC use ``time.time`` as the clock instead.
     """
 
