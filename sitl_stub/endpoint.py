@@ -124,6 +124,12 @@ def encode_v2(mav: mavlink2.MAVLink, msg: mavlink2.MAVLink_message) -> bytes:
 _SPT_ID = mavlink2.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED
 _SPT_CRC_EXTRA = mavlink2.MAVLink_set_position_target_local_ned_message.crc_extra
 _SPT_PAYLOAD = struct.Struct("<I11fHBBB")
+# Where target_system sits in a MAVLink 2 datagram (10-byte header + payload offset) for the two
+# messages a ground station streams to every vehicle. MAVSDK's UDP connection sends every message
+# to every remote it knows, so on PX4's shared port 14549 each of 91 vehicles receives the
+# setpoints and commands of all 91 (~400 000 datagrams/s at 50 Hz): one PX4 process per vehicle
+# reads and ignores them; the stub, one process for all, drops them on the raw bytes.
+_TARGET_AT = {_SPT_ID: 10 + 50, mavlink2.MAVLINK_MSG_ID_COMMAND_LONG: 10 + 30}
 
 
 def signing_timestamp_now() -> int:
@@ -180,6 +186,7 @@ class LinkStats:
     tx_fault_dropped: int = 0
     tx_errors: int = 0
     forwarded: int = 0
+    rx_not_for_us: int = 0  # streamed to another vehicle (nothing to forward it to): dropped unparsed
     statustext_dropped: int = 0
     counts_rx: collections.Counter[str] = field(default_factory=collections.Counter)
 
@@ -282,8 +289,22 @@ class _Link:
         m._header = mavlink2.MAVLink_header(_SPT_ID, 0, data[3], data[1], data[4], data[5], data[6])
         return m
 
+    def _not_for_us(self, data: bytes) -> bool:
+        """A setpoint or command addressed to another vehicle, on a vehicle with one link (so nothing
+        to forward it to): PX4 would parse it and ignore it; the outcome is the same unparsed."""
+        if len(data) < 61 or data[0] != 253 or len(self.vehicle.links) != 1:
+            return False
+        at = _TARGET_AT.get(data[7] | (data[8] << 8) | (data[9] << 16))
+        if at is None or data[1] <= at - 10:  # a truncated payload ends in zeros: target 0, broadcast
+            return False
+        ts = data[at]
+        return ts not in (0, self.vehicle.sysid)
+
     def _receive(self, data: bytes, addr: tuple[str | int, ...]) -> None:
         try:
+            if self._not_for_us(data):
+                self.stats.rx_not_for_us += 1
+                return
             fast = self._fast_setpoint(data)
             if fast is not None:
                 self.stats.rx_msgs += 1
