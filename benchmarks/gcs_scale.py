@@ -108,8 +108,10 @@ def mission_dict(n: int, offset: int, duration_s: float, zenoh: str | None, with
         "target": {"kind": "static", "pos_enu_m": tgt.tolist()},
         "estimation": {"errors": "none"},
         "fleet": {"count": n, "positions_enu_m": spawn.tolist()},
-        "control": {"rate_hz": RATE_HZ, "setpoint_mode": "reference", "altitude_m": ALT_M, "duration_s": duration_s,
-                    "settle_hold_s": duration_s + 1000.0, "end_action": "land", "ready_timeout_s": 120.0},
+        # --duration ends the run; a settle hold longer than it keeps the capture going until then
+        "control": {"rate_hz": RATE_HZ, "setpoint_mode": "reference", "altitude_m": ALT_M,
+                    "duration_s": duration_s + 1001.0, "settle_hold_s": duration_s + 1000.0, "end_action": "land",
+                    "ready_timeout_s": 120.0, "geofence_radius_m": max(1000.0, 2.0 * ring_radius_m(n))},
     }
     if with_sitl:
         m["sitl"] = {"airframe": "f450", "speed": 1.0, "port_offset": offset}

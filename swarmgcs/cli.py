@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from swarmgcs.config import ConfigError, load_mission
+from swarmgcs.config import ConfigError, check_flight, load_mission
 from swarmgcs.flightlog import jsonable
 
 EXIT_OK = 0
@@ -33,6 +32,7 @@ def cmd_check(args: argparse.Namespace) -> int:
     from swarmgcs.capture import balance_level, containment_margin, semi_axes_m
 
     mission = load_mission(args.mission)
+    check_flight(mission, str(args.mission))
     cap = mission.capture
     P = cap.P_array
     n = mission.fleet.count
@@ -165,8 +165,7 @@ def cmd_start(args: argparse.Namespace) -> int:
 
     path = resolve_mission_path(args.mission)
     mission = load_mission(path)
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise ConfigError("--duration must be a positive number of seconds")
+    check_flight(mission, str(path), args.duration)
     if args.agents:
         from swarmgcs.agents import run_agents
 
@@ -194,8 +193,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     for ep in args.zenoh_connect:
         if not re.fullmatch(r"(tcp|udp|tls|quic|ws)/[^\s]+:\d{1,5}", ep):
             raise ConfigError(f"--zenoh-connect {ep!r}: expected an endpoint like tcp/127.0.0.1:7447")
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise ConfigError("--duration must be a positive number of seconds")
+    check_flight(mission, str(path), args.duration)
     opts = _run_options(
         args, path, owned=(args.id,), vehicle_urls={args.id: args.vehicle}, zenoh_connect=tuple(args.zenoh_connect)
     )

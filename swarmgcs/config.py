@@ -9,6 +9,7 @@ z up, metres) whose origin is ``[origin]``.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from collections.abc import Sequence
@@ -17,6 +18,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
+    AfterValidator,
     BaseModel,
     ConfigDict,
     Field,
@@ -45,10 +47,12 @@ __all__ = [
     "Vehicle",
     "Zenoh",
     "bundled_mission_dir",
+    "check_flight",
     "format_loc",
     "load_mission",
     "mission_from_dict",
     "resolve_mission_path",
+    "semantic_errors",
     "spawn_positions_enu_m",
     "vehicle_urls",
 ]
@@ -57,6 +61,62 @@ PosF = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
 NonNegF = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
 Fin = Annotated[float, Field(allow_inf_nan=False)]
 Vec3 = Annotated[list[Fin], Field(min_length=3, max_length=3)]
+
+
+# Bounds that keep every number physical (distances within 10 km of the origin, durations within
+# ~28 h, gains within 1e4): a value outside is refused at load, never flown.
+Dist = Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]  # m, > 0
+DistNN = Annotated[float, Field(ge=0.0, le=1e4, allow_inf_nan=False)]  # m, >= 0
+Coord = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]  # m, mission ENU
+Dur = Annotated[float, Field(gt=0.0, le=1e5, allow_inf_nan=False)]  # s, > 0
+DurNN = Annotated[float, Field(ge=0.0, le=1e5, allow_inf_nan=False)]  # s, >= 0
+Gain = Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]
+GainNN = Annotated[float, Field(ge=0.0, le=1e4, allow_inf_nan=False)]
+Speed = Annotated[float, Field(ge=-100.0, le=100.0, allow_inf_nan=False)]  # m/s, a component
+PosVec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
+VelVec3 = Annotated[list[Speed], Field(min_length=3, max_length=3)]
+Window = Annotated[list[DurNN], Field(min_length=2, max_length=2)]
+# A name in a key expression, topic or file name: no wildcards (Zenoh * $ ?, MQTT + #), no separators,
+# short enough for a run-folder name ("<time>-<name>") on every file system.
+_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
+# A key/topic prefix: such names joined by '/'.
+_PREFIX_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*(/[A-Za-z0-9_-][A-Za-z0-9_.-]*)*")
+_ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws)/[^\s]+:\d{1,5}")
+
+
+def _name(v: str) -> str:
+    if not _NAME_RE.fullmatch(v):
+        raise ValueError(
+            "must be 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit "
+            "(it names key expressions, topics and the run folder: no wildcards, no '/')"
+        )
+    return v
+
+
+def _prefix(v: str) -> str:
+    if len(v) > 100 or not _PREFIX_RE.fullmatch(v):
+        raise ValueError(
+            "must be names of letters, digits, '_', '.' or '-' joined by single '/' (at most 100 characters; "
+            "no wildcards * $ ? # +, no empty, leading or trailing '/')"
+        )
+    return v
+
+
+def _endpoint(v: str) -> str:
+    if len(v) > 300 or not _ENDPOINT_RE.fullmatch(v):
+        raise ValueError("expected an endpoint like tcp/127.0.0.1:7447")
+    return v
+
+
+NameStr = Annotated[str, AfterValidator(_name)]
+PrefixStr = Annotated[str, AfterValidator(_prefix)]
+EndpointStr = Annotated[str, AfterValidator(_endpoint)]
+# An airframe: a bundled name or a path to a TOML file.
+AirframeStr = Annotated[str, Field(min_length=1, max_length=1000, pattern=r"^[^\x00-\x1f]+$")]
+MAX_MISSION_BYTES = 1 << 20  # a mission file is a few kB; anything above 1 MiB is refused unread
+MAX_VEHICLES = 1000  # what sitl_stub flies (sitl-stub --vehicles 1..1000)
+SEMI_AXIS_MIN_M, SEMI_AXIS_MAX_M = 0.1, 1e4  # distancing ellipsoid
+_MAX_ERROR_LINES = 10
 
 
 class ConfigError(Exception):
@@ -75,33 +135,33 @@ class Origin(_Strict):
 
     lat_deg: Annotated[float, Field(ge=-90.0, le=90.0)] = 47.397742
     lon_deg: Annotated[float, Field(ge=-180.0, le=180.0)] = 8.545594
-    alt_m: Fin = 488.0
+    alt_m: Annotated[float, Field(ge=-500.0, le=9000.0, allow_inf_nan=False)] = 488.0
 
 
 class Repulsion(_Strict):
     """Inter-agent repulsion g of eq. 5 (bounded: g(r)·r ≤ sigma, zero for r ≥ r_v)."""
 
     kind: Literal["quadratic", "linear"] = "quadratic"
-    sigma: PosF = 1.0
-    r_v_m: PosF = 1.0
+    sigma: Gain = 1.0
+    r_v_m: Annotated[float, Field(gt=0.0, le=1e3, allow_inf_nan=False)] = 1.0
 
 
 class Capture(_Strict):
     """Parameters of the capture law (paper eq. 4-5)."""
 
     dim: Literal[2, 3] = 3
-    alpha: PosF = 11.57
-    beta: NonNegF = 1.0
-    gamma: PosF = 10.0
+    alpha: Gain = 11.57
+    beta: GainNN = 1.0
+    gamma: Gain = 10.0
     P: list[list[Fin]] = Field(default_factory=lambda: [[1 / 16, 0.0, 0.0], [0.0, 1 / 9, 0.0], [0.0, 0.0, 1 / 4]])
-    c: Annotated[float, Field(gt=1.0, allow_inf_nan=False)] = 1.5
-    b_v: NonNegF = 0.0
-    b_a: NonNegF = 0.0
-    mass_kg: PosF = 1.0
-    gain: PosF = 1.0
+    c: Annotated[float, Field(gt=1.0, le=100.0, allow_inf_nan=False)] = 1.5
+    b_v: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.0  # m/s
+    b_a: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.0  # m/s²
+    mass_kg: Annotated[float, Field(ge=0.01, le=1e4, allow_inf_nan=False)] = 1.0
+    gain: Gain = 1.0
     barrier_eps: Annotated[float, Field(gt=0.0, lt=0.5)] = 1e-3
-    closing_rate_s: NonNegF = 2.0
-    closing_margin_m: NonNegF = 0.0
+    closing_rate_s: DurNN = 2.0
+    closing_margin_m: DistNN = 0.0
     repulsion: Repulsion = Field(default_factory=Repulsion)
 
     @field_validator("P")
@@ -116,6 +176,14 @@ class Capture(_Strict):
         eig = np.linalg.eigvalsh(arr)
         if eig.min() <= 0.0:
             raise ValueError(f"P must be positive definite (smallest eigenvalue {eig.min():.4g})")
+        # semi-axes 1/sqrt(eigenvalue) of the distancing ellipsoid within [0.1 m, 10 km]
+        lo, hi = 1.0 / SEMI_AXIS_MAX_M**2, 1.0 / SEMI_AXIS_MIN_M**2
+        if eig.min() < lo or eig.max() > hi:
+            axes = ", ".join(f"{a:.4g}" for a in 1.0 / np.sqrt(eig))
+            raise ValueError(
+                f"P's distancing semi-axes ({axes} m) must lie within [{SEMI_AXIS_MIN_M:g} m, {SEMI_AXIS_MAX_M:g} m] "
+                f"(eigenvalues within [{lo:.4g}, {hi:.4g}])"
+            )
         return P
 
     @property
@@ -127,20 +195,20 @@ class Target(_Strict):
     """The target's trajectory in the mission ENU frame."""
 
     kind: Literal["static", "line", "circle", "hypotrochoid", "waypoints"] = "static"
-    pos_enu_m: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
-    vel_enu_m_s: Vec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
-    radius_m: PosF = 10.0
-    omega_rad_s: Fin = 0.1
+    pos_enu_m: PosVec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    vel_enu_m_s: VelVec3 = Field(default_factory=lambda: [0.0, 0.0, 0.0])
+    radius_m: Dist = 10.0
+    omega_rad_s: Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False)] = 0.1
     # hypotrochoid (paper §IV-C): x = a1 cos(w1 t) + a2 cos(w2 t), y = a1 sin(w1 t) + a2 sin(w2 t)
-    amp1_m: Fin = 10.0
-    omega1_rad_s: Fin = 0.08
-    amp2_m: Fin = 10.0
-    omega2_rad_s: Fin = 0.053
-    waypoints_enu_m: list[Vec3] = Field(default_factory=list)
-    speed_m_s: PosF = 1.0
-    start_time_s: NonNegF = 0.0
-    ramp_s: NonNegF = 0.0  # ease-in of the motion after start_time_s (swarmgcs/capture/targets.py)
-    body_radius_m: NonNegF = 0.3
+    amp1_m: Coord = 10.0
+    omega1_rad_s: Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False)] = 0.08
+    amp2_m: Coord = 10.0
+    omega2_rad_s: Annotated[float, Field(ge=-10.0, le=10.0, allow_inf_nan=False)] = 0.053
+    waypoints_enu_m: Annotated[list[PosVec3], Field(max_length=10000)] = Field(default_factory=list)
+    speed_m_s: Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)] = 1.0
+    start_time_s: DurNN = 0.0
+    ramp_s: DurNN = 0.0  # ease-in of the motion after start_time_s (swarmgcs/capture/targets.py)
+    body_radius_m: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.3
 
     @model_validator(mode="after")
     def _check(self) -> Target:
@@ -158,47 +226,45 @@ class Estimation(_Strict):
 
     source: Literal["truth", "sensing"] = "truth"
     errors: Literal["none", "random", "adversarial_in", "adversarial_out"] = "random"
-    error_tau_s: PosF = 2.0
+    error_tau_s: Dur = 2.0
     # Kalman filter of the target (estimation.source = "sensing"); see swarmgcs/estimation.py
-    jerk_psd: PosF = 2e-4  # m²/s⁵
-    own_pos_sigma_m: PosF = 0.05
+    jerk_psd: Annotated[float, Field(gt=0.0, le=1e3, allow_inf_nan=False)] = 2e-4  # m²/s⁵
+    own_pos_sigma_m: Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)] = 0.05
     bound_confidence: Annotated[float, Field(gt=0.5, lt=1.0)] = 0.99
-    settle_s: NonNegF = 10.0
+    settle_s: DurNN = 10.0
     gate_prob: Annotated[float, Field(gt=0.5, lt=1.0)] = 0.9999
-    init_vel_sigma_m_s: PosF = 3.0
-    init_acc_sigma_m_s2: PosF = 1.0
+    init_vel_sigma_m_s: Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)] = 3.0
+    init_acc_sigma_m_s2: Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)] = 1.0
 
 
 class Sensing(_Strict):
     """UVDAR-like relative sensing (simulated by sitl_stub, consumed by the ground station)."""
 
     neighbors: Literal["telemetry", "sensing"] = "telemetry"
-    rate_hz: PosF = 10.0
-    max_range_m: PosF = 15.0
-    neighbor_radius_m: PosF = 4.0
-    range_noise_frac: NonNegF = 0.05
-    bearing_noise_rad: NonNegF = 0.01
+    rate_hz: Annotated[float, Field(gt=0.0, le=1000.0, allow_inf_nan=False)] = 10.0
+    max_range_m: Dist = 15.0
+    neighbor_radius_m: Dist = 4.0
+    range_noise_frac: Annotated[float, Field(ge=0.0, le=10.0, allow_inf_nan=False)] = 0.05
+    bearing_noise_rad: Annotated[float, Field(ge=0.0, le=3.2, allow_inf_nan=False)] = 0.01
     dropout_prob: Annotated[float, Field(ge=0.0, le=1.0)] = 0.0
-    outages_s: list[Annotated[list[NonNegF], Field(min_length=2, max_length=2)]] = Field(default_factory=list)
+    outages_s: Annotated[list[Window], Field(max_length=10000)] = Field(default_factory=list)
     occlusion: bool = False
-    coast_s: PosF = 1.5
-    stale_s: PosF = 0.5
-    future_s: PosF = 0.25  # tolerated timestamp lead
+    coast_s: Annotated[float, Field(gt=0.0, le=1e3, allow_inf_nan=False)] = 1.5
+    stale_s: Annotated[float, Field(gt=0.0, le=1e3, allow_inf_nan=False)] = 0.5
+    future_s: Annotated[float, Field(gt=0.0, le=10.0, allow_inf_nan=False)] = 0.25  # tolerated timestamp lead
     queue_size: Annotated[int, Field(ge=1, le=100000)] = 16  # per vehicle, drop-oldest
-    range_noise_min_m: NonNegF = 0.02  # floor of the range sigma
-    occluder_radius_m: NonNegF = 0.3  # F450 body
-    random_outage_s: NonNegF = 0.0  # one random "shortage" of this length per vehicle (0: none)
-    random_outage_window_s: Annotated[list[NonNegF], Field(min_length=2, max_length=2)] = Field(
-        default_factory=lambda: [20.0, 60.0]
-    )
+    range_noise_min_m: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.02  # range sigma floor
+    occluder_radius_m: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.3  # F450 body
+    random_outage_s: DurNN = 0.0  # one random "shortage" of this length per vehicle (0: none)
+    random_outage_window_s: Window = Field(default_factory=lambda: [20.0, 60.0])
 
 
 class FleetGroup(_Strict):
     """A group of vehicles placed at random in its own box (e.g. the paper's split start)."""
 
-    count: Annotated[int, Field(ge=1)]
-    box_min_enu_m: Vec3
-    box_max_enu_m: Vec3
+    count: Annotated[int, Field(ge=1, le=MAX_VEHICLES)]
+    box_min_enu_m: PosVec3
+    box_max_enu_m: PosVec3
 
 
 class Fleet(_Strict):
@@ -209,13 +275,13 @@ class Fleet(_Strict):
     outside the distancing ellipsoid of the target's initial position.
     """
 
-    count: Annotated[int, Field(ge=1, le=2000)] = 4
-    positions_enu_m: list[Vec3] | None = None
-    box_min_enu_m: Vec3 = Field(default_factory=lambda: [-15.0, -15.0, 0.0])
-    box_max_enu_m: Vec3 = Field(default_factory=lambda: [15.0, 15.0, 0.0])
-    groups: list[FleetGroup] = Field(default_factory=list)
-    min_spacing_m: NonNegF = 2.0
-    seed: Annotated[int, Field(ge=0)] = 0
+    count: Annotated[int, Field(ge=1, le=MAX_VEHICLES)] = 4
+    positions_enu_m: Annotated[list[PosVec3], Field(max_length=MAX_VEHICLES)] | None = None
+    box_min_enu_m: PosVec3 = Field(default_factory=lambda: [-15.0, -15.0, 0.0])
+    box_max_enu_m: PosVec3 = Field(default_factory=lambda: [15.0, 15.0, 0.0])
+    groups: Annotated[list[FleetGroup], Field(max_length=MAX_VEHICLES)] = Field(default_factory=list)
+    min_spacing_m: Annotated[float, Field(ge=0.0, le=1e3, allow_inf_nan=False)] = 2.0
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 0
 
     @model_validator(mode="after")
     def _check(self) -> Fleet:
@@ -233,56 +299,61 @@ class Sim(_Strict):
     """Offline batch simulation (``swarmgcs sim``)."""
 
     model: Literal["double_integrator", "quadrotor"] = "double_integrator"
-    duration_s: PosF = 60.0
-    dt_s: Annotated[float, Field(gt=0.0, le=0.1)] = 0.005
-    airframe: str = "crazyflie2"
+    duration_s: Dur = 60.0
+    dt_s: Annotated[float, Field(ge=1e-5, le=0.1)] = 0.005
+    airframe: AirframeStr = "crazyflie2"
     pd_eq20: bool = True
-    settle_hold_s: NonNegF = 5.0
-    speed_max_m_s: PosF = 1e3
+    settle_hold_s: DurNN = 5.0
+    speed_max_m_s: Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)] = 1e3
 
 
 class Control(_Strict):
     """Ground-station control loop."""
 
-    rate_hz: Annotated[float, Field(gt=0.0, le=500.0)] = 50.0
+    # at least 5 Hz: PX4 leaves offboard below 2 Hz of setpoints (COM_OF_LOSS_T)
+    rate_hz: Annotated[float, Field(ge=5.0, le=500.0)] = 50.0
     # "feedback" by default: in the end-to-end flights (docs/results.md) the reference mode let
     # vehicles lag into the distancing ellipsoid with the paper's α = 11.57 (its law sees the
     # reference state, not the vehicle), the feedback mode did not.
     setpoint_mode: Literal["reference", "feedback"] = "feedback"
-    max_speed_m_s: PosF = 5.0
-    max_accel_m_s2: PosF = 4.0
-    feedback_tau_s: PosF = 0.3
-    reanchor_gain: NonNegF = 0.5
+    max_speed_m_s: Annotated[float, Field(gt=0.0, le=20.0, allow_inf_nan=False)] = 5.0
+    max_accel_m_s2: Annotated[float, Field(gt=0.0, le=20.0, allow_inf_nan=False)] = 4.0
+    feedback_tau_s: Annotated[float, Field(ge=0.01, le=100.0, allow_inf_nan=False)] = 0.3
+    reanchor_gain: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.5
+    # mission ENU z of a planar capture, in (takeoff_alt_m, geofence_ceiling_m] (checked at load)
     altitude_m: Fin | None = None
-    takeoff_alt_m: PosF = 2.5
-    duration_s: PosF = 60.0
-    settle_hold_s: NonNegF = 5.0
+    takeoff_alt_m: Annotated[float, Field(gt=0.0, le=1e3, allow_inf_nan=False)] = 2.5
+    duration_s: Dur = 60.0
+    settle_hold_s: DurNN = 5.0  # shorter than duration_s (checked at load)
     end_action: Literal["hold", "land"] = "land"
-    ready_timeout_s: PosF = 60.0
-    # PX4 sends HEARTBEAT at 1 Hz: 3 s (MAVSDK's heartbeat timeout, PX4_FACTS §4) lets one heartbeat
+    ready_timeout_s: Annotated[float, Field(gt=0.0, le=3600.0, allow_inf_nan=False)] = 60.0
+    # PX4 sends HEARTBEAT at 1 Hz: 3 s (MAVSDK's heartbeat timeout) lets one heartbeat
     # be lost or late without ending that vehicle's mission; 2 s did not (a stub stall of ~1 s
     # marked 27 of 100 vehicles LOST in benchmarks/gcs_scale.py)
-    link_timeout_s: PosF = 3.0
-    geofence_radius_m: PosF = 500.0
+    link_timeout_s: Annotated[float, Field(ge=0.5, le=60.0, allow_inf_nan=False)] = 3.0
+    # the flight volume: the target's path, the spawn points and the containment ellipsoid around
+    # the target stay within this radius of the origin and below this ceiling (checked at load)
+    geofence_radius_m: Dist = 1000.0
+    geofence_ceiling_m: Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)] = 120.0
 
 
 class LinkFault(_Strict):
     """Per-vehicle link faults simulated by sitl_stub."""
 
-    vehicle: Annotated[int, Field(ge=0)]
+    vehicle: Annotated[int, Field(ge=0, lt=MAX_VEHICLES)]
     loss_pct: Annotated[float, Field(ge=0.0, le=100.0)] = 0.0
-    delay_ms: NonNegF = 0.0
-    outages_s: list[Annotated[list[NonNegF], Field(min_length=2, max_length=2)]] = Field(default_factory=list)
+    delay_ms: Annotated[float, Field(ge=0.0, le=1e5, allow_inf_nan=False)] = 0.0
+    outages_s: Annotated[list[Window], Field(max_length=10000)] = Field(default_factory=list)
 
 
 class Sitl(_Strict):
     """Start sitl_stub as a child process (absent: connect to the given vehicle URLs)."""
 
-    airframe: str = "f450"
+    airframe: AirframeStr = "f450"
     speed: Annotated[float, Field(gt=0.0, le=100.0)] = 1.0
     port_offset: Annotated[int, Field(ge=0, le=10000)] = 0
     signing_key_hex: str | None = None
-    faults: list[LinkFault] = Field(default_factory=list)
+    faults: Annotated[list[LinkFault], Field(max_length=MAX_VEHICLES)] = Field(default_factory=list)
 
     @field_validator("signing_key_hex")
     @classmethod
@@ -298,7 +369,7 @@ _URL_RE = re.compile(r"^(udpin|udpout|tcpout)://[^:/\s]+:\d{1,5}$|^serial://[^:\
 class Vehicle(_Strict):
     """One vehicle's MAVLink connection."""
 
-    url: str
+    url: Annotated[str, Field(max_length=300)]
     sysid: Annotated[int, Field(ge=1, le=254)] | None = None
 
     @field_validator("url")
@@ -318,32 +389,32 @@ class Vehicle(_Strict):
 class Zenoh(_Strict):
     """Zenoh session (default: loopback peer, multicast scouting off)."""
 
-    prefix: str = "swarm"
+    prefix: PrefixStr = "swarm"  # key expressions are <prefix>/<mission name>/...: no wildcards
     mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = Field(default_factory=list)
-    connect: list[str] = Field(default_factory=list)
+    listen: Annotated[list[EndpointStr], Field(max_length=64)] = Field(default_factory=list)
+    connect: Annotated[list[EndpointStr], Field(max_length=64)] = Field(default_factory=list)
     multicast_scouting: bool = False
 
 
 class Mqtt(_Strict):
     """MQTT telemetry out / operator commands in."""
 
-    host: str = "127.0.0.1"
+    host: Annotated[str, Field(min_length=1, max_length=253, pattern=r"^[A-Za-z0-9_.:\[\]-]+$")] = "127.0.0.1"
     port: Annotated[int, Field(ge=1, le=65535)] = 1883
-    username: str | None = None
-    password: str | None = None
+    username: Annotated[str, Field(max_length=1000)] | None = None
+    password: Annotated[str, Field(max_length=1000)] | None = None
     tls: bool = False
-    ca_file: str | None = None
+    ca_file: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
     state_rate_hz: Annotated[float, Field(gt=0.0, le=50.0)] = 5.0
-    queue_size: Annotated[int, Field(ge=1)] = 1000
-    topic_prefix: str = "swarmgcs"
+    queue_size: Annotated[int, Field(ge=1, le=100000)] = 1000
+    topic_prefix: PrefixStr = "swarmgcs"  # topics are <prefix>/<mission name>/...: no wildcards
 
 
 class Mission(_Strict):
     """A whole mission file."""
 
-    name: Annotated[str, Field(min_length=1, pattern=r"^[A-Za-z0-9_.-]+$")]
-    description: str = ""
+    name: NameStr
+    description: Annotated[str, Field(max_length=10000)] = ""
     origin: Origin = Field(default_factory=Origin)
     capture: Capture = Field(default_factory=Capture)
     target: Target = Field(default_factory=Target)
@@ -352,7 +423,7 @@ class Mission(_Strict):
     fleet: Fleet = Field(default_factory=Fleet)
     sim: Sim = Field(default_factory=Sim)
     control: Control = Field(default_factory=Control)
-    vehicles: list[Vehicle] = Field(default_factory=list)
+    vehicles: Annotated[list[Vehicle], Field(max_length=MAX_VEHICLES)] = Field(default_factory=list)
     sitl: Sitl | None = None
     zenoh: Zenoh = Field(default_factory=Zenoh)
     mqtt: Mqtt | None = None
@@ -390,8 +461,11 @@ def _format_validation(path: str, err: ValidationError) -> str:
         inp = e.get("input")
         shown = ""
         if e["type"] != "extra_forbidden" and e["type"] != "missing" and not isinstance(inp, dict | list):
-            shown = f" (got {inp!r})"
+            shown = repr(inp)
+            shown = f" (got {shown[:60] + '...' if len(shown) > 64 else shown})"
         lines.append(f"{path}: {format_loc(loc)}: {msg}{shown}")
+    if len(lines) > _MAX_ERROR_LINES:  # a file of 1000 bad entries: the first few say what is wrong
+        lines = [*lines[:_MAX_ERROR_LINES], f"{path}: ... and {len(lines) - _MAX_ERROR_LINES} more errors"]
     return "\n".join(lines)
 
 
@@ -401,8 +475,142 @@ def mission_from_dict(data: dict[str, Any], source: str = "<mission>") -> Missio
         mission = Mission.model_validate(data)
     except ValidationError as err:
         raise ConfigError(_format_validation(source, err)) from None
+    except RecursionError:
+        raise ConfigError(f"{source}: nested too deeply") from None
+    errs = semantic_errors(mission)
+    if errs:
+        raise ConfigError("\n".join(f"{source}: {key}: {msg}" for key, msg in errs))
     _check_initial_positions(mission, source)
     return mission
+
+
+def check_flight(mission: Mission, source: str, duration_s: float | None = None) -> None:
+    """What ``check`` and ``start`` verify beyond the load: a ``--duration`` within bounds and its
+    flight volume (:func:`semantic_errors`), and that the fleet can be placed (spawn boxes).
+    Raises ConfigError naming the key."""
+    if duration_s is not None and not (math.isfinite(duration_s) and 0.0 < duration_s <= 1e5):
+        raise ConfigError("--duration must be a positive number of seconds (at most 1e5)")
+    errs = semantic_errors(mission, duration_s)
+    if errs:
+        raise ConfigError("\n".join(f"{source}: {key}: {msg}" for key, msg in errs))
+    try:
+        spawn_positions_enu_m(mission)
+    except ConfigError as err:
+        raise ConfigError(f"{source}: {err}") from None
+
+
+def _extent_m(P: np.ndarray, level: float) -> np.ndarray:
+    """Half-width along each axis of the ellipsoid {z : zᵀPz ≤ level}: sqrt(level·(P⁻¹)_ii)."""
+    return np.sqrt(level * np.diag(np.linalg.inv(P)))
+
+
+def semantic_errors(mission: Mission, duration_s: float | None = None) -> list[tuple[str, str]]:
+    """(key path, message) for every value that type-checks but cannot be flown safely.
+
+    The flight volume: the planar capture altitude in (``control.takeoff_alt_m``,
+    ``control.geofence_ceiling_m``]; the target's path over the mission (``control.duration_s`` or
+    ``duration_s``, plus ``control.ready_timeout_s`` to get there; ``sim.duration_s`` offline) with
+    the containment ellipsoid around it, and every spawn point, within ``control.geofence_radius_m``
+    of the origin and under the ceiling (and above ground, z = 0, for a 3-D capture that flies);
+    the target slower than ``control.max_speed_m_s`` (``sim.speed_max_m_s`` offline); hold times
+    shorter than the phase they are judged in; link faults and sysids that name real vehicles.
+    """
+    from swarmgcs.capture.targets import target_state
+
+    out: list[tuple[str, str]] = []
+    m, ctl, tgt = mission, mission.control, mission.target
+    flyable = m.sitl is not None or bool(m.vehicles)
+    ceiling, radius = ctl.geofence_ceiling_m, ctl.geofence_radius_m
+    holds = (("control", ctl.settle_hold_s, ctl.duration_s), ("sim", m.sim.settle_hold_s, m.sim.duration_s))
+    for where, hold, dur in holds:
+        if hold >= dur:
+            out.append((f"{where}.settle_hold_s", f"{hold:g} s is not shorter than {where}.duration_s = {dur:g} s: "
+                        "the capture could never be judged"))
+    if ctl.takeoff_alt_m > ceiling:
+        out.append(("control.takeoff_alt_m", f"{ctl.takeoff_alt_m:g} m is above control.geofence_ceiling_m"))
+    band = f"(control.takeoff_alt_m = {ctl.takeoff_alt_m:g} m, control.geofence_ceiling_m = {ceiling:g} m]"
+    if ctl.altitude_m is not None and not ctl.takeoff_alt_m < ctl.altitude_m <= ceiling:
+        out.append(("control.altitude_m", f"{ctl.altitude_m:g} m must be within {band}"))
+    d = m.capture.dim
+    if ctl.altitude_m is None and d == 2 and flyable and not ctl.takeoff_alt_m < tgt.pos_enu_m[2] <= ceiling:
+        out.append(("target.pos_enu_m", f"the planar capture flies at the target's z = {tgt.pos_enu_m[2]:g} m, "
+                    f"which must be within {band} (or set control.altitude_m)"))
+    # the target's path, sampled (and its waypoints), with the containment ellipsoid around it
+    span = ctl.duration_s if duration_s is None else max(duration_s, ctl.duration_s)
+    t_end = max(m.sim.duration_s, span + ctl.ready_timeout_s) if flyable else m.sim.duration_s
+    t = np.concatenate([np.linspace(0.0, t_end, 4001), [tgt.start_time_s, tgt.start_time_s + tgt.ramp_s]])
+    with np.errstate(all="ignore"):
+        pos, vel, _ = target_state(tgt, t)
+        ext = np.zeros(3)
+        ext[:d] = _extent_m(m.capture.P_array, m.capture.c**2)
+    pts = pos if tgt.kind != "waypoints" else np.vstack([pos, np.asarray(tgt.waypoints_enu_m, dtype=float)])
+    far = float(np.max(np.hypot(pts[:, 0], pts[:, 1]))) + float(max(ext[0], ext[1]))
+    if not far <= radius:
+        out.append(("target", f"the target's path with the containment ellipsoid around it reaches {far:.4g} m from "
+                    f"the origin within {t_end:g} s, beyond control.geofence_radius_m = {radius:g} m"))
+    if d == 3 or ctl.altitude_m is None:
+        top = float(np.max(pts[:, 2])) + float(ext[2])
+        if not top <= ceiling:
+            out.append(("target", f"the target's path with the containment ellipsoid around it reaches "
+                        f"z = {top:.4g} m, above control.geofence_ceiling_m = {ceiling:g} m"))
+    if d == 3 and flyable:
+        low = float(np.min(pts[:, 2])) - float(ext[2])
+        if not low > 0.0:
+            out.append(("target", f"the containment ellipsoid around the target reaches z = {low:.4g} m: "
+                        "vehicles capturing in 3-D would be flown into the ground (z = 0)"))
+    v_max = float(np.max(np.linalg.norm(vel, axis=1)))
+    lim, lim_key = (ctl.max_speed_m_s, "control.max_speed_m_s")
+    if not flyable:
+        lim, lim_key = m.sim.speed_max_m_s, "sim.speed_max_m_s"
+    if not v_max < lim:
+        out.append(("target", f"the target moves at up to {v_max:.4g} m/s, not slower than {lim_key} = {lim:g} m/s: "
+                    "the vehicles could not keep up"))
+    # spawn points
+    f = m.fleet
+    boxes = [("fleet", f.box_min_enu_m, f.box_max_enu_m)] + [
+        (f"fleet.groups[{k}]", g.box_min_enu_m, g.box_max_enu_m) for k, g in enumerate(f.groups)
+    ]
+    for key, lo, hi in boxes:
+        for ax in range(3):
+            if lo[ax] > hi[ax]:
+                out.append((f"{key}.box_min_enu_m", f"must be <= box_max_enu_m ({lo[ax]:g} > {hi[ax]:g})"))
+                break
+    spawn: list[tuple[str, list[float]]] = []
+    if f.positions_enu_m is not None:
+        spawn = [(f"fleet.positions_enu_m[{i}]", p) for i, p in enumerate(f.positions_enu_m)]
+    elif f.groups:
+        spawn = [(f"fleet.groups[{k}]", c) for k, g in enumerate(f.groups) for c in _corners(g.box_min_enu_m,
+                                                                                               g.box_max_enu_m)]
+    else:
+        spawn = [("fleet.box_max_enu_m", c) for c in _corners(f.box_min_enu_m, f.box_max_enu_m)]
+    for key, p in spawn:
+        if math.hypot(p[0], p[1]) > radius or p[2] > ceiling:
+            out.append((key, f"spawn point {[round(x, 3) for x in p]} lies outside the geofence "
+                        f"(control.geofence_radius_m = {radius:g} m, control.geofence_ceiling_m = {ceiling:g} m)"))
+            break
+    # sysids, link faults, outage windows
+    sysids = [v.sysid for v in m.vehicles if v.sysid is not None]
+    for i, v in enumerate(m.vehicles):
+        if v.sysid is not None and sysids.count(v.sysid) > 1:
+            out.append((f"vehicles[{i}].sysid", f"sysid {v.sysid} is given to more than one vehicle"))
+            break
+    windows: list[tuple[str, list[float]]] = [(f"sensing.outages_s[{k}]", w) for k, w in enumerate(m.sensing.outages_s)]
+    if m.sitl is not None:
+        for k, lf in enumerate(m.sitl.faults):
+            if lf.vehicle >= f.count:
+                out.append((f"sitl.faults[{k}].vehicle", f"vehicle {lf.vehicle} out of range 0..{f.count - 1}"))
+            windows += [(f"sitl.faults[{k}].outages_s[{j}]", w) for j, w in enumerate(lf.outages_s)]
+    for key, (t0, t1) in windows:
+        if not t0 < t1:
+            out.append((key, f"[{t0:g}, {t1:g}]: the start must be before the end"))
+    lo_w, hi_w = m.sensing.random_outage_window_s
+    if lo_w > hi_w:
+        out.append(("sensing.random_outage_window_s", f"[{lo_w:g}, {hi_w:g}]: the start must not be after the end"))
+    return out
+
+
+def _corners(lo: Sequence[float], hi: Sequence[float]) -> list[list[float]]:
+    return [[(lo, hi)[(k >> ax) & 1][ax] for ax in range(3)] for k in range(8)]
 
 
 def bundled_mission_dir() -> Path:
@@ -430,17 +638,22 @@ def load_mission(path: str | Path) -> Mission:
     """Read and validate a mission file. Raises ConfigError with one user-facing message."""
     p = resolve_mission_path(path)
     try:
-        raw = p.read_bytes()
+        with p.open("rb") as fh:
+            raw = fh.read(MAX_MISSION_BYTES + 1)
     except FileNotFoundError:
         raise ConfigError(f"{p}: no such mission file") from None
-    except OSError as err:
-        raise ConfigError(f"{p}: cannot read: {err.strerror}") from None
+    except (OSError, ValueError) as err:  # ValueError: an embedded NUL in the path
+        raise ConfigError(f"{p}: cannot read: {getattr(err, 'strerror', None) or err}") from None
+    if len(raw) > MAX_MISSION_BYTES:
+        raise ConfigError(f"{p}: larger than {MAX_MISSION_BYTES // 1024} KiB: not a mission file")
     try:
         data = tomllib.loads(raw.decode("utf-8"))
     except UnicodeDecodeError:
         raise ConfigError(f"{p}: not UTF-8 text") from None
     except tomllib.TOMLDecodeError as err:
         raise ConfigError(f"{p}: TOML syntax error: {err}") from None
+    except RecursionError:
+        raise ConfigError(f"{p}: TOML nested too deeply") from None
     return mission_from_dict(data, str(p))
 
 
@@ -489,6 +702,7 @@ def spawn_positions_enu_m(mission: Mission, rng: np.random.Generator | None = No
     tgt0 = target_state(mission.target, 0.0)[0]
     P = mission.capture.P_array
     out: list[np.ndarray] = []
+    placed_xy = np.empty((f.count, 2))  # the accepted points' xy, for a vectorised spacing test
     spacing = f.min_spacing_m
     tries = 0
     while len(out) < f.count:
@@ -500,8 +714,11 @@ def spawn_positions_enu_m(mission: Mission, rng: np.random.Generator | None = No
             ok_target = float(z @ P @ z) > 1.05
         else:
             ok_target = float(z @ P @ z) > 1.05 or cand[2] < 0.5 <= tgt0[2]
-        ok_spacing = all(np.linalg.norm(cand[:2] - o[:2]) >= spacing for o in out)
-        if ok_target and ok_spacing:
+        ok_spacing = ok_target and bool(
+            np.all(np.hypot(*(placed_xy[: len(out)] - cand[:2]).T) >= spacing)
+        )
+        if ok_spacing:
+            placed_xy[len(out)] = cand[:2]
             out.append(cand)
             continue
         tries += 1

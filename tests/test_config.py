@@ -4,14 +4,18 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from swarmgcs.config import (
     ConfigError,
     bundled_mission_dir,
+    check_flight,
     load_mission,
+    mission_from_dict,
     spawn_positions_enu_m,
     vehicle_urls,
 )
@@ -23,6 +27,8 @@ name = "t"
 [capture]
 P = [[0.0625, 0.0, 0.0], [0.0, 0.111111, 0.0], [0.0, 0.0, 0.25]]
 c = 1.5
+[target]
+pos_enu_m = [0.0, 0.0, 5.0]
 [fleet]
 count = 3
 """
@@ -137,3 +143,147 @@ def test_cli_check_prints_derived_quantities() -> None:
     assert "s* = 1 + 1/α = 1.0864" in out
     assert "c = 1.5" in out
     assert "margin OK" in out
+
+
+# ------------------------------------------------------------------ semantic validation (issue 14)
+QUICK = (bundled_mission_dir() / "quickstart.toml").read_text()
+
+
+def _sub(old: str, new: str) -> str:
+    assert old in QUICK, old
+    return QUICK.replace(old, new, 1)
+
+
+UNSAFE = [
+    ("alt_negative", _sub("altitude_m = 5.0", "altitude_m = -50.0"), "control.altitude_m: -50 m must be within"),
+    ("alt_huge", _sub("altitude_m = 5.0", "altitude_m = 1e9"), "control.altitude_m: 1e+09 m must be within"),
+    ("alt_below_takeoff", _sub("altitude_m = 5.0", "altitude_m = 2.0"), "control.altitude_m"),
+    ("alt_above_ceiling", _sub("altitude_m = 5.0", "altitude_m = 50.0\ngeofence_ceiling_m = 40.0"),
+     "control.altitude_m"),
+    ("name_long", _sub('name = "quickstart"', 'name = "' + "a" * 5000 + '"'), "name: must be 1-64"),
+    ("name_wild", _sub('name = "quickstart"', 'name = "q*"'), "name: must be"),
+    ("name_slash", _sub('name = "quickstart"', 'name = "../x"'), "name: must be"),
+    ("prefix_empty", QUICK + '[zenoh]\nprefix = ""\n', "zenoh.prefix: must be"),
+    ("prefix_wild", QUICK + '[zenoh]\nprefix = "**"\n', "zenoh.prefix: must be"),
+    ("prefix_dollar", QUICK + '[zenoh]\nprefix = "a/$*"\n', "zenoh.prefix: must be"),
+    ("prefix_slash", QUICK + '[zenoh]\nprefix = "a//b"\n', "zenoh.prefix: must be"),
+    ("prefix_long", QUICK + f'[zenoh]\nprefix = "{"a" * 101}"\n', "zenoh.prefix: must be"),
+    ("endpoint", QUICK + '[zenoh]\nconnect = ["tcp/x"]\n', "zenoh.connect[0]: expected an endpoint"),
+    ("mqtt_topic_wild", QUICK + '[mqtt]\ntopic_prefix = "a/#"\n', "mqtt.topic_prefix: must be"),
+    ("count_2000", _sub("count = 4", "count = 2000").replace("positions_enu_m", "# "), "fleet.count"),
+    ("P_tiny", _sub("P = [[0.04, 0.0], [0.0, 0.04]]", "P = [[1e-300, 0.0], [0.0, 1e-300]]"),
+     "capture.P: P's distancing semi-axes (1e+150, 1e+150 m) must lie within [0.1 m, 10000 m]"),
+    ("P_huge", _sub("P = [[0.04, 0.0], [0.0, 0.04]]", "P = [[1e6, 0.0], [0.0, 0.04]]"),
+     "capture.P: P's distancing semi-axes"),
+    ("hold_ge_duration", _sub("settle_hold_s = 10.0", "settle_hold_s = 60.0"),
+     "control.settle_hold_s: 60 s is not shorter"),
+    ("sim_hold", QUICK + "[sim]\nduration_s = 5.0\nsettle_hold_s = 5.0\n", "sim.settle_hold_s"),
+    ("speed_huge", _sub("rate_hz = 50.0", "rate_hz = 50.0\nmax_speed_m_s = 1e9"), "control.max_speed_m_s"),
+    ("accel_inf", _sub("rate_hz = 50.0", "rate_hz = 50.0\nmax_accel_m_s2 = inf"), "control.max_accel_m_s2"),
+    ("rate_tiny", _sub("rate_hz = 50.0", "rate_hz = 0.1"), "control.rate_hz"),
+    ("link_timeout", _sub("rate_hz = 50.0", "rate_hz = 50.0\nlink_timeout_s = 1e9"), "control.link_timeout_s"),
+    ("ready_timeout", _sub("rate_hz = 50.0", "rate_hz = 50.0\nready_timeout_s = 1e9"), "control.ready_timeout_s"),
+    ("duration_huge", _sub("duration_s = 60.0", "duration_s = 1e12"), "control.duration_s"),
+    ("target_fast", _sub("omega_rad_s = 0.1", "omega_rad_s = 1.0"), "target: the target moves at up to 15 m/s"),
+    ("target_away", _sub('kind = "circle"', 'kind = "line"\nvel_enu_m_s = [4.0, 0.0, 0.0]').replace(
+        "rate_hz = 50.0", "rate_hz = 50.0\ngeofence_radius_m = 200.0"),
+     "reaches 489 m from the origin within 120 s, beyond"),
+    ("target_radius", _sub("radius_m = 15.0", "radius_m = 1e9"), "target.radius_m"),
+    ("spawn_far", _sub("[-6.0, -22.0, 0.0]", "[-6.0, -2200.0, 0.0]"), "fleet.positions_enu_m[0]: spawn point"),
+    ("spawn_inf", _sub("[-6.0, -22.0, 0.0]", "[-6.0, -inf, 0.0]"), "fleet.positions_enu_m[0][1]"),
+    ("faults_vehicle", QUICK.replace("speed = 1.0", "speed = 1.0\nfaults = [{vehicle = 7}]"), "sitl.faults[0].vehicle"),
+    ("faults_window", QUICK.replace("speed = 1.0", "speed = 1.0\nfaults = [{vehicle = 1, outages_s = [[5.0, 1.0]]}]"),
+     "sitl.faults[0].outages_s[0]: [5, 1]: the start must be before the end"),
+    ("sense_window", QUICK + "[sensing]\nrandom_outage_window_s = [9.0, 1.0]\n", "sensing.random_outage_window_s"),
+    ("ground_3d", _sub("dim = 2", "dim = 3").replace(
+        "P = [[0.04, 0.0], [0.0, 0.04]]", "P = [[0.04, 0, 0], [0, 0.04, 0], [0, 0, 0.04]]"),
+     "flown into the ground"),
+    ("origin_alt", QUICK + "[origin]\nalt_m = 1e9\n", "origin.alt_m"),
+]
+
+
+@pytest.mark.parametrize(("case", "text", "expect"), UNSAFE, ids=[u[0] for u in UNSAFE])
+def test_unsafe_values_are_refused_naming_the_key(tmp_path: Path, case: str, text: str, expect: str) -> None:
+    """Values that type-check but would fly a vehicle into the ground, away, or crash a run."""
+    f = tmp_path / f"{case}.toml"
+    f.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_mission(f)
+    msg = str(info.value)
+    assert msg.startswith(str(f)) and expect in msg, msg
+    assert len(msg.splitlines()) <= 11
+
+
+def test_duplicate_sysid_refused() -> None:
+    data = tomllib.loads(GOOD)
+    data["vehicles"] = [{"url": f"udpin://127.0.0.1:{14540 + i}", "sysid": 2} for i in range(3)]
+    data["target"] = {"pos_enu_m": [0.0, 0.0, 5.0]}
+    with pytest.raises(ConfigError, match=r"vehicles\[0\]\.sysid: sysid 2 is given to more than one vehicle"):
+        mission_from_dict(data)
+
+
+def test_deep_nesting_and_huge_file_are_one_clear_error(tmp_path: Path) -> None:
+    deep = tmp_path / "deep.toml"
+    deep.write_text('name = "x"\na = ' + "[" * 5000 + "]" * 5000 + "\n")
+    with pytest.raises(ConfigError, match="nested too deeply"):
+        load_mission(deep)
+    big = tmp_path / "big.toml"
+    big.write_text(GOOD + "#" + "x" * (2 << 20) + "\n")
+    with pytest.raises(ConfigError, match="larger than 1024 KiB"):
+        load_mission(big)
+    nested: dict[str, object] = {}
+    cur = nested
+    for _ in range(5000):
+        cur["a"] = {}
+        cur = cur["a"]  # type: ignore[assignment]
+    with pytest.raises(ConfigError):
+        mission_from_dict({**tomllib.loads(GOOD), "description": nested})
+
+
+def test_many_errors_are_capped(tmp_path: Path) -> None:
+    f = tmp_path / "many.toml"
+    f.write_text(GOOD + "".join(f'[[vehicles]]\nurl = "bad{i}"\n' for i in range(50)))
+    with pytest.raises(ConfigError) as info:
+        load_mission(f)
+    lines = str(info.value).splitlines()
+    assert len(lines) == 11 and lines[-1].endswith("... and 40 more errors")
+
+
+def test_start_duration_is_checked_against_the_geofence() -> None:
+    """A circling target stays inside the fence whatever --duration; a line does not."""
+    m = load_mission("quickstart")
+    check_flight(m, "q", 1e4)
+    line = mission_from_dict({**tomllib.loads(QUICK), "target": {"kind": "line", "pos_enu_m": [0.0, 0.0, 5.0],
+                                                                 "vel_enu_m_s": [1.0, 0.0, 0.0]}})
+    check_flight(line, "q", 60.0)
+    with pytest.raises(ConfigError, match=r"beyond control\.geofence_radius_m"):
+        check_flight(line, "q", 2000.0)
+    for bad in (float("nan"), -1.0, 1e9):
+        with pytest.raises(ConfigError, match="--duration"):
+            check_flight(m, "q", bad)
+
+
+@pytest.mark.parametrize("cmd", ["check", "start"])
+def test_cli_unsafe_mission_exit_2_before_flying(tmp_path: Path, cmd: str) -> None:
+    f = tmp_path / "m.toml"
+    f.write_text(_sub("altitude_m = 5.0", "altitude_m = -50.0"))
+    r = run_cli(cmd, str(f), *(["--runs-dir", str(tmp_path / "runs")] if cmd == "start" else []))
+    assert r.returncode == 2, r.stderr
+    assert "Traceback" not in r.stderr and "control.altitude_m" in r.stderr
+    assert not (tmp_path / "runs").exists()  # refused before any run folder or simulator
+    extra = ["--duration", "1e9", "--runs-dir", str(tmp_path / "runs")] if cmd == "start" else []
+    r = run_cli(cmd, "quickstart", *extra)
+    assert r.returncode == (2 if cmd == "start" else 0), r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_spawn_positions_vectorised_still_seeded(tmp_path: Path) -> None:
+    """1000 vehicles in a dense box are placed (spacing relaxed), quickly, reproducibly."""
+    data = tomllib.loads(QUICK)
+    data["fleet"] = {"count": 1000, "box_min_enu_m": [-15.0, -15.0, 0.0], "box_max_enu_m": [15.0, 15.0, 0.0]}
+    m = mission_from_dict(data)
+    a, b = spawn_positions_enu_m(m), spawn_positions_enu_m(m)
+    assert a.shape == (1000, 3) and np.array_equal(a, b)
+    assert np.all((a[:, :2] >= -15.0) & (a[:, :2] <= 15.0))
+    d = np.hypot(*(a[:, None, :2] - a[None, :, :2]).transpose(2, 0, 1))
+    assert np.min(d[np.triu_indices(1000, 1)]) > 0.0

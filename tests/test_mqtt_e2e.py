@@ -231,7 +231,7 @@ def operator_flight(broker: Broker, tmp_path_factory: pytest.TempPathFactory) ->
     topic = f"{prefix}/quickstart"
     # a long settle hold keeps the capture going through the whole script (it ends at --duration)
     mission = e2e_mission(tmp / "mission.toml", mqtt=broker.config(topic_prefix=prefix),
-                          control={"settle_hold_s": 60.0})
+                          control={"settle_hold_s": 60.0, "duration_s": 120.0})
     acks: dict[str, dict[str, Any]] = {}
     with MqttRecorder(broker.port, f"{prefix}/#") as rec, flying(mission, tmp / "runs", "--duration", "20") as fl:
         fl.wait_simulator()
