@@ -153,7 +153,10 @@ class Capture(_Strict):
     alpha: Gain = 11.57
     beta: GainNN = 1.0
     gamma: Gain = 10.0
-    P: list[list[Fin]] = Field(default_factory=lambda: [[1 / 16, 0.0, 0.0], [0.0, 1 / 9, 0.0], [0.0, 0.0, 1 / 4]])
+    # validated also when defaulted (a 3x3 default with dim = 2 is an error, not a crash)
+    P: list[list[Fin]] = Field(
+        default_factory=lambda: [[1 / 16, 0.0, 0.0], [0.0, 1 / 9, 0.0], [0.0, 0.0, 1 / 4]], validate_default=True
+    )
     c: Annotated[float, Field(gt=1.0, le=100.0, allow_inf_nan=False)] = 1.5
     b_v: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.0  # m/s
     b_a: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.0  # m/s²
@@ -588,6 +591,12 @@ def semantic_errors(mission: Mission, duration_s: float | None = None) -> list[t
             out.append((key, f"spawn point {[round(x, 3) for x in p]} lies outside the geofence "
                         f"(control.geofence_radius_m = {radius:g} m, control.geofence_ceiling_m = {ceiling:g} m)"))
             break
+    # airframes the simulator (or the offline quadrotor model) will load
+    airframes = [("sim.airframe", m.sim.airframe)] + ([("sitl.airframe", m.sitl.airframe)] if m.sitl else [])
+    for key, name in airframes:
+        err = _airframe_error(name)
+        if err is not None:
+            out.append((key, err))
     # sysids, link faults, outage windows
     sysids = [v.sysid for v in m.vehicles if v.sysid is not None]
     for i, v in enumerate(m.vehicles):
@@ -607,6 +616,19 @@ def semantic_errors(mission: Mission, duration_s: float | None = None) -> list[t
     if lo_w > hi_w:
         out.append(("sensing.random_outage_window_s", f"[{lo_w:g}, {hi_w:g}]: the start must not be after the end"))
     return out
+
+
+def _airframe_error(name: str) -> str | None:
+    """Why sitl_stub could not load this airframe, or None."""
+    from sitl_stub.airframe import AirframeError, load_airframe
+
+    try:
+        load_airframe(name)
+    except AirframeError as err:
+        return str(err)
+    except (OSError, ValueError, RecursionError) as err:
+        return f"airframe {name[:60]!r}: cannot be loaded ({type(err).__name__})"
+    return None
 
 
 def _corners(lo: Sequence[float], hi: Sequence[float]) -> list[list[float]]:
