@@ -7,18 +7,24 @@ replaces the one before), and the event loop takes and decodes the newest sample
 the value. No Python runs on Zenoh's threads for them (except the 10 Hz clock, pushed, which
 other threads read too): at 100 vehicles a push callback per sample was ~2 000 GIL acquisitions
 a second competing with the control loop (benchmarks/gcs_scale.py). Nothing can pile up.
-Malformed samples, wrong schema versions and out-of-order timestamps are rejected and counted
-(and logged, rate-limited).
+Untrusted input: malformed samples (JSON has no NaN or infinity; msgspec refuses numbers out of
+range), wrong schema versions, stamps in the future (beyond :data:`FUTURE_TOLERANCE_S` of the
+simulator's clock, when it publishes one) and out-of-order stamps are rejected and counted per
+reason (and logged, rate-limited). No stamp can
+lock a key out: a run of :data:`RESYNC_AFTER` samples that are older than the held one but in
+order among themselves replaces it (counted as ``resync``): the held one was the outlier, e.g.
+a far-future stamp that got in before any clock was known, or a simulator that restarted.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
 import threading
 import time
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
 from types import TracebackType
 from typing import Any, Generic, TypeVar
 
@@ -26,11 +32,30 @@ import zenoh
 
 from swarmgcs import schema
 
-__all__ = ["Latest", "TruthCache", "ZenohBus", "zenoh_config"]
+__all__ = [
+    "FUTURE_TOLERANCE_S",
+    "RESYNC_AFTER",
+    "Latest",
+    "TruthCache",
+    "ZenohBus",
+    "clock_box",
+    "clock_now",
+    "zenoh_config",
+]
 
 log = logging.getLogger("swarmgcs.bus")
 
 T = TypeVar("T", schema.TargetTruth, schema.VehicleTruth, schema.Clock, schema.AgentState)
+
+# A sample stamped more than this many sim seconds after the simulator's "now" is rejected. The
+# simulator stamps its truth with its own time and publishes its clock every 0.1 sim s; "now" is
+# the newest clock extrapolated by up to 0.5 s (clock_now), so genuine samples are never that far ahead.
+FUTURE_TOLERANCE_S = 0.5
+# Consecutive older-but-mutually-ordered samples after which the held sample is dropped for them.
+RESYNC_AFTER = 5
+# A clock sample may run ahead of the held one by at most this (wall age x speed x 2 + 1 s): the
+# simulator never runs faster than its speed factor.
+_CLOCK_SLACK_S = 1.0
 
 
 def zenoh_config(
@@ -47,8 +72,22 @@ def zenoh_config(
 
 @dataclass
 class _Rejects:
-    malformed: int = 0
-    out_of_order: int = 0
+    malformed: int = 0  # not the schema (or a number out of range), or the wrong version
+    future: int = 0  # stamped ahead of the simulator's clock
+    out_of_order: int = 0  # older than the held sample
+    resync: int = 0  # not a rejection: held sample replaced by a consistent older run
+
+    def total(self) -> int:
+        return self.malformed + self.future + self.out_of_order
+
+
+def clock_now(box: Latest[schema.Clock], max_ahead_s: float = 0.5) -> float | None:
+    """The simulator's "now": its newest clock sample's t_s plus the wall time since it arrived
+    × its speed, at most ``max_ahead_s`` beyond it; None before the first sample."""
+    msg = box.value
+    if msg is None:
+        return None
+    return msg.t_s + min(box.age_s() * msg.speed, max_ahead_s)
 
 
 class Latest(Generic[T]):
@@ -61,9 +100,19 @@ class Latest(Generic[T]):
     ``received`` counts the samples taken (older ones replaced in the slot are never decoded).
     """
 
-    def __init__(self, key: str, kind: type[T], source: Any = None) -> None:
+    def __init__(
+        self,
+        key: str,
+        kind: type[T],
+        source: Any = None,
+        *,
+        now: Callable[[], float | None] | None = None,
+        future_s: float = FUTURE_TOLERANCE_S,
+    ) -> None:
         # without a source, on_sample is called from Zenoh's thread and stores with single
-        # reference assignments (atomic under the GIL); readers on any thread see a whole sample
+        # reference assignments (atomic under the GIL); readers on any thread see a whole sample.
+        # ``now()``: the simulator's time (None while unknown); samples stamped more than
+        # ``future_s`` after it are rejected.
         self.key = key
         self.kind: type[T] = kind
         self._source = source
@@ -72,6 +121,10 @@ class Latest(Generic[T]):
         self.received = 0
         self.rejects = _Rejects()
         self._last_log = 0.0
+        self._now = now
+        self._future_s = future_s
+        self._behind_t_s = -math.inf  # the last rejected older sample's stamp
+        self._behind_run = 0  # how many older samples in a row, in order among themselves
 
     @property
     def value(self) -> T | None:
@@ -97,11 +150,23 @@ class Latest(Generic[T]):
             self.rejects.malformed += 1
             self._warn(f"{self.key}: rejected malformed sample: {err}")
             return
+        now = self._now() if self._now is not None else None
+        if now is not None and msg.t_s > now + self._future_s:
+            self.rejects.future += 1
+            self._warn(f"{self.key}: rejected a sample stamped t={msg.t_s:.6g}, {msg.t_s - now:.4g} s after now")
+            return
         cur = self._value
         if cur is not None and msg.t_s < cur.t_s:
-            self.rejects.out_of_order += 1
-            self._warn(f"{self.key}: rejected out-of-order sample t={msg.t_s:.3f} < {cur.t_s:.3f}")
-            return
+            self._behind_run = self._behind_run + 1 if msg.t_s >= self._behind_t_s else 1
+            self._behind_t_s = msg.t_s
+            if self._behind_run < RESYNC_AFTER:
+                self.rejects.out_of_order += 1
+                self._warn(f"{self.key}: rejected out-of-order sample t={msg.t_s:.3f} < {cur.t_s:.6g}")
+                return
+            self.rejects.resync += 1
+            self._warn(f"{self.key}: {RESYNC_AFTER} samples in order before the held t={cur.t_s:.6g}: it is dropped")
+        self._behind_run = 0
+        self._behind_t_s = -math.inf
         self._value = msg
         self._rx_monotonic_s = time.monotonic()
         self.received += 1
@@ -149,16 +214,25 @@ class ZenohBus:
             raise RuntimeError("Zenoh session is not open")
         return self._session
 
-    def latest(self, key: str, kind: type[T], *, pull: bool = True) -> Latest[T]:
+    def latest(
+        self,
+        key: str,
+        kind: type[T],
+        *,
+        pull: bool = True,
+        now: Callable[[], float | None] | None = None,
+        future_s: float = FUTURE_TOLERANCE_S,
+    ) -> Latest[T]:
         """The newest sample of ``key``: pulled from a one-slot ring channel when read (read it
         from one thread only, the event loop's), or with ``pull=False`` pushed by a callback on
-        Zenoh's thread (any thread may read it; for a low-rate topic read from several threads)."""
+        Zenoh's thread (any thread may read it; for a low-rate topic read from several threads).
+        ``now``/``future_s``: reject samples stamped in the future (see :class:`Latest`)."""
         sub: Any
         if pull:
             sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-            box: Latest[T] = Latest(key, kind, sub)
+            box: Latest[T] = Latest(key, kind, sub, now=now, future_s=future_s)
         else:
-            box = Latest(key, kind)
+            box = Latest(key, kind, now=now, future_s=future_s)
             sub = self.session.declare_subscriber(key, box.on_sample)
         with self._lock:
             self._subs.append(sub)
@@ -184,18 +258,52 @@ class ZenohBus:
                 self._session = None
 
 
+def clock_box(bus: ZenohBus, prefix: str) -> Latest[schema.Clock]:
+    """The simulator's ``clock``, pushed (read on any thread). A clock sample further ahead of the
+    held one than the simulator could have run (twice its speed factor over the wall time since,
+    plus 1 s) is rejected as in the future."""
+    box: Latest[schema.Clock]
+
+    def bound() -> float | None:  # on Zenoh's thread, while a clock sample is judged
+        msg = box._value
+        if msg is None:
+            return None
+        age = time.monotonic() - box._rx_monotonic_s
+        return msg.t_s + age * max(msg.speed, 1e-3) * 2.0 + _CLOCK_SLACK_S
+
+    box = bus.latest(schema.key_clock(prefix), schema.Clock, pull=False, now=bound, future_s=0.0)
+    return box
+
+
 class TruthCache:
     """The simulator's ground truth (target and vehicles), when a simulator publishes it."""
 
     def __init__(self, bus: ZenohBus, prefix: str, n_vehicles: int) -> None:
-        self.target = bus.latest(schema.key_target_truth(prefix), schema.TargetTruth)
-        self.vehicles = [
-            bus.latest(schema.key_vehicle_truth(prefix, i), schema.VehicleTruth) for i in range(n_vehicles)
-        ]
         # pushed: the time base is also read on Zenoh's threads (the sensing checks), and its
-        # arrival time must be exact (sim now = its t_s + the time since it arrived × speed)
-        self.clock = bus.latest(schema.key_clock(prefix), schema.Clock, pull=False)
+        # arrival time must be exact (sim now = its t_s + the time since it arrived × speed).
+        # A clock sample far ahead of the held one (more than the simulator could have run) is
+        # rejected as in the future.
+        self.clock = clock_box(bus, prefix)
+        now = self.now
+        self.target = bus.latest(schema.key_target_truth(prefix), schema.TargetTruth, now=now)
+        self.vehicles = [
+            bus.latest(schema.key_vehicle_truth(prefix, i), schema.VehicleTruth, now=now) for i in range(n_vehicles)
+        ]
+
+    def now(self) -> float | None:
+        """The simulator's time (None until its first clock sample)."""
+        return clock_now(self.clock)
+
+    def boxes(self) -> list[Latest[Any]]:
+        return [self.target, self.clock, *self.vehicles]
 
     def rejected(self) -> int:
-        boxes: list[Latest[Any]] = [self.target, self.clock, *self.vehicles]
-        return sum(b.rejects.malformed + b.rejects.out_of_order for b in boxes)
+        return sum(b.rejects.total() for b in self.boxes())
+
+    def rejected_by_reason(self) -> dict[str, int]:
+        """Rejected samples per reason, summed over the truth keys (and ``resync`` events)."""
+        out: dict[str, int] = {}
+        for b in self.boxes():
+            for k, v in asdict(b.rejects).items():
+                out[k] = out.get(k, 0) + v
+        return out

@@ -159,10 +159,16 @@ class PeerStates:
     """Other processes' vehicles (``uav/<id>/state``) and the publisher of our own."""
 
     def __init__(self, bus: ZenohBus, prefix: str, n_vehicles: int, owned: Iterable[int], sender: str) -> None:
+        from swarmgcs.bus import clock_box, clock_now
+
         self.owned = frozenset(owned)
         self.sender = sender
+        # agents stamp their states with the simulator's clock: one stamped beyond it is rejected
+        # (and an implausible stamp cannot lock a peer out: swarmgcs/bus.py Latest)
+        self._clock = clock_box(bus, prefix)
+        clock = self._clock
         self.peers: dict[int, Latest[schema.AgentState]] = {
-            j: bus.latest(schema.key_agent_state(prefix, j), schema.AgentState)
+            j: bus.latest(schema.key_agent_state(prefix, j), schema.AgentState, now=lambda: clock_now(clock))
             for j in range(n_vehicles)
             if j not in self.owned
         }
@@ -211,6 +217,14 @@ class PeerStates:
         """(K, 3) positions of fresh peers (in one of ``phases`` if given)."""
         rows = [m.pos_enu_m for m in self.fresh(max_age_s).values() if phases is None or m.phase in phases]
         return np.asarray(rows, dtype=float).reshape(-1, 3)
+
+    def rejected_by_reason(self) -> dict[str, int]:
+        """Rejected peer-state samples per reason (summed over peers)."""
+        out: dict[str, int] = {}
+        for box in self.peers.values():
+            for k, v in vars(box.rejects).items():
+                out[k] = out.get(k, 0) + v
+        return out
 
     def heard(self) -> int:
         return sum(1 for box in self.peers.values() if box.value is not None)

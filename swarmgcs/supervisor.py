@@ -747,6 +747,10 @@ class Supervisor:
             "agent": self.agent,
             "peers_heard": self.peers.heard() if self.peers is not None else None,
             "zenoh_rejected": self.truth.rejected() if self.truth is not None else 0,
+            "zenoh_rejected_by_reason": {  # swarmgcs/bus.py: malformed, future, out_of_order (+ resync events)
+                "truth": self.truth.rejected_by_reason() if self.truth is not None else {},
+                "peers": self.peers.rejected_by_reason() if self.peers is not None else {},
+            },
             "mqtt": None
             if self.telemetry is None
             else {k: getattr(self.telemetry.stats, k) for k in _MQTT_STATS},
