@@ -923,7 +923,7 @@ def _drop_inward(acc: np.ndarray, z: np.ndarray, P: np.ndarray, guard: np.ndarra
 _AIRBORNE = frozenset({str(Phase.CAPTURE)})
 """Peers whose shared position enters the neighbour term: those in capture, as in one process."""
 
-_MQTT_STATS = ("published", "dropped", "queued", "reconnects", "connects")
+_MQTT_STATS = ("published", "dropped", "queued", "reconnects", "connects", "commands_expired", "commands_superseded")
 
 
 def _rate(v: VehicleMission) -> float:

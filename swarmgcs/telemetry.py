@@ -10,10 +10,13 @@ Topics under ``<topic_prefix>/<mission>/`` (DESIGN §8, payloads in docs/telemet
 - ``vehicle/<id>/state`` — per vehicle, at most ``state_rate_hz`` (QoS 0, not retained).
 - ``events`` — QoS 1, never rate-limited.
 - ``cmd`` — operator commands in: ``{"id": str, "action": "hold"|"land"|"resume",
-  "vehicles": "all" | [ids]}``; QoS 1.
+  "vehicles": "all" | [ids], "expires_s": float (optional)}``; QoS 1.
 - ``cmd/ack`` — ``{"id", "ok", "reason", "t_s"}``; every command gets exactly one: malformed,
-  unknown, duplicate and retained commands are rejected here automatically, valid ones are
-  acknowledged by the caller with :meth:`Telemetry.ack`.
+  unknown, duplicate and retained commands are rejected here automatically; a command still
+  waiting ``expires_s`` (default ``command_max_age_s``, 5 s) after it arrived is dropped with
+  ``expired`` and a waiting hold/resume is dropped with ``superseded`` when a newer hold/resume
+  for the same vehicles arrives (a flood of hold/resume pairs leaves at most one to execute); the
+  caller acknowledges the commands it takes from :attr:`Telemetry.commands` with :meth:`Telemetry.ack`.
 
 Authorisation is the broker's: username/password (a mosquitto ``password_file``,
 ``allow_anonymous false``) and optionally TLS (``ssl`` context from ``ca_file``); an ACL file can
@@ -52,6 +55,7 @@ from swarmgcs.config import Mqtt
 
 __all__ = [
     "Action",
+    "CommandQueue",
     "OperatorCommand",
     "Telemetry",
     "TelemetryStats",
@@ -64,6 +68,7 @@ Action = Literal["hold", "land", "resume"]
 _MAX_CMD_BYTES = 4096
 _MAX_ID_LEN = 128
 _SEEN_IDS = 1024
+_MAX_EXPIRES_S = 3600.0  # the longest "expires_s" an operator may ask for
 
 
 def _enc_hook(obj: Any) -> Any:
@@ -85,6 +90,62 @@ class OperatorCommand:
     vehicles: tuple[int, ...]  # resolved ids, sorted ("all" → every known vehicle)
     all_vehicles: bool  # the operator wrote "all"
     received_unix_s: float
+    expires_monotonic_s: float = math.inf  # not executed after this (Telemetry's clock)
+    max_age_s: float = math.inf  # how long it may wait (its expires_s, or the default)
+
+
+class CommandQueue:
+    """Operator commands waiting for the supervisor (one consumer), bounded.
+
+    :meth:`get` skips (and reports through ``on_drop``) commands whose age exceeded their
+    ``max_age_s``; :meth:`put_nowait` of a ``hold`` or ``resume`` drops every waiting hold/resume
+    whose vehicles it covers (the newer one decides the outcome; ``land`` is never dropped).
+    ``on_drop(cmd, reason)`` acknowledges a dropped command.
+    """
+
+    def __init__(self, maxsize: int, on_drop: Callable[[OperatorCommand, str], None],
+                 clock: Callable[[], float]) -> None:
+        self._items: deque[OperatorCommand] = deque()
+        self._maxsize = maxsize
+        self._on_drop = on_drop
+        self._clock = clock
+        self._nonempty = asyncio.Event()
+
+    def qsize(self) -> int:
+        return len(self._items)
+
+    def empty(self) -> bool:
+        return not self._items
+
+    def put_nowait(self, cmd: OperatorCommand) -> None:
+        """Queue ``cmd`` (superseding waiting hold/resume); raises asyncio.QueueFull when full."""
+        if cmd.action in ("hold", "resume"):
+            cover = set(cmd.vehicles)
+            keep: deque[OperatorCommand] = deque()
+            for q in self._items:
+                if q.action in ("hold", "resume") and set(q.vehicles) <= cover:
+                    self._on_drop(q, f"superseded by {cmd.id!r} ({cmd.action}) before it was executed")
+                else:
+                    keep.append(q)
+            self._items = keep
+        if len(self._items) >= self._maxsize:
+            raise asyncio.QueueFull
+        self._items.append(cmd)
+        self._nonempty.set()
+
+    async def get(self) -> OperatorCommand:
+        """The oldest waiting command that has not expired (waits for one)."""
+        while True:
+            while not self._items:
+                self._nonempty.clear()
+                await self._nonempty.wait()
+            cmd = self._items.popleft()
+            now = self._clock()
+            if now > cmd.expires_monotonic_s:
+                waited = now - (cmd.expires_monotonic_s - cmd.max_age_s)
+                self._on_drop(cmd, f"expired: waited {waited:.1f} s, longer than its {cmd.max_age_s:g} s")
+                continue
+            return cmd
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,6 +160,8 @@ class TelemetryStats:
     queued: int  # messages waiting
     commands_accepted: int
     commands_rejected: int
+    commands_expired: int  # accepted, but waited longer than their expires_s: dropped unexecuted
+    commands_superseded: int  # accepted hold/resume dropped unexecuted for a newer one
     connects: int  # successful connections
     reconnects: int  # successful connections after the first
     connect_failures: int  # failed connection attempts
@@ -140,6 +203,7 @@ class _CmdWire(msgspec.Struct, forbid_unknown_fields=True):
     id: str
     action: Action
     vehicles: Literal["all"] | list[int]
+    expires_s: float | None = None
 
 
 @dataclass(slots=True)
@@ -176,6 +240,8 @@ class Telemetry:
         backoff_initial_s, backoff_max_s: reconnect backoff (doubling, ±20 % jitter, capped).
         status_interval_s: how often the retained ``online`` status is refreshed with counters.
         command_queue_size: bound of :attr:`commands`; commands beyond it are rejected ("busy").
+        command_max_age_s: how long a command without ``expires_s`` may wait in :attr:`commands`
+            before it is dropped as ``expired`` (``clock`` seconds).
         close_timeout_s: how long exit may take to flush and publish ``offline``.
         clock: monotonic clock (s) used for the state rate limit (injectable for tests).
     """
@@ -193,6 +259,7 @@ class Telemetry:
         backoff_max_s: float = 10.0,
         status_interval_s: float = 5.0,
         command_queue_size: int = 64,
+        command_max_age_s: float = 5.0,
         close_timeout_s: float = 2.0,
         clock: Callable[[], float] = time.monotonic,
     ) -> None:
@@ -212,7 +279,8 @@ class Telemetry:
         self._queue_size = config.queue_size
         self._enc = msgspec.json.Encoder(enc_hook=_enc_hook)
 
-        self.commands: asyncio.Queue[OperatorCommand] = asyncio.Queue(maxsize=command_queue_size)
+        self._command_max_age_s = command_max_age_s
+        self.commands = CommandQueue(command_queue_size, self._drop_command, clock)
 
         self._states: deque[_Out] = deque()
         self._prio: deque[_Out] = deque()
@@ -238,6 +306,8 @@ class Telemetry:
         self._encode_errors = 0
         self._accepted = 0
         self._rejected = 0
+        self._expired = 0
+        self._superseded = 0
         self._connects = 0
         self._connect_failures = 0
         self._last_error: str | None = None
@@ -267,6 +337,8 @@ class Telemetry:
             queued=len(self._states) + len(self._prio),
             commands_accepted=self._accepted,
             commands_rejected=self._rejected,
+            commands_expired=self._expired,
+            commands_superseded=self._superseded,
             connects=self._connects,
             reconnects=max(0, self._connects - 1),
             connect_failures=self._connect_failures,
@@ -439,6 +511,12 @@ class Telemetry:
         if cmd_id in self._seen_set:
             self._reject(cmd_id, "duplicate command id")
             return
+        max_age = self._command_max_age_s
+        if wire.expires_s is not None:
+            if not (math.isfinite(wire.expires_s) and 0.0 < wire.expires_s <= _MAX_EXPIRES_S):
+                self._reject(cmd_id, f"invalid command: 'expires_s' must be in (0, {_MAX_EXPIRES_S:g}] seconds")
+                return
+            max_age = wire.expires_s
         self._remember(cmd_id)
         if wire.vehicles == "all":
             vehicles = tuple(sorted(self._known))
@@ -453,14 +531,26 @@ class Telemetry:
                 return
             vehicles = tuple(sorted(set(wire.vehicles)))
             all_vehicles = False
-        cmd = OperatorCommand(cmd_id, wire.action, vehicles, all_vehicles, time.time())
+        cmd = OperatorCommand(cmd_id, wire.action, vehicles, all_vehicles, time.time(),
+                              self._clock() + max_age, max_age)
+        self._pending.add(cmd_id)
         try:
             self.commands.put_nowait(cmd)
         except asyncio.QueueFull:
+            self._pending.discard(cmd_id)
             self._reject(cmd_id, "busy: command queue full")
             return
-        self._pending.add(cmd_id)
         self._accepted += 1
+
+    def _drop_command(self, cmd: OperatorCommand, reason: str) -> None:
+        """A queued command dropped unexecuted (expired or superseded): its one ack."""
+        if reason.startswith("expired"):
+            self._expired += 1
+        else:
+            self._superseded += 1
+        _log.warning("mqtt: command %r (%s) dropped: %s", cmd.id, cmd.action, reason)
+        self._pending.discard(cmd.id)
+        self._push_ack(cmd.id, False, reason)
 
     def _remember(self, cmd_id: str) -> None:
         self._seen.append(cmd_id)

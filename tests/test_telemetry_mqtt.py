@@ -482,3 +482,121 @@ def test_unencodable_payload_is_counted_not_raised() -> None:
     import numpy as np
 
     assert tm.publish_event({"pos_enu_m": np.array([1.0, 2.0, 3.0]), "s": np.float64(1.2)})
+
+
+# ---------------------------------------------------------------------------------------------
+# command expiry and superseded hold/resume (real broker, fake clock for the ages)
+# ---------------------------------------------------------------------------------------------
+
+
+def _cmd(cid: str, action: str, vehicles: Any = "all", **kw: Any) -> str:
+    return json.dumps({"id": cid, "action": action, "vehicles": vehicles, **kw})
+
+
+async def _handled(op: aiomqtt.Client, topic: str, sync_id: str) -> list[Any]:
+    """Publish an invalid command and wait for its rejection: commands are handled in order, so
+    every command published before it has been handled. Returns the acks that came before it."""
+    await op.publish(topic, json.dumps({"id": sync_id}), qos=1)
+    acks = [_json(m) for _, m in await _collect_until(op, lambda m: _json(m)["id"] == sync_id)]
+    return acks[:-1]
+
+
+@pytest.mark.network
+@needs_mosquitto
+def test_commands_expire_with_expires_s_or_the_default_max_age(broker: Broker) -> None:
+    """A command still waiting after its ``expires_s`` (or the default max age) is never handed
+    to the supervisor: its ack says ``expired``; fresh commands behind it are delivered."""
+    name = _mission()
+    clock = [1000.0]
+
+    async def main() -> None:
+        async with broker.operator() as op:
+            await op.subscribe(f"{PREFIX}/{name}/cmd/ack", qos=1)
+            async with Telemetry(broker.config(), name, [0, 1], clock=lambda: clock[0],
+                                 command_max_age_s=5.0) as tm:
+                async with asyncio.timeout(5):
+                    await tm.wait_connected()
+                topic = f"{PREFIX}/{name}/cmd"
+                await op.publish(topic, _cmd("e1", "land", [0], expires_s=2.0), qos=1)
+                await op.publish(topic, _cmd("e2", "land", [1]), qos=1)  # default: 5 s
+                assert await _handled(op, topic, "sync-1") == [] and tm.commands.qsize() == 2
+                clock[0] += 3.0  # e1 is now 3 s old (> 2 s), e2 within its 5 s
+                await op.publish(topic, _cmd("e3", "hold", [0], expires_s=60.0), qos=1)
+                cmd = await asyncio.wait_for(tm.commands.get(), 5)
+                assert cmd.id == "e2"
+                ack = _json(await _recv(op, lambda m: True))
+                assert (ack["id"], ack["ok"]) == ("e1", False) and ack["reason"].startswith("expired"), ack
+                assert "3.0 s" in ack["reason"] and "2 s" in ack["reason"]
+                tm.ack("e2", True, "landing")
+                clock[0] += 10.0  # e3 (60 s) survives what the default would not
+                cmd = await asyncio.wait_for(tm.commands.get(), 5)
+                assert (cmd.id, cmd.max_age_s) == ("e3", 60.0)
+                tm.ack("e3", True, "holding")
+                acks = [_json(m) for _, m in await _collect_until(op, lambda m: _json(m)["id"] == "e3")]
+                assert [a["id"] for a in acks] == ["e2", "e3"]
+                st = tm.stats
+                assert (st.commands_accepted, st.commands_expired, st.commands_superseded) == (3, 1, 0)
+                assert st.commands_rejected == 1  # the sync command
+
+    asyncio.run(main())
+
+
+@pytest.mark.network
+@needs_mosquitto
+@pytest.mark.parametrize("expires", [0, -1.0, 1e9, "soon", [1.0]])
+def test_invalid_expires_s_rejected(broker: Broker, expires: Any) -> None:
+    name = _mission()
+
+    async def main() -> None:
+        async with broker.operator() as op:
+            await op.subscribe(f"{PREFIX}/{name}/cmd/ack", qos=1)
+            async with Telemetry(broker.config(), name, [0]) as tm:
+                async with asyncio.timeout(5):
+                    await tm.wait_connected()
+                await op.publish(f"{PREFIX}/{name}/cmd", _cmd("x1", "hold", expires_s=expires), qos=1)
+                ack = _json(await _recv(op, lambda m: True))
+                assert (ack["id"], ack["ok"]) == ("x1", False) and "expires_s" in ack["reason"], ack
+                assert tm.commands.empty() and tm.stats.commands_rejected == 1
+
+    asyncio.run(main())
+
+
+@pytest.mark.network
+@needs_mosquitto
+def test_flood_of_hold_resume_leaves_one_to_execute(broker: Broker) -> None:
+    """1000 alternating hold/resume commands for the whole fleet while the supervisor is busy:
+    each new one supersedes the waiting one (its ack says so), so when the flood stops one
+    command is left to execute — the last — not a backlog of 1000; a waiting ``land`` is kept."""
+    name = _mission()
+
+    async def main() -> None:
+        async with broker.operator() as op:
+            await op.subscribe(f"{PREFIX}/{name}/cmd/ack", qos=1)
+            async with Telemetry(broker.config(), name, [0, 1, 2, 3]) as tm:
+                async with asyncio.timeout(5):
+                    await tm.wait_connected()
+                topic = f"{PREFIX}/{name}/cmd"
+                await op.publish(topic, _cmd("land-2", "land", [2]), qos=1)
+                for k in range(1000):
+                    await op.publish(topic, _cmd(f"f{k}", "hold" if k % 2 == 0 else "resume"), qos=1)
+                acks = await _collect_until(op, lambda m: _json(m)["id"] == "f998", within_s=60.0)
+                bodies = [_json(m) for _, m in acks]
+                assert [b["id"] for b in bodies] == [f"f{k}" for k in range(999)]
+                assert all(not b["ok"] and b["reason"].startswith("superseded by") for b in bodies)
+                assert bodies[0]["reason"].startswith("superseded by 'f1' (resume)")
+                # what is left for the supervisor: the land, then the last resume
+                assert tm.commands.qsize() == 2
+                first = await asyncio.wait_for(tm.commands.get(), 5)
+                last = await asyncio.wait_for(tm.commands.get(), 5)
+                assert (first.id, first.action) == ("land-2", "land")
+                assert (last.id, last.action) == ("f999", "resume")
+                assert tm.commands.empty()
+                st = tm.stats
+                assert (st.commands_accepted, st.commands_superseded, st.commands_rejected) == (1001, 999, 0)
+                # a hold for one vehicle does not supersede a waiting hold for the fleet
+                await op.publish(topic, _cmd("h-all", "hold"), qos=1)
+                await op.publish(topic, _cmd("h-0", "hold", [0]), qos=1)
+                assert await _handled(op, topic, "sync-2") == [] and tm.commands.qsize() == 2
+                assert [(await tm.commands.get()).id for _ in range(2)] == ["h-all", "h-0"]
+
+    asyncio.run(main())
