@@ -173,3 +173,5 @@ def test_valid_file_flies_and_lands(name: str, tmp_path: Path) -> None:
     assert r.code in (0, 1), (r.code, err[-3000:])
     assert landed, f"not every vehicle on the ground and disarmed: {rec.latest()}\n{err[-2000:]}"
     assert r.summary["vehicles_failed"] == 0 and r.summary["vehicles_lost"] == 0, r.summary
+    # the simulator's own samples are never taken for hostile ones (future / out-of-order stamps)
+    assert r.summary["zenoh_rejected"] == 0, r.summary["zenoh_rejected_by_reason"]
