@@ -199,6 +199,10 @@ UNSAFE = [
         "P = [[0.04, 0.0], [0.0, 0.04]]", "P = [[0.04, 0, 0], [0, 0.04, 0], [0, 0, 0.04]]"),
      "flown into the ground"),
     ("origin_alt", QUICK + "[origin]\nalt_m = 1e9\n", "origin.alt_m"),
+    ("airframe_unknown", _sub('airframe = "f450"', 'airframe = "no_such_frame"'),
+     "sitl.airframe: airframe 'no_such_frame' not found"),
+    ("airframe_not_toml", _sub('airframe = "f450"', 'airframe = "/etc/hostname"'), "sitl.airframe"),
+    ("P_default_dim2", _sub("P = [[0.04, 0.0], [0.0, 0.04]]", ""), "capture.P: P must be a 2x2 matrix for dim = 2"),
 ]
 
 
