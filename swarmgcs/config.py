@@ -117,6 +117,7 @@ MAX_MISSION_BYTES = 1 << 20  # a mission file is a few kB; anything above 1 MiB 
 MAX_VEHICLES = 1000  # what sitl_stub flies (sitl-stub --vehicles 1..1000)
 SEMI_AXIS_MIN_M, SEMI_AXIS_MAX_M = 0.1, 1e4  # distancing ellipsoid
 _MAX_ERROR_LINES = 10
+_MAX_SIM_STEPS = 2e6  # swarmgcs sim: 40 s at 5 ms is 8000
 
 
 class ConfigError(Exception):
@@ -529,6 +530,10 @@ def semantic_errors(mission: Mission, duration_s: float | None = None) -> list[t
         if hold >= dur:
             out.append((f"{where}.settle_hold_s", f"{hold:g} s is not shorter than {where}.duration_s = {dur:g} s: "
                         "the capture could never be judged"))
+    steps = m.sim.duration_s / m.sim.dt_s
+    if steps > _MAX_SIM_STEPS:
+        out.append(("sim.dt_s", f"{m.sim.duration_s:g} s in steps of {m.sim.dt_s:g} s is {steps:.3g} steps "
+                    f"(at most {_MAX_SIM_STEPS:.0e}): raise dt_s or shorten duration_s"))
     if ctl.takeoff_alt_m > ceiling:
         out.append(("control.takeoff_alt_m", f"{ctl.takeoff_alt_m:g} m is above control.geofence_ceiling_m"))
     band = f"(control.takeoff_alt_m = {ctl.takeoff_alt_m:g} m, control.geofence_ceiling_m = {ceiling:g} m]"
@@ -587,7 +592,7 @@ def semantic_errors(mission: Mission, duration_s: float | None = None) -> list[t
     else:
         spawn = [("fleet.box_max_enu_m", c) for c in _corners(f.box_min_enu_m, f.box_max_enu_m)]
     for key, p in spawn:
-        if math.hypot(p[0], p[1]) > radius or p[2] > ceiling:
+        if math.hypot(p[0], p[1]) > radius or not -ceiling <= p[2] <= ceiling:
             out.append((key, f"spawn point {[round(x, 3) for x in p]} lies outside the geofence "
                         f"(control.geofence_radius_m = {radius:g} m, control.geofence_ceiling_m = {ceiling:g} m)"))
             break
