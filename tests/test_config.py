@@ -202,7 +202,8 @@ UNSAFE = [
     ("airframe_unknown", _sub('airframe = "f450"', 'airframe = "no_such_frame"'),
      "sitl.airframe: airframe 'no_such_frame' not found"),
     ("airframe_not_toml", _sub('airframe = "f450"', 'airframe = "/etc/hostname"'), "sitl.airframe"),
-    ("sim_steps", QUICK + "[sim]\nduration_s = 1e5\ndt_s = 1e-5\n", "sim.dt_s: 100000 s in steps of 1e-05 s is 1e+10 steps"),
+    ("sim_steps", QUICK + "[sim]\nduration_s = 1e5\ndt_s = 1e-5\n",
+     "sim.dt_s: 100000 s in steps of 1e-05 s is 1e+10 steps"),
     ("spawn_deep", _sub("[-6.0, -22.0, 0.0]", "[-6.0, -22.0, -5000.0]"), "fleet.positions_enu_m[0]: spawn point"),
     ("P_default_dim2", _sub("P = [[0.04, 0.0], [0.0, 0.04]]", ""), "capture.P: P must be a 2x2 matrix for dim = 2"),
 ]
