@@ -40,6 +40,7 @@ __all__ = [
     "ZenohBus",
     "clock_box",
     "clock_now",
+    "future_limit",
     "zenoh_config",
 ]
 
@@ -47,9 +48,10 @@ log = logging.getLogger("swarmgcs.bus")
 
 T = TypeVar("T", schema.TargetTruth, schema.VehicleTruth, schema.Clock, schema.AgentState)
 
-# A sample stamped more than this many sim seconds after the simulator's "now" is rejected. The
-# simulator stamps its truth with its own time and publishes its clock every 0.1 sim s; "now" is
-# the newest clock extrapolated by up to 0.5 s (clock_now), so genuine samples are never that far ahead.
+# A sample stamped more than this many sim seconds (× the clock's speed factor when it is above 1:
+# 0.5 s of wall time) after the simulator's "now" is rejected. The simulator stamps its truth with
+# its own time and publishes its clock every 0.1 sim s; "now" is the newest clock extrapolated by
+# up to 0.5 s (clock_now), so genuine samples are never that far ahead.
 FUTURE_TOLERANCE_S = 0.5
 # Consecutive older-but-mutually-ordered samples after which the held sample is dropped for them.
 RESYNC_AFTER = 5
@@ -79,6 +81,16 @@ class _Rejects:
 
     def total(self) -> int:
         return self.malformed + self.future + self.out_of_order
+
+
+def future_limit(box: Latest[schema.Clock]) -> float | None:
+    """The latest stamp accepted now: the simulator's "now" plus FUTURE_TOLERANCE_S (scaled by
+    its speed factor above 1); None before its first clock sample (no future check then)."""
+    msg = box.value
+    now = clock_now(box)
+    if msg is None or now is None:
+        return None
+    return now + FUTURE_TOLERANCE_S * (max(msg.speed, 1.0) - 1.0)
 
 
 def clock_now(box: Latest[schema.Clock], max_ahead_s: float = 0.5) -> float | None:
@@ -284,7 +296,11 @@ class TruthCache:
         # A clock sample far ahead of the held one (more than the simulator could have run) is
         # rejected as in the future.
         self.clock = clock_box(bus, prefix)
-        now = self.now
+        clock = self.clock
+
+        def now() -> float | None:
+            return future_limit(clock)
+
         self.target = bus.latest(schema.key_target_truth(prefix), schema.TargetTruth, now=now)
         self.vehicles = [
             bus.latest(schema.key_vehicle_truth(prefix, i), schema.VehicleTruth, now=now) for i in range(n_vehicles)

@@ -159,7 +159,7 @@ class PeerStates:
     """Other processes' vehicles (``uav/<id>/state``) and the publisher of our own."""
 
     def __init__(self, bus: ZenohBus, prefix: str, n_vehicles: int, owned: Iterable[int], sender: str) -> None:
-        from swarmgcs.bus import clock_box, clock_now
+        from swarmgcs.bus import clock_box, future_limit
 
         self.owned = frozenset(owned)
         self.sender = sender
@@ -168,7 +168,7 @@ class PeerStates:
         self._clock = clock_box(bus, prefix)
         clock = self._clock
         self.peers: dict[int, Latest[schema.AgentState]] = {
-            j: bus.latest(schema.key_agent_state(prefix, j), schema.AgentState, now=lambda: clock_now(clock))
+            j: bus.latest(schema.key_agent_state(prefix, j), schema.AgentState, now=lambda: future_limit(clock))
             for j in range(n_vehicles)
             if j not in self.owned
         }

@@ -196,3 +196,31 @@ def test_future_agent_state_rejected_then_genuine_states_accepted() -> None:
                 peers.close()
 
     asyncio.run(asyncio.wait_for(main(), 60.0))
+
+
+def test_future_tolerance_is_half_a_wall_second_at_the_clock_speed() -> None:
+    """At speed 10 the simulator runs 5 sim s in 0.5 wall s: a vehicle truth stamped 4 s after the
+    last clock sample is accepted (a clock sample late on the link), one 6 s after is not."""
+
+    async def main() -> None:
+        with _peers() as (side, bus):
+            truth = TruthCache(bus, PREFIX, 1)
+            clock = side.declare_publisher(schema.key_clock(PREFIX))
+            veh = side.declare_publisher(schema.key_vehicle_truth(PREFIX, 0))
+
+            def v(t: float) -> bytes:
+                return schema.encode(schema.VehicleTruth(t_s=t, sender="stub", id=0, sysid=1, pos_enu_m=(0.0, 0.0, 5.0),
+                                                         vel_enu_m_s=(0.0, 0.0, 0.0), euler_rad=(0.0, 0.0, 0.0),
+                                                         armed=True, on_ground=False, mode="OFFBOARD"))
+
+            await _link(clock, lambda: _clock(100.0, speed=10.0), truth.clock)
+            box = truth.vehicles[0]
+            await _link(veh, lambda: v(100.0), box)
+            await _send(veh, v(104.0), box)
+            assert box.value is not None and box.value.t_s == 104.0 and box.rejects.future == 0
+            now = truth.now()
+            assert now is not None and now <= 100.5
+            await _send(veh, v(106.0 + (now - 100.0)), box)
+            assert box.value.t_s == 104.0 and box.rejects.future == 1
+
+    asyncio.run(asyncio.wait_for(main(), 60.0))
