@@ -1,7 +1,11 @@
 """Mission configuration: strict TOML, validated at load.
 
 Every table forbids unknown keys, values are type-checked without silent string coercion, and
-every error names the file and the full key path (``capture.P``, ``vehicles[2].url``).
+every error names the file and the full key path (``capture.P``, ``vehicles[2].url``). Every
+number is finite and bounded; :func:`semantic_errors` then refuses what type-checks but cannot be
+flown safely (altitudes, the flight volume, hold times, names that would be wildcards or too long);
+:func:`check_flight` adds ``--duration`` and the spawn placement (``check`` and ``start`` alike).
+Files over 1 MiB and nesting too deep for the parser are one clear error.
 
 Frames: every position/velocity in a mission file is in the mission ENU frame (x east, y north,
 z up, metres) whose origin is ``[origin]``.
