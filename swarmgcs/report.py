@@ -14,6 +14,11 @@ Figures (PNG, matplotlib Agg, no pyplot state):
 - ``altitude.png`` — z against time, target dashed (Fig. 4).
 - ``tracking_error.png`` — ‖x_i − x_T‖ against time (Fig. 10, 12, 14, 16).
 - The time plots shade the capture phase (``capture_started`` to ``capture_over`` events) in grey.
+  Each vehicle's curve carries its own marker shape at a few times staggered between vehicles
+  (:func:`_mark_indices`), so a curve lying exactly under the others (all vehicles at one
+  altitude) still shows its colour and shape, as in print.
+- Every vehicle's curve is a matplotlib ``Line2D`` with ``gid = "vehicle <id>"``
+  (:func:`draw_figures` returns the figure objects; tests inspect the plotted data).
 - ``report.txt`` — a short text summary (mission, duration, per-vehicle s statistics, the
   ``summary.json`` fields, events by kind).
 
@@ -39,11 +44,14 @@ import numpy as np
 
 from swarmgcs.flightlog import FlightLogReader
 
-__all__ = ["ReportError", "RunData", "load_run", "make_report"]
+__all__ = ["FIGURES", "ReportError", "RunData", "draw_figures", "load_run", "make_report", "vehicle_gid"]
 
 _TEL_RE = re.compile(r"^/vehicle/([^/]+)/telemetry$")
 _EST_RE = re.compile(r"^/vehicle/([^/]+)/estimate$")
 _MAX_PLOT_POINTS = 20_000
+# time plots: per vehicle a marker shape, drawn at _MARKS_PER_CURVE times (staggered between vehicles)
+_MARKERS = ("o", "s", "^", "D", "v", "P", "X")
+_MARKS_PER_CURVE = 8
 
 FIGURES = ("xy_trajectories.png", "ellipsoidal_distance.png", "altitude.png", "tracking_error.png")
 
@@ -281,6 +289,41 @@ def _decimate(*arrays: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(a[idx] for a in arrays)
 
 
+def _mark_indices(t: np.ndarray, k: int, n: int, t_lo: float, t_hi: float) -> list[int]:
+    """Sample indices of curve ``k`` of ``n`` that carry its markers.
+
+    ``_MARKS_PER_CURVE`` marker times evenly over the common time span [t_lo, t_hi], curve k's
+    shifted by (k + 1/2)/n of the spacing: where curves lie on top of each other their markers
+    sit side by side, never on one spot. No markers beyond ``len(_MARKERS)`` curves (then the
+    curves are told apart by colour only, and have no legend either past 12).
+    """
+    if t.size == 0 or n > len(_MARKERS) or not t_hi > t_lo:
+        return []
+    step = (t_hi - t_lo) / _MARKS_PER_CURVE
+    times = t_lo + step * (np.arange(_MARKS_PER_CURVE) + (k + 0.5) / n)
+    times = times[(times >= t[0]) & (times <= t[-1])]
+    idx = np.searchsorted(t, times).clip(0, t.size - 1)
+    return sorted(set(idx.tolist()))
+
+
+def vehicle_gid(vid: str) -> str:
+    """The ``gid`` of vehicle ``vid``'s curves in every figure."""
+    return f"vehicle {vid}"
+
+
+def _plot_vehicles_t(ax: Any, series: Sequence[tuple[str, np.ndarray, np.ndarray]], label: bool = True) -> None:
+    """Vehicle curves y(t) of a time plot: colour + marker shape per vehicle (markers staggered)."""
+    cols = _colors(len(series))
+    spans = [(float(t[0]), float(t[-1])) for _, t, _ in series if t.size]
+    t_lo = min((a for a, _ in spans), default=0.0)
+    t_hi = max((b for _, b in spans), default=0.0)
+    n = len(series)
+    for k, ((vid, t, y), col) in enumerate(zip(series, cols, strict=True)):
+        marks = _mark_indices(t, k, n, t_lo, t_hi)
+        ax.plot(t, y, color=col, lw=1.1, marker=_MARKERS[k] if marks else None, ms=4.5, markevery=marks or None,
+                label=f"vehicle {vid}" if label else None, gid=vehicle_gid(vid))
+
+
 # ---------------------------------------------------------------------------------------------
 # figures
 # ---------------------------------------------------------------------------------------------
@@ -324,7 +367,7 @@ def _until(t: np.ndarray, t_end: float | None) -> np.ndarray:
     return np.ones(t.shape, dtype=bool) if t_end is None else t <= t_end
 
 
-def _fig_xy(run: RunData, out: Path) -> Path:
+def _draw_xy(run: RunData) -> Any:
     fig = _new_figure(7.0, 6.5)
     ax = fig.add_subplot()
     cols = _colors(len(run.vehicles))
@@ -334,7 +377,7 @@ def _fig_xy(run: RunData, out: Path) -> Path:
         if not keep.any():
             continue
         (p,) = _decimate(v.pos_enu_m[keep])
-        ax.plot(p[:, 0], p[:, 1], color=col, lw=1.2, label=f"vehicle {vid}")
+        ax.plot(p[:, 0], p[:, 1], color=col, lw=1.2, label=f"vehicle {vid}", gid=vehicle_gid(vid))
         ax.plot(p[0, 0], p[0, 1], "o", color=col, ms=4)
         ax.plot(p[-1, 0], p[-1, 1], "s", color=col, ms=5)
     keep_t = _until(run.target_t_s, t_end)
@@ -357,12 +400,10 @@ def _fig_xy(run: RunData, out: Path) -> Path:
     ax.set_title(f"{run.mission}: trajectories in the x–y plane (○ start, □ {end_txt})")
     ax.grid(True, alpha=0.3)
     _legend(ax, len(run.vehicles) + 4)
-    path = out / "xy_trajectories.png"
-    fig.savefig(path)
-    return path
+    return fig
 
 
-def _fig_s(run: RunData, out: Path) -> Path:
+def _draw_s(run: RunData) -> Any:
     series = []
     how = "unavailable"
     s_max = 0.0
@@ -376,11 +417,9 @@ def _fig_s(run: RunData, out: Path) -> Path:
     zoom = s_max > 3.0 * c2  # a second panel on the ring when the approach dwarfs it
     fig = _new_figure(7.0, 7.5 if zoom else 5.0)
     axes = fig.subplots(2, 1, sharex=True) if zoom else [fig.add_subplot()]
-    cols = _colors(len(series))
     for k, ax in enumerate(axes):
         _shade_capture(ax, run, label=k == 0)
-        for (vid, t, s), col in zip(series, cols, strict=True):
-            ax.plot(t, s, color=col, lw=1.1, label=f"vehicle {vid}" if k == 0 else None)
+        _plot_vehicles_t(ax, series, label=k == 0)
         ax.axhline(1.0, color="tab:red", ls="--", lw=1.4, label="s = 1 (distancing)" if k == 0 else None)
         ax.axhline(
             1.0 + 1.0 / run.alpha, color="tab:blue", ls=":", lw=1.2, label="s = 1 + 1/α (balance)" if k == 0 else None
@@ -398,19 +437,18 @@ def _fig_s(run: RunData, out: Path) -> Path:
     axes[-1].set_xlabel("t [s]")
     axes[0].set_title(f"{run.mission}: ellipsoidal distance to the target ({how})")
     _legend(axes[0], len(series) + 4)
-    path = out / "ellipsoidal_distance.png"
-    fig.savefig(path)
-    return path
+    return fig
 
 
-def _fig_alt(run: RunData, out: Path) -> Path:
+def _draw_alt(run: RunData) -> Any:
     fig = _new_figure()
     ax = fig.add_subplot()
     _shade_capture(ax, run, label=True)
-    cols = _colors(len(run.vehicles))
-    for (vid, v), col in zip(run.vehicles.items(), cols, strict=True):
+    series = []
+    for vid, v in run.vehicles.items():
         t, p = _decimate(v.t_s, v.pos_enu_m)
-        ax.plot(t, p[:, 2], color=col, lw=1.1, label=f"vehicle {vid}")
+        series.append((vid, t, p[:, 2]))
+    _plot_vehicles_t(ax, series)
     if run.target_t_s.size:
         t, p = _decimate(run.target_t_s, run.target_pos_enu_m)
         ax.plot(t, p[:, 2], "k--", lw=1.0, label="target")
@@ -419,22 +457,21 @@ def _fig_alt(run: RunData, out: Path) -> Path:
     ax.set_title(f"{run.mission}: altitude")
     ax.grid(True, alpha=0.3)
     _legend(ax, len(run.vehicles) + 2)
-    path = out / "altitude.png"
-    fig.savefig(path)
-    return path
+    return fig
 
 
-def _fig_err(run: RunData, out: Path) -> Path:
+def _draw_err(run: RunData) -> Any:
     fig = _new_figure()
     ax = fig.add_subplot()
     _shade_capture(ax, run, label=True)
-    cols = _colors(len(run.vehicles))
-    for (vid, v), col in zip(run.vehicles.items(), cols, strict=True):
+    series = []
+    for vid, v in run.vehicles.items():
         tgt = _target_at(run, v.t_s)
         if tgt is None:
             continue
         t, e = _decimate(v.t_s, np.linalg.norm(v.pos_enu_m - tgt, axis=1))
-        ax.plot(t, e, color=col, lw=1.1, label=f"vehicle {vid}")
+        series.append((vid, t, e))
+    _plot_vehicles_t(ax, series)
     if run.target_t_s.size == 0:
         ax.text(0.5, 0.5, "no target position in the log", ha="center", va="center", transform=ax.transAxes)
     ax.set_xlabel("t [s]")
@@ -442,9 +479,30 @@ def _fig_err(run: RunData, out: Path) -> Path:
     ax.set_title(f"{run.mission}: tracking error (target: {run.target_source})")
     ax.grid(True, alpha=0.3)
     _legend(ax, len(run.vehicles) + 1)
-    path = out / "tracking_error.png"
-    fig.savefig(path)
-    return path
+    return fig
+
+
+_DRAW: dict[str, Callable[[RunData], Any]] = {
+    "xy_trajectories.png": _draw_xy,
+    "ellipsoidal_distance.png": _draw_s,
+    "altitude.png": _draw_alt,
+    "tracking_error.png": _draw_err,
+}
+assert tuple(_DRAW) == FIGURES
+
+
+def draw_figures(run: RunData) -> dict[str, Any]:
+    """Every figure of a run as a matplotlib ``Figure`` (not saved), by file name (``FIGURES`` order)."""
+    return {name: draw(run) for name, draw in _DRAW.items()}
+
+
+def _save(name: str) -> Callable[[RunData, Path], Path]:
+    def step(run: RunData, out: Path) -> Path:
+        path = out / name
+        _DRAW[name](run).savefig(path)
+        return path
+
+    return step
 
 
 # ---------------------------------------------------------------------------------------------
@@ -537,7 +595,7 @@ def make_report(
     out = Path(out_dir) if out_dir is not None else run_path / "report"
     out.mkdir(parents=True, exist_ok=True)
     show = sys.stderr.isatty() if progress is None else progress
-    steps: list[Callable[[RunData, Path], Path]] = [_fig_xy, _fig_s, _fig_alt, _fig_err]
+    steps = [_save(name) for name in FIGURES]
 
     if not show:
         run = load_run(run_path)

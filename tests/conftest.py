@@ -633,3 +633,106 @@ def figure_stats(path: Path) -> FigureStats:
     ink = float(np.count_nonzero(rgb.min(axis=2) < 200)) / (h * w)  # darker than the grey capture band
     distinct = len(np.unique(rgb.reshape(-1, 3)[:: max(1, h * w // 200_000)], axis=0))
     return FigureStats(w, h, ink, distinct, rgb)
+
+
+# ----------------------------------------------------------------- figure checks on the objects
+def vehicle_curves(fig: Any) -> dict[str, list[Any]]:
+    """Every vehicle curve of a report figure (``Line2D`` with gid ``vehicle <id>``), by vehicle id."""
+    out: dict[str, list[Any]] = {}
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            gid = line.get_gid() or ""
+            if gid.startswith("vehicle "):
+                out.setdefault(gid.removeprefix("vehicle "), []).append(line)
+    return out
+
+
+def vehicle_pixels_outside_legends(fig: Any, tol: int = 18) -> list[int]:
+    """Render ``fig`` (Agg) and count, per vehicle colour (VEHICLE_RGB), the pixels of that colour
+    outside every legend box: what the reader sees of each vehicle's curve."""
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    rgb = np.asarray(canvas.buffer_rgba())[..., :3].astype(int)
+    h = rgb.shape[0]
+    keep = np.ones(rgb.shape[:2], dtype=bool)
+    renderer = canvas.get_renderer()
+    for ax in fig.axes:
+        leg = ax.get_legend()
+        if leg is not None:
+            bb = leg.get_window_extent(renderer)
+            keep[max(0, int(h - bb.y1) - 1):int(h - bb.y0) + 2, max(0, int(bb.x0) - 1):int(bb.x1) + 2] = False
+    out = []
+    for col in VEHICLE_RGB:
+        near = np.abs(rgb - np.asarray(col)[None, None, :]).max(axis=2) <= tol
+        out.append(int(np.count_nonzero(near & keep)))
+    return out
+
+
+def check_figures_show_the_flight(run_dir: Path, *, captured: bool) -> dict[str, Any]:
+    """The report's figures of a real run plot each vehicle's data of that run, read here
+    independently from its ``flight.mcap`` (not through swarmgcs.report): one curve per vehicle
+    in every figure, in its own colour, with exactly the logged telemetry (x–y path up to the end
+    of the capture; z(t); ‖x_i − x_T‖ and s against /target/truth). ``captured``: the run ended
+    its capture normally, so the curves also show the capture's physics (on the ring at the end,
+    at the target's altitude). Returns the figures (by file name)."""
+    import numpy as np
+
+    from swarmgcs.flightlog import read_flightlog
+    from swarmgcs.report import FIGURES, draw_figures, load_run
+
+    log = read_flightlog(run_dir / "flight.mcap",
+                         topics=lambda t: t in ("/run/meta", "/events", "/target/truth") or t.endswith("/telemetry"))
+    (t0, meta), = log["/run/meta"][:1]
+    P, c, dim = np.asarray(meta["P"], dtype=float), float(meta["c"]), int(meta["dim"])
+    vids = [str(v) for v in meta["vehicles"]]
+    events = log.get("/events", [])
+    t_start = next((t - t0 for t, e in events if e.get("kind") == "capture_started"), None)
+    t_over = next((t - t0 for t, e in events if e.get("kind") == "capture_over"), None)
+    tgt = sorted(log["/target/truth"], key=lambda r: r[0])
+    tgt_t = np.array([r[0] for r in tgt]) - t0
+    tgt_p = np.array([r[1]["pos_enu_m"] for r in tgt], dtype=float)
+    figs = draw_figures(load_run(run_dir))
+    assert list(figs) == list(FIGURES)
+    curves = {name: vehicle_curves(fig) for name, fig in figs.items()}
+    for name, by_vid in curves.items():
+        assert sorted(by_vid) == sorted(vids), (name, sorted(by_vid))
+        colours = {by_vid[v][0].get_color() for v in vids}
+        assert len(colours) == len(vids), (name, colours)  # one colour per vehicle
+    for vid in vids:
+        tel = sorted(log[f"/vehicle/{vid}/telemetry"], key=lambda r: r[0])
+        t = np.array([r[0] for r in tel]) - t0
+        pos = np.array([r[1]["pos_enu_m"] for r in tel], dtype=float)
+        assert 100 < t.size <= 20_000, (vid, t.size)  # drawn undecimated: compared sample by sample
+        tgt_at = np.column_stack([np.interp(t, tgt_t, tgt_p[:, k]) for k in range(3)])
+        # x–y path: the telemetry up to the end of the capture
+        (xy,) = curves["xy_trajectories.png"][vid]
+        upto = t <= t_over if t_over is not None else np.ones(t.size, dtype=bool)
+        np.testing.assert_array_equal(xy.get_xdata(), pos[upto, 0], err_msg=f"xy x of {vid}")
+        np.testing.assert_array_equal(xy.get_ydata(), pos[upto, 1], err_msg=f"xy y of {vid}")
+        # z(t)
+        (alt,) = curves["altitude.png"][vid]
+        np.testing.assert_array_equal(alt.get_xdata(), t, err_msg=f"altitude t of {vid}")
+        np.testing.assert_array_equal(alt.get_ydata(), pos[:, 2], err_msg=f"altitude z of {vid}")
+        # tracking error against the target's truth
+        (err,) = curves["tracking_error.png"][vid]
+        np.testing.assert_array_equal(err.get_xdata(), t)
+        np.testing.assert_allclose(err.get_ydata(), np.linalg.norm(pos - tgt_at, axis=1), rtol=1e-9, atol=1e-9)
+        # s(t) on ground truth, in every panel (the zoom panel too)
+        z = (pos - tgt_at)[:, :dim]
+        s = np.einsum("ni,ij,nj->n", z, P, z)
+        for line in curves["ellipsoidal_distance.png"][vid]:
+            np.testing.assert_array_equal(line.get_xdata(), t)
+            np.testing.assert_allclose(line.get_ydata(), s, rtol=1e-9, atol=1e-12)
+        if captured:
+            assert t_start is not None and t_over is not None, "no capture_started / capture_over event"
+            phase = (t >= t_start) & (t <= t_over)
+            assert phase.sum() > 50, (vid, int(phase.sum()))
+            # at the end of the capture: on the ring (1 < s <= c²) at the target's altitude
+            assert 1.0 < s[phase][-1] <= c**2, (vid, float(s[phase][-1]))
+            if dim == 2:  # planar capture: the ring holds the target's altitude
+                dz = pos[phase, 2] - tgt_at[phase, 2]
+                assert abs(float(np.median(dz))) < 0.5, (vid, float(np.median(dz)))
+    return figs

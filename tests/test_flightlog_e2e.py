@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from conftest import (
     N_VEHICLES,
-    VEHICLE_RGB,
     RecordedFlight,
+    check_figures_show_the_flight,
     figure_stats,
 )
 from gcs_e2e_util import SWARMGCS
@@ -78,7 +78,8 @@ def test_report_reads_the_log_of_a_sigkilled_run(killed_flight: RecordedFlight, 
     for name in FIGURES:
         st = figure_stats(out / name)
         assert st.width >= 600 and st.height >= 400 and st.ink_fraction > 0.012 and st.distinct_colours > 30, name
-        for vid, rgb in enumerate(VEHICLE_RGB):  # every vehicle is drawn (legend swatches alone are ~50 px)
-            assert st.pixels_of(rgb) > 80, (name, vid, st.pixels_of(rgb))
+    # every vehicle is drawn, with its logged data up to the kill (on the figure objects: whether
+    # curves cover each other on the pixels depends on the flight)
+    check_figures_show_the_flight(killed_flight.run_dir, captured=False)
     txt = (out / "report.txt").read_text()
     assert "TRUNCATED" in txt and "summary.json: absent" in txt and "target: /target/truth" in txt

@@ -1,4 +1,5 @@
-"""swarmgcs.report on a synthetic run: every figure exists and is not blank."""
+"""swarmgcs.report on a synthetic run: every figure exists and is not blank, and every vehicle's
+curve stays visible when the vehicles' curves lie exactly on top of each other."""
 
 from __future__ import annotations
 
@@ -7,16 +8,19 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import VEHICLE_RGB, vehicle_curves, vehicle_pixels_outside_legends
 from matplotlib.image import imread
 
 from swarmgcs.flightlog import FlightLog, write_summary_json
-from swarmgcs.report import FIGURES, ReportError, load_run, make_report
+from swarmgcs.report import FIGURES, ReportError, draw_figures, load_run, make_report
 
 P3 = np.diag([1 / 16, 1 / 9, 1 / 4])
 
 
-def _synth_run(run: Path, *, dim: int = 3, n: int = 4, duration_s: float = 20.0, close: bool = True) -> None:
-    """n vehicles spiralling from far away onto the ring s ≈ 1.3 around a target moving in x."""
+def _synth_run(run: Path, *, dim: int = 3, n: int = 4, duration_s: float = 20.0, close: bool = True,
+               identical: bool = False) -> None:
+    """n vehicles spiralling from far away onto the ring s ≈ 1.3 around a target moving in x
+    (``identical``: every vehicle flies vehicle 0's path, so all their curves coincide)."""
     P = P3 if dim == 3 else P3[:2, :2]
     rate = 25.0
     log = FlightLog(run / "flight.mcap").open()
@@ -27,8 +31,9 @@ def _synth_run(run: Path, *, dim: int = 3, n: int = 4, duration_s: float = 20.0,
         tgt = np.array([0.5 * t, 0.2 * t, 10.0])
         log.write("/target/truth", 100.0 + t, {"pos_enu_m": tgt, "vel_enu_m_s": [0.5, 0.2, 0.0]})
         for i in range(n):
-            level = 1.2 + 0.08 * i + 8.0 * math.exp(-t / (2.0 + i))
-            th = 2 * np.pi * i / n + 0.1 * t
+            j = 0 if identical else i
+            level = 1.2 + 0.08 * j + 8.0 * math.exp(-t / (2.0 + j))
+            th = 2 * np.pi * j / n + 0.1 * t
             z = np.array([ax[0] * np.cos(th), ax[1] * np.sin(th), 0.0]) * math.sqrt(level)
             alt = 10.0 * (1.0 - math.exp(-t / 2.0))
             pos = tgt + z + np.array([0.0, 0.0, alt - 10.0])
@@ -94,3 +99,40 @@ def test_report_errors_are_clear(tmp_path: Path) -> None:
         log.write("/vehicle/0/telemetry", 1.0, {"pos_enu_m": [0, 0, 0], "vel_enu_m_s": [0, 0, 0]})
     with pytest.raises(ReportError, match=r"no /run/meta"):
         make_report(tmp_path, progress=False)
+
+
+def test_every_vehicle_stays_visible_when_all_curves_coincide(tmp_path: Path) -> None:
+    """The worst case of the time plots: four vehicles on exactly the same path (the same altitude,
+    distance and s at every instant), each curve drawn over the previous ones. Every vehicle's
+    colour must still be seen well beyond its legend entry (its staggered markers), in every
+    figure where the curves coincide, and each curve keeps its own marker shape."""
+    run = tmp_path / "run"
+    _synth_run(run, identical=True)
+    figs = draw_figures(load_run(run))
+    for name in ("ellipsoidal_distance.png", "altitude.png", "tracking_error.png"):
+        fig = figs[name]
+        curves = vehicle_curves(fig)
+        assert sorted(curves) == ["0", "1", "2", "3"], name
+        first = [curves[v][0] for v in ("0", "1", "2", "3")]
+        ys = [np.asarray(line.get_ydata()) for line in first]
+        assert all(np.array_equal(ys[0], y) for y in ys), f"{name}: the curves should coincide in this test"
+        assert len({line.get_marker() for line in first}) == 4, name  # a shape per vehicle
+        marks = [set(line.get_markevery()) for line in first]
+        assert all(len(m) >= 6 for m in marks) and not set.intersection(*marks), (name, marks)
+        px = vehicle_pixels_outside_legends(fig)
+        # a marker is ~7 px across: > 100 px means several of them show, a line alone (hidden) shows 0
+        assert all(n > 100 for n in px), f"{name}: vehicle colours outside the legend on {px} px ({VEHICLE_RGB})"
+
+
+def test_curves_carry_the_runs_data(tmp_path: Path) -> None:
+    """Each vehicle's curve is its own logged data (z(t) here), in its own colour."""
+    run = tmp_path / "run"
+    _synth_run(run, n=3)
+    data = load_run(run)
+    alt = vehicle_curves(draw_figures(data)["altitude.png"])
+    assert sorted(alt) == ["0", "1", "2"]
+    for vid, (line,) in alt.items():
+        v = data.vehicles[vid]
+        np.testing.assert_array_equal(line.get_xdata(), v.t_s)
+        np.testing.assert_array_equal(line.get_ydata(), v.pos_enu_m[:, 2])
+    assert len({lines[0].get_color() for lines in alt.values()}) == 3

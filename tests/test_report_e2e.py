@@ -1,10 +1,16 @@
 """``swarmgcs report`` on a real quickstart run (session fixture ``quickstart_flight``) draws every
 figure of issue 7 / DESIGN §10 with non-trivial content (acceptance 3).
 
-"Non-trivial" is checked on the pixels: the image is not blank, every vehicle's colour is drawn
-well beyond its legend swatch, and the reference curves are there in the report's colours —
-distancing (red), balance (blue) and containment (green) ellipses in the x–y plot; the lines
-s = 1 (red) and s = c² (green) in the s(t) plot.
+"Non-trivial" is checked on the figure objects and on the pixels:
+
+- every figure has one curve per vehicle holding exactly that vehicle's logged data, read here
+  independently from flight.mcap, and showing the capture (on the ring at its end, at the target's
+  altitude): tests/conftest.py::check_figures_show_the_flight. Whether one vehicle's curve lies
+  under another's depends on the flight, so it is not judged on this run's pixels; that every curve
+  stays visible when they coincide is tests/test_report.py's deterministic worst case;
+- the PNGs are not blank, and the reference curves, drawn over the vehicles', are there in the
+  report's colours — distancing (red), balance (blue) and containment (green) ellipses in the x–y
+  plot; the lines s = 1 (red) and s = c² (green) in the s(t) plot.
 """
 
 from __future__ import annotations
@@ -18,9 +24,9 @@ from conftest import (
     GREEN_RGB,
     N_VEHICLES,
     RED_RGB,
-    VEHICLE_RGB,
     FigureStats,
     RecordedFlight,
+    check_figures_show_the_flight,
     figure_stats,
 )
 from gcs_e2e_util import SWARMGCS
@@ -45,10 +51,12 @@ def report_dir(quickstart_flight: RecordedFlight, tmp_path_factory: pytest.TempP
 def _check_common(st: FigureStats, name: str) -> None:
     assert st.width >= 700 and st.height >= 500, (name, st.width, st.height)
     assert st.ink_fraction > 0.015 and st.distinct_colours > 50, (name, st.ink_fraction, st.distinct_colours)
-    px = [st.pixels_of(rgb) for rgb in VEHICLE_RGB]
-    # each vehicle beyond its legend swatch (in altitude(t) the curves cover each other at 5 m)
-    assert all(n > 2 * LEGEND_SWATCH_PX for n in px), f"{name}: vehicle colours on {px} px"
-    assert sum(px) > 1500, f"{name}: vehicle colours on {px} px"
+
+
+@pytest.mark.timeout(240)
+def test_every_figure_plots_each_vehicles_logged_flight(quickstart_flight: RecordedFlight) -> None:
+    figs = check_figures_show_the_flight(quickstart_flight.run_dir, captured=True)
+    assert len(figs) == 4
 
 
 @pytest.mark.timeout(240)
