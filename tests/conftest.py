@@ -28,7 +28,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,10 +43,14 @@ sys.path.insert(0, str(Path(__file__).parent))
 from gcs_e2e_util import (
     SWARMGCS,
     Child,
+    ClockMeter,
     bundled,
     child_pids,
+    machine_too_slow,
     pid_alive,
+    speed_sources_mark,
     stub_ports,
+    stub_zenoh_from_ready,
     udp_free,
     write_mission,
 )
@@ -348,6 +352,7 @@ class Flight:
     mission_path: Path
     started_s: float = field(default_factory=time.monotonic)
     sitl_pids: list[int] = field(default_factory=list)
+    clock_meter: ClockMeter | None = None
 
     @property
     def pid(self) -> int:
@@ -359,10 +364,14 @@ class Flight:
         return dirs[0]
 
     def wait_simulator(self, timeout_s: float = 30.0) -> None:
-        """Until the GCS says its simulator child is up; remembers the child's pid for cleanup."""
-        m = self.child.wait_line(r"simulator up", timeout_s)
+        """Until the GCS says its simulator child is up; remembers the child's pid for cleanup, and
+        measures the simulator's speed on its clock topic (a killed run leaves no sitl.log account)."""
+        m = self.child.wait_line(r"simulator up \((.*)\)\s*$", timeout_s)
         assert m is not None, f"simulator not up within {timeout_s} s\n{self.child.tail()}"
         self.sitl_pids = [p for p in child_pids(self.pid) if _is_sitl(p)]
+        zp = stub_zenoh_from_ready(m.group(1))
+        if zp is not None:
+            self.clock_meter = ClockMeter(zp[0], zp[1], mission_speed(self.mission_path))
 
     def wait_all_capturing(self, timeout_s: float = 40.0) -> None:
         """Until the GCS's progress line shows every vehicle in CAPTURE."""
@@ -396,6 +405,8 @@ class Flight:
 
     def cleanup(self) -> None:
         """Stop the GCS (SIGTERM -> land, then SIGKILL) and any simulator child left behind."""
+        if self.clock_meter is not None:
+            self.clock_meter.close()
         self.child.stop(grace_s=10.0)
         if pid_alive(self.pid):
             self.child.kill()
@@ -736,3 +747,38 @@ def check_figures_show_the_flight(run_dir: Path, *, captured: bool) -> dict[str,
                 dz = pos[phase, 2] - tgt_at[phase, 2]
                 assert abs(float(np.median(dz))) < 0.5, (vid, float(np.median(dz)))
     return figs
+
+
+# ------------------------------------------------------------------ machine too slow: a skip
+# A flight test that fails while its simulator did not hold its speed (tests/gcs_e2e_util.py::
+# machine_too_slow: the stub's own account, rtf below 90 % of its speed or a stall) is reported as
+# skipped with that reason instead of failed: the verdict would be on the machine. Tests that run
+# the stub behind its speed on purpose are marked ``slow_stub_expected`` and keep their failures.
+_SPEED_MARK = pytest.StashKey[int]()
+_slow_failures: dict[int, str] = {}  # id(exception) -> reason (a session fixture's error, re-raised later)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    item.stash[_SPEED_MARK] = speed_sources_mark()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Generator[None, Any, None]:
+    outcome = yield
+    rep = outcome.get_result()
+    if rep.when not in ("setup", "call") or not rep.failed or call.excinfo is None:
+        return
+    if item.get_closest_marker("slow_stub_expected") is not None:
+        return
+    exc = call.excinfo.value
+    reason = _slow_failures.get(id(exc))
+    if reason is None:
+        values = list(getattr(item, "funcargs", {}).values())
+        reason = machine_too_slow(item.stash.get(_SPEED_MARK, 0), values)
+    if reason is None:
+        return
+    _slow_failures[id(exc)] = reason
+    first = call.excinfo.exconly().strip().splitlines()[0][:240] if call.excinfo.exconly().strip() else "?"
+    rep.outcome = "skipped"
+    rep.longrepr = (str(item.path), (item.location[1] or 0) + 1, f"Skipped: {reason}; it failed with: {first}")

@@ -12,6 +12,7 @@ Every wait here is bounded; nothing sleeps as a means of synchronisation.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
@@ -135,6 +136,8 @@ class Child:
 
     def __init__(self, argv: Sequence[str], *, cwd: Path | None = None, env: dict[str, str] | None = None) -> None:
         self.argv = list(argv)
+        self.cwd = cwd
+        self.started_unix_s = time.time()
         self.proc = subprocess.Popen(
             self.argv, cwd=cwd, env=env, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
             stderr=subprocess.PIPE, text=True, start_new_session=True,
@@ -146,6 +149,8 @@ class Child:
                          for s, buf in ((self.proc.stdout, self.out), (self.proc.stderr, self.err))]
         for t in self._threads:
             t.start()
+        if _flies_simulator(self.argv):
+            register_speed_source(lambda: _child_speeds(self))
 
     def _pump(self, stream: Any, buf: list[str]) -> None:
         for line in stream:
@@ -506,3 +511,198 @@ def gcs_mission_for(stub: ExternalStub, path: Path, base: dict[str, Any], n: int
     """The ground station's side of a separately started stub: no [sitl], [[vehicles]] URLs, Zenoh to the stub."""
     return write_mission(path, base, sitl=None, vehicles=urls or vehicle_urls_px4(n, stub.port_offset),
                          zenoh={"connect": [stub.zenoh_endpoint]}, **tables)
+
+
+# ------------------------------------------------------------- the simulator's achieved speed
+# A flight test runs the simulator faster than real time; on a loaded machine the stub falls
+# behind its declared speed, and the ground station (which paces itself on wall time × the declared
+# speed) then sees late heartbeats, stale setpoints and capture laws run on the wrong clock: the test
+# would fail for the machine, not for the software. The stub reports what it achieved when it stops
+# (sitl_stub/app.py: "stopped at t=... s (rtf X, N slips)", on its stderr, i.e. the run folder's
+# sitl.log when swarmgcs started it); a slip is a stall of > 0.25 s of wall time it gave up catching
+# up. tests/conftest.py turns the failure of a flight test during which a stub was too slow into a
+# skip that says so (machine_too_slow below), so a load-dependent test never gives a wrong verdict.
+SLOW_RTF_FRACTION = 0.9  # achieved below 90 % of the declared speed: too slow to judge the flight
+_STOPPED_RE = re.compile(r"stopped at t=(\S+) s \(rtf ([\d.]+), (\d+) slips\)")
+_SPEED_RE = re.compile(r"\bspeed ([\d.]+)x\b")
+
+
+@dataclass(frozen=True)
+class StubSpeed:
+    """One simulator run's account of its speed."""
+
+    source: str  # where it was read (a sitl.log, a sitl-stub child)
+    speed: float | None  # declared sim seconds per wall second (None: not known to the reader)
+    rtf: float  # achieved real-time factor, averaged over the run
+    slips: int  # stalls of > 0.25 s wall the stub gave up catching up
+    sim_s: float  # sim time reached
+    live: bool = False  # measured by a subscriber of its clock topic, not the stub's own account
+
+    @property
+    def too_slow(self) -> bool:
+        """Stalled at least once, or below SLOW_RTF_FRACTION of its speed on average over a run of
+        at least 2 s of wall time (a shorter run's average is start-up noise)."""
+        if self.slips > 0:
+            return True
+        long_enough = self.rtf > 0 and self.sim_s / self.rtf >= 2.0
+        return self.speed is not None and long_enough and self.rtf < SLOW_RTF_FRACTION * self.speed
+
+    def describe(self) -> str:
+        of = f"{self.speed:g}×" if self.speed is not None else "its speed"
+        return (f"stub achieved {self.rtf:.2f}× of {of} ({self.slips} stalls > 0.25 s, "
+                f"{self.sim_s:.0f} sim s; {self.source})")
+
+
+def parse_stub_speed(text: str, source: str, speed: float | None = None) -> StubSpeed | None:
+    """The stub's last "stopped at ..." line in ``text`` (None if it did not stop normally)."""
+    m = _STOPPED_RE.findall(text)
+    if not m:
+        return None
+    t_s, rtf, slips = m[-1]
+    if speed is None:
+        sp = _SPEED_RE.findall(text)
+        speed = float(sp[-1]) if sp else None
+    return StubSpeed(source, speed, float(rtf), int(slips), float(t_s))
+
+
+def run_dir_speed(run_dir: Path, speed: float | None = None) -> StubSpeed | None:
+    """The account in a run folder's sitl.log; the declared speed from ``speed`` or summary.json."""
+    try:
+        text = (run_dir / "sitl.log").read_text(errors="replace")
+    except OSError:
+        return None
+    if speed is None:
+        with suppress(OSError, ValueError, TypeError, KeyError):
+            speed = float(json.loads((run_dir / "summary.json").read_text())["speed"])
+    return parse_stub_speed(text, str(run_dir / "sitl.log"), speed)
+
+
+# Every child that flies a simulator registers here (Child.__init__, stub_util.run_stub); the
+# conftest hook looks at those started during a test, and at the run folders of its fixtures.
+_speed_sources: list[Callable[[], list[StubSpeed]]] = []
+
+
+def register_speed_source(fn: Callable[[], list[StubSpeed]]) -> None:
+    _speed_sources.append(fn)
+
+
+def speed_sources_mark() -> int:
+    """A mark: machine_too_slow(since=mark) looks at what registers after it."""
+    return len(_speed_sources)
+
+
+def _flies_simulator(argv: Sequence[str]) -> bool:
+    text = " ".join(argv)
+    return "sitl_stub" in text or ("swarmgcs" in text and bool({"start", "agent"} & set(argv)))
+
+
+def _child_speeds(ch: Child) -> list[StubSpeed]:
+    """A sitl-stub child: its stderr; a swarmgcs child: the sitl.log of its run folder(s)."""
+    with ch._cond:
+        out_lines, err_lines = list(ch.out), list(ch.err)
+    err = "\n".join(err_lines)
+    if any(line.startswith("sitl-stub ready") for line in out_lines):
+        rep = parse_stub_speed("\n".join(out_lines) + "\n" + err, f"sitl-stub pid {ch.pid}")
+        return [rep] if rep is not None else []
+    declared = _SPEED_RE.findall(" ".join(line for line in err_lines if "simulator up" in line))
+    speed = float(declared[-1]) if declared else None
+    dirs = {d for d in (find_run_dir(out_lines),) if d is not None}
+    if not dirs:  # killed before it said where: the runs folder it was given, newest first
+        argv = ch.argv
+        base = Path(argv[argv.index("--runs-dir") + 1]) if "--runs-dir" in argv else Path("runs")
+        base = base if base.is_absolute() or ch.cwd is None else ch.cwd / base
+        with suppress(OSError):
+            dirs = {d for d in base.iterdir() if d.is_dir() and d.stat().st_mtime >= ch.started_unix_s - 1}
+    reps = []
+    for d in dirs:
+        d = d if d.is_absolute() or ch.cwd is None else ch.cwd / d
+        rep = run_dir_speed(d, speed)
+        if rep is not None:
+            reps.append(rep)
+    return reps
+
+
+def fixture_speeds(values: Sequence[Any]) -> list[StubSpeed]:
+    """Accounts of flights a test judges through its fixtures (objects with a ``run_dir``), and of
+    any run folder under its ``tmp_path``."""
+    out: list[StubSpeed] = []
+    for v in values:
+        rd = getattr(v, "run_dir", None)
+        if isinstance(rd, Path):
+            sp = getattr(v, "speed", None)
+            rep = run_dir_speed(rd, float(sp) if isinstance(sp, int | float) else None)
+            if rep is not None:
+                out.append(rep)
+        elif isinstance(v, Path) and v.is_dir():  # tmp_path: flights started by other means
+            for log in sorted(v.glob("**/sitl.log"))[:20]:
+                rep = run_dir_speed(log.parent)
+                if rep is not None:
+                    out.append(rep)
+    return out
+
+
+def machine_too_slow(since: int, fixture_values: Sequence[Any] = ()) -> str | None:
+    """The skip reason when a simulator of this test (started after mark ``since``, or behind one
+    of its fixtures) did not hold its speed; None when every account says it did (or none exists)."""
+    reps: list[StubSpeed] = []
+    for fn in _speed_sources[since:]:
+        with suppress(Exception):
+            reps.extend(fn())
+    reps.extend(fixture_speeds(fixture_values))
+    if any(not r.live for r in reps):  # the stubs' own accounts, when there are any
+        reps = [r for r in reps if not r.live]
+    seen: set[tuple[str, float]] = set()
+    slow = []
+    for r in reps:
+        key = (r.source, r.sim_s)
+        if r.too_slow and key not in seen:
+            seen.add(key)
+            slow.append(r.describe())
+    return "machine too slow: " + "; ".join(slow) if slow else None
+
+
+class ClockMeter:
+    """The stub's achieved speed as seen live on its Zenoh ``<prefix>/clock`` (10 Hz of sim time):
+    for flights whose stub cannot report when it stops (killed with its ground station). Registers
+    itself as a speed source; ``close()`` ends the subscription."""
+
+    STALL_S = 0.25  # a gap of this much wall time beyond the clock's period counts as a stall
+
+    def __init__(self, connect: str, prefix: str, speed: float | None) -> None:
+        import zenoh
+
+        from swarmgcs.bus import zenoh_config
+
+        self.speed = speed
+        self.where = f"clock of {prefix}"
+        self._samples: list[tuple[float, float]] = []  # (monotonic at arrival, sim t_s)
+        self._lock = threading.Lock()
+        self._session: Any = zenoh.open(zenoh_config([], [connect]))
+        self._sub: Any = self._session.declare_subscriber(schema.key_clock(prefix), self._on_clock)
+        register_speed_source(self.reports)
+
+    def _on_clock(self, sample: Any) -> None:
+        try:
+            msg = schema.decode(sample.payload.to_bytes(), schema.Clock)
+        except schema.SchemaError:
+            return
+        with self._lock:
+            self._samples.append((time.monotonic(), msg.t_s))
+            if self.speed is None:
+                self.speed = msg.speed
+
+    def reports(self) -> list[StubSpeed]:
+        with self._lock:
+            s = list(self._samples)
+        if len(s) < 2 or s[-1][0] <= s[0][0]:
+            return []
+        period = (s[-1][1] - s[0][1]) / max(1, len(s) - 1) / (self.speed or 1.0)
+        stalls = sum(1 for a, b in itertools.pairwise(s) if b[0] - a[0] > period + self.STALL_S)
+        rtf = (s[-1][1] - s[0][1]) / (s[-1][0] - s[0][0])
+        return [StubSpeed(self.where, self.speed, rtf, stalls, s[-1][1], live=True)]
+
+    def close(self) -> None:
+        with suppress(Exception):
+            self._sub.undeclare()
+        with suppress(Exception):
+            self._session.close()

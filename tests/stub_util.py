@@ -19,6 +19,7 @@ from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 
+from gcs_e2e_util import parse_stub_speed, register_speed_source
 from pymavlink.dialects.v20 import common as mavlink2
 
 NAN = math.nan
@@ -78,7 +79,9 @@ def run_stub(args: Sequence[str], *, n_vehicles: int, ready_timeout_s: float = 2
              port_offset: int | None = None) -> Iterator[StubProcess]:
     """Start ``python -m sitl_stub.cli ARGS --port-offset K``; yield once the ready line is printed."""
     k = free_port_offset(n_vehicles) if port_offset is None else port_offset
-    cmd = [sys.executable, "-m", "sitl_stub.cli", *args, "--port-offset", str(k)]
+    # INFO: the stub then reports the speed it achieved when it stops (the "machine too slow" check)
+    level = [] if "--log-level" in args else ["--log-level", "INFO"]
+    cmd = [sys.executable, "-m", "sitl_stub.cli", *args, *level, "--port-offset", str(k)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     stderr_lines: list[str] = []
 
@@ -97,6 +100,9 @@ def run_stub(args: Sequence[str], *, n_vehicles: int, ready_timeout_s: float = 2
     t = threading.Thread(target=read_ready, daemon=True)
     t.start()
     t.join(ready_timeout_s)
+    # its account of the speed it achieved, for the "machine too slow" check (tests/gcs_e2e_util.py)
+    register_speed_source(lambda: [r for r in [parse_stub_speed("".join(line_box) + "".join(stderr_lines),
+                                                                f"sitl-stub pid {proc.pid}")] if r is not None])
     try:
         if not line_box or not line_box[0].startswith("sitl-stub ready"):
             raise RuntimeError(f"stub did not get ready: {line_box!r}; stderr: {''.join(stderr_lines)[-2000:]}")

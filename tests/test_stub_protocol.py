@@ -594,6 +594,7 @@ def test_offboard_rules_and_offboard_loss_failsafe(stub: tuple[StubProcess, list
 
 
 # ------------------------------------------------------------------------------------------ a stub behind
+@pytest.mark.slow_stub_expected
 def test_commands_answered_while_behind_and_streamed_at() -> None:
     """A stub that cannot keep its speed (it steps the world in catch-up batches) still reads every
     datagram that is queued: with each vehicle streamed setpoints at 300 Hz (a ground station at
