@@ -282,14 +282,12 @@ def topic_json(topic: str, pred: Callable[[Any], bool] = lambda body: True) -> C
 
 
 # ------------------------------------------------------------------------------------ flights
-# Simulator speed factor of every e2e flight. Real time by default: at 2x on a VM shared with other
-# simulator runs, (1) the ground station's MAVLink ACK timeout, scaled down with the speed
-# (swarmgcs/mission.py VehicleMission._policy: 0.25 s per try at 2x), expires before a starved
-# stub answers, and arm / takeoff / land / hold fail; (2) the ground station's sim clock is wall
-# time x speed, so a stub slowed below that speed (rtf 1.1-1.6 seen at 2x) makes heartbeats look
-# old (LOST) and the capture law run on the wrong clock. SWARMGCS_E2E_SPEED=2 halves the suite's
-# time on an idle machine.
-SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "1.0"))
+# Simulator speed factor of the flights flown here (SWARMGCS_E2E_SPEED overrides). The ground
+# station's MAVLink command timeouts are wall time (0.5 s per try, swarmgcs/mission.py) whatever the
+# speed; its sim clock is wall time x speed, so a stub slowed below that speed by a loaded machine
+# makes heartbeats look old and the capture law run on the wrong clock: such a run is reported as a
+# skip ("machine too slow", the hook at the end of this file), not judged.
+SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
 # The complete flights (whose outcome is compared: broker up vs broker lost) end with a hold
 # instead of a landing, after a 5 s settle hold, to be short.
 COMPLETE_TABLES: dict[str, dict[str, Any]] = {"control": {"settle_hold_s": 5.0, "end_action": "hold"}}
@@ -472,6 +470,7 @@ class RecordedFlight:
     kill_to_offline_s: float | None = None
     retained_after_kill: Rx | None = None  # the status a subscriber joining after the kill gets
     states_before_kill: dict[int, dict[str, Any]] = field(default_factory=dict)  # latest state per vehicle
+    clock_meter: ClockMeter | None = None  # the simulator's speed as measured live (machine_too_slow)
 
     def topic(self, rel: str) -> str:
         assert self.prefix is not None
@@ -509,6 +508,7 @@ def _fly_recorded(
         with flying(mission, tmp / "runs") as fl:
             fl.wait_simulator()
             out = RecordedFlight(fl.runs_dir, None, None, [], mission_speed(mission), mission, prefix)
+            out.clock_meter = fl.clock_meter
             if rec is not None and prefix is not None:
                 started = rec.wait_for(_capture_started(prefix), 60.0)
                 assert started is not None, f"no capture_started event within 60 s\n{fl.child.tail()}"
@@ -560,7 +560,7 @@ def _fly_recorded(
 
 @pytest.fixture(scope="session")
 def quickstart_flight(tmp_path_factory: pytest.TempPathFactory) -> RecordedFlight:
-    """A complete quickstart flight in real time (MQTT on when mosquitto is installed), recorded
+    """A complete quickstart flight at ``SPEED`` (MQTT on when mosquitto is installed), recorded
     from outside. Mid-capture, a late subscriber reads the retained status and the operator sends
     BAD_COMMANDS.
     """
@@ -575,7 +575,13 @@ def quickstart_flight(tmp_path_factory: pytest.TempPathFactory) -> RecordedFligh
         b.stop()
 
 
-KILL_AFTER_CAPTURE_S = 3.0  # wall seconds of capture before the SIGKILL
+# The killed flight flies in real time: its log must cover up to 2 s of run clock before the kill,
+# and the log's crash safety works on the wall clock (a flush every 0.25 s): as for a real crash.
+KILLED_SPEED = 1.0
+KILL_AFTER_CAPTURE_S = 6.0 / KILLED_SPEED  # wall seconds of capture before the SIGKILL (6 sim seconds: mid-capture)
+
+
+_KILLED_TABLES: dict[str, dict[str, Any]] = {"sitl": {"speed": KILLED_SPEED}}
 
 
 @pytest.fixture(scope="session")
@@ -583,11 +589,13 @@ def killed_flight(tmp_path_factory: pytest.TempPathFactory) -> RecordedFlight:
     """A quickstart flight whose ground station is SIGKILLed a few seconds into the capture."""
     tmp = tmp_path_factory.mktemp("killed-flight")
     if not HAVE_MOSQUITTO:
-        return _fly_recorded(tmp, None, kill_after_capture_s=KILL_AFTER_CAPTURE_S, send_bad_commands=False, tables={})
+        return _fly_recorded(tmp, None, kill_after_capture_s=KILL_AFTER_CAPTURE_S, send_bad_commands=False,
+                             tables=_KILLED_TABLES)
     b = Broker(tmp / "broker")
     b.start()
     try:
-        return _fly_recorded(tmp, b, kill_after_capture_s=KILL_AFTER_CAPTURE_S, send_bad_commands=False, tables={})
+        return _fly_recorded(tmp, b, kill_after_capture_s=KILL_AFTER_CAPTURE_S, send_bad_commands=False,
+                             tables=_KILLED_TABLES)
     finally:
         b.stop()
 

@@ -627,6 +627,9 @@ def fixture_speeds(values: Sequence[Any]) -> list[StubSpeed]:
     any run folder under its ``tmp_path``."""
     out: list[StubSpeed] = []
     for v in values:
+        meter = getattr(v, "clock_meter", None)
+        if isinstance(meter, ClockMeter):
+            out.extend(meter.reports())
         rd = getattr(v, "run_dir", None)
         if isinstance(rd, Path):
             sp = getattr(v, "speed", None)

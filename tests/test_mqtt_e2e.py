@@ -1,7 +1,7 @@
 """MQTT telemetry and operator commands during real ``swarmgcs start`` flights (DESIGN §8, issue 7).
 
-Every flight is the quickstart mission (4 simulated F450s, its own MAVLink port offset, real time
-unless SWARMGCS_E2E_SPEED says otherwise: see tests/conftest.py)
+Every flight is the quickstart mission (4 simulated F450s, its own MAVLink port offset, at
+tests/conftest.py::SPEED, 3x unless SWARMGCS_E2E_SPEED says otherwise)
 with ``[mqtt]`` pointing at a mosquitto started by the fixtures (loopback, password file). A
 subscriber (tests/conftest.py::MqttRecorder) connected before the ground station records every
 message; the assertions are on what it received and on what the run left (summary.json,
