@@ -19,12 +19,13 @@ Scenarios: the quickstart (no argument, from an empty working directory, i.e. th
 in the installed package, at the speed it ships with); the paper's MRS scenario (paper §IV-B:
 5 × 2.5 kg, target at 2 m/s in x and y, altitude 10 m) in both setpoint modes; the static target
 with 6 vehicles (paper §IV-C scenario 1). The bundled missions get a test-local ``[sitl]`` (speed
-``SWARMGCS_E2E_SPEED``, default 2, and a port offset of their own) and ``[control]`` overrides;
+``SWARMGCS_E2E_SPEED``, default 3, and a port offset of their own) and ``[control]`` overrides;
 their ``[capture]`` is never touched.
 
 A simulator that cannot keep its nominal speed on a busy machine (the stub slips instead of
-bursting) distorts the flight, so every failure message quotes the stub's measured real-time
-factor (``sitl.log``): judge a failure with ``rtf`` well below ``[sitl] speed`` with that in mind.
+bursting) distorts the flight: every failure message quotes the stub's measured real-time factor
+(``sitl.log``), and a failure while the stub was too slow is reported as a "machine too slow" skip
+(tests/conftest.py, tests/gcs_e2e_util.py::machine_too_slow).
 """
 
 from __future__ import annotations
@@ -51,9 +52,9 @@ from gcs_e2e_util import (
 
 pytestmark = [pytest.mark.e2e, pytest.mark.network]
 
-SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "2"))
+SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
 SETTLE_HOLD_S = 10.0  # sim seconds every vehicle must stay contained before the capture counts
-FLIGHT_TIMEOUT_S = 240.0  # wall; a flight takes ~40 s at 2x
+FLIGHT_TIMEOUT_S = 240.0  # wall; a flight takes ~30 s at 3x
 ALT_TOLERANCE_M = 1.0  # planar capture: |z_i - z_T| once settled (PX4 holds z within ~0.45 m, PX4_FACTS §7.12)
 
 

@@ -10,8 +10,8 @@ never reads ``target/truth`` for control (its monitor and estimate audit do).
 Judged like tests/test_e2e.py, on the stub's truth recorded independently; and the estimate's
 errors against truth are either within the mission's b_v, b_a or reported as events.
 
-Default suite (at speed 2): the flower (3 vehicles) in one process, the same mission flown as one
-``swarmgcs agent`` process per vehicle, and an outage beyond the coast time. Opt-in (``-m soak``, at
+Default suite (at speed 3, the agents at 2): the flower (3 vehicles) in one process, the same
+mission flown as one ``swarmgcs agent`` process per vehicle, and an outage beyond the coast time. Opt-in (``-m soak``, at
 speed 1): the MRS 5 and 4 runs, the other comparison scenarios and MRS 5 as agents (each ~2 min of
 wall time), whose figures are in docs/results.md.
 """
@@ -44,7 +44,8 @@ from gcs_e2e_util import (
 
 pytestmark = [pytest.mark.e2e, pytest.mark.network]
 
-SPEED = float(os.environ.get("SWARMGCS_E2E_SENSING_SPEED", "2"))  # default-suite flights (3 vehicles)
+SPEED = float(os.environ.get("SWARMGCS_E2E_SENSING_SPEED", "3"))  # default-suite flights (2-3 vehicles)
+AGENTS_SPEED = 2.0  # one process per vehicle plus the stub: more processes than the 2 cores at 3x
 SOAK_SPEED = float(os.environ.get("SWARMGCS_E2E_SOAK_SPEED", "1"))  # the 4-6 vehicle paper scenarios
 FLIGHT_TIMEOUT_S = 420.0  # wall: ~25 s to capture, ~110 s of capture at most, landing
 
@@ -237,7 +238,7 @@ def test_sensing_capture_as_one_agent_process_per_vehicle(tmp_path: Path, scenar
     # ramp, not the outages: the one-process flower covers those); the soak run flies it all.
     short = scenario == "flower3_agents"
     r, truth, mission = _fly(name, offset, tmp_path, "--agents", control={"settle_hold_s": 35.0} if short else None,
-                             speed=SPEED if short else SOAK_SPEED)
+                             speed=AGENTS_SPEED if short else SOAK_SPEED)
     s = r.summary
     n = int(mission["fleet"]["count"])
     assert s["agents"] == n and s["agent_exit_codes"] == {f"uav{i}": 0 for i in range(n)}, _context(r)
@@ -261,7 +262,7 @@ def test_sensing_outage_beyond_coast_holds_then_recaptures(tmp_path: Path) -> No
         "fleet": {**base["fleet"], "count": 2},
         "sensing": {**base["sensing"], "random_outage_s": 0.0, "outages_s": [[t0, t1]]},
         "control": {**base["control"], "settle_hold_s": 25.0},
-        "sitl": {"airframe": "f450", "speed": 2.0, "port_offset": 1400},
+        "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": 1400},
     }
     path = write_mission(tmp_path / "outage.toml", mission)
     assert wait_ports_free(stub_ports(1400, 2), 120.0)

@@ -55,7 +55,8 @@ from swarmgcs.flightlog import read_flightlog
 
 pytestmark = [pytest.mark.e2e, pytest.mark.network]
 
-SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "2"))
+SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
+AGENTS_SPEED = 2.0  # one process per vehicle plus the stub: more processes than the 2 cores at 3x
 COM_OF_LOSS_T_S = 1.0  # the stub's (and PX4's) default offboard-loss timeout
 FAILSAFE_MARGIN_S = 1.0  # detection granularity (50 Hz commander, 20 Hz truth) and the last setpoint's age
 ALTITUDE_M = 3.0  # low flights keep the fault tests short
@@ -360,8 +361,9 @@ def test_killing_one_agent_process_fails_safe_only_its_vehicle(tmp_path: Path) -
     SIGKILL of vehicle 1's agent mid-capture makes only vehicle 1 fail safe; the other agents keep
     their vehicles in OFFBOARD and captured, and the launcher reports the dead agent."""
     offset, n, victim = 1450, 3, 1
-    mission = _base("fault_agentkill", n, settle_hold_s=15.0, duration_s=60.0)
-    mission["sitl"] = {"airframe": "f450", "speed": 1.0, "port_offset": offset}
+    # the others' capture must go on >= 10 s past the kill (5 s after all are in OFFBOARD): settle + hold
+    mission = _base("fault_agentkill", n, settle_hold_s=10.0, duration_s=60.0)
+    mission["sitl"] = {"airframe": "f450", "speed": AGENTS_SPEED, "port_offset": offset}
     path = write_mission(tmp_path / "agentkill.toml", mission)
     assert wait_ports_free(stub_ports(offset, n), 120.0)
     with gcs_with_truth(path, tmp_path, "--agents") as (ch, rec):
