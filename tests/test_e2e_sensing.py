@@ -11,9 +11,9 @@ Judged like tests/test_e2e.py, on the stub's truth recorded independently; and t
 errors against truth are either within the mission's b_v, b_a or reported as events.
 
 Default suite (at speed 3, the agents at 2): the flower (3 vehicles) in one process, the same
-mission flown as one ``swarmgcs agent`` process per vehicle, and an outage beyond the coast time. Opt-in (``-m soak``, at
-speed 1): the MRS 5 and 4 runs, the other comparison scenarios and MRS 5 as agents (each ~2 min of
-wall time), whose figures are in docs/results.md.
+mission flown as one ``swarmgcs agent`` process per vehicle, and an outage beyond the coast time.
+Opt-in (``-m soak``, at speed 1): the MRS 5 and 4 runs, the other comparison scenarios and MRS 5
+as agents (each ~2 min of wall time), whose figures are in docs/results.md.
 """
 
 from __future__ import annotations
