@@ -578,7 +578,7 @@ def quickstart_flight(tmp_path_factory: pytest.TempPathFactory) -> RecordedFligh
 # The killed flight flies in real time: its log must cover up to 2 s of run clock before the kill,
 # and the log's crash safety works on the wall clock (a flush every 0.25 s): as for a real crash.
 KILLED_SPEED = 1.0
-KILL_AFTER_CAPTURE_S = 6.0 / KILLED_SPEED  # wall seconds of capture before the SIGKILL (6 sim seconds: mid-capture)
+KILL_AFTER_CAPTURE_S = 3.0 / KILLED_SPEED  # wall seconds of capture before the SIGKILL (3 sim seconds: mid-capture)
 
 
 _KILLED_TABLES: dict[str, dict[str, Any]] = {"sitl": {"speed": KILLED_SPEED}}
