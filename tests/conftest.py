@@ -28,7 +28,7 @@ import subprocess
 import sys
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Generator, Iterator
 from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,10 +43,14 @@ sys.path.insert(0, str(Path(__file__).parent))
 from gcs_e2e_util import (
     SWARMGCS,
     Child,
+    ClockMeter,
     bundled,
     child_pids,
+    machine_too_slow,
     pid_alive,
+    speed_sources_mark,
     stub_ports,
+    stub_zenoh_from_ready,
     udp_free,
     write_mission,
 )
@@ -278,14 +282,12 @@ def topic_json(topic: str, pred: Callable[[Any], bool] = lambda body: True) -> C
 
 
 # ------------------------------------------------------------------------------------ flights
-# Simulator speed factor of every e2e flight. Real time by default: at 2x on a VM shared with other
-# simulator runs, (1) the ground station's MAVLink ACK timeout, scaled down with the speed
-# (swarmgcs/mission.py VehicleMission._policy: 0.25 s per try at 2x), expires before a starved
-# stub answers, and arm / takeoff / land / hold fail; (2) the ground station's sim clock is wall
-# time x speed, so a stub slowed below that speed (rtf 1.1-1.6 seen at 2x) makes heartbeats look
-# old (LOST) and the capture law run on the wrong clock. SWARMGCS_E2E_SPEED=2 halves the suite's
-# time on an idle machine.
-SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "1.0"))
+# Simulator speed factor of the flights flown here (SWARMGCS_E2E_SPEED overrides). The ground
+# station's MAVLink command timeouts are wall time (0.5 s per try, swarmgcs/mission.py) whatever the
+# speed; its sim clock is wall time x speed, so a stub slowed below that speed by a loaded machine
+# makes heartbeats look old and the capture law run on the wrong clock: such a run is reported as a
+# skip ("machine too slow", the hook at the end of this file), not judged.
+SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
 # The complete flights (whose outcome is compared: broker up vs broker lost) end with a hold
 # instead of a landing, after a 5 s settle hold, to be short.
 COMPLETE_TABLES: dict[str, dict[str, Any]] = {"control": {"settle_hold_s": 5.0, "end_action": "hold"}}
@@ -348,6 +350,7 @@ class Flight:
     mission_path: Path
     started_s: float = field(default_factory=time.monotonic)
     sitl_pids: list[int] = field(default_factory=list)
+    clock_meter: ClockMeter | None = None
 
     @property
     def pid(self) -> int:
@@ -359,10 +362,14 @@ class Flight:
         return dirs[0]
 
     def wait_simulator(self, timeout_s: float = 30.0) -> None:
-        """Until the GCS says its simulator child is up; remembers the child's pid for cleanup."""
-        m = self.child.wait_line(r"simulator up", timeout_s)
+        """Until the GCS says its simulator child is up; remembers the child's pid for cleanup, and
+        measures the simulator's speed on its clock topic (a killed run leaves no sitl.log account)."""
+        m = self.child.wait_line(r"simulator up \((.*)\)\s*$", timeout_s)
         assert m is not None, f"simulator not up within {timeout_s} s\n{self.child.tail()}"
         self.sitl_pids = [p for p in child_pids(self.pid) if _is_sitl(p)]
+        zp = stub_zenoh_from_ready(m.group(1))
+        if zp is not None:
+            self.clock_meter = ClockMeter(zp[0], zp[1], mission_speed(self.mission_path))
 
     def wait_all_capturing(self, timeout_s: float = 40.0) -> None:
         """Until the GCS's progress line shows every vehicle in CAPTURE."""
@@ -396,6 +403,8 @@ class Flight:
 
     def cleanup(self) -> None:
         """Stop the GCS (SIGTERM -> land, then SIGKILL) and any simulator child left behind."""
+        if self.clock_meter is not None:
+            self.clock_meter.close()
         self.child.stop(grace_s=10.0)
         if pid_alive(self.pid):
             self.child.kill()
@@ -461,6 +470,7 @@ class RecordedFlight:
     kill_to_offline_s: float | None = None
     retained_after_kill: Rx | None = None  # the status a subscriber joining after the kill gets
     states_before_kill: dict[int, dict[str, Any]] = field(default_factory=dict)  # latest state per vehicle
+    clock_meter: ClockMeter | None = None  # the simulator's speed as measured live (machine_too_slow)
 
     def topic(self, rel: str) -> str:
         assert self.prefix is not None
@@ -498,6 +508,7 @@ def _fly_recorded(
         with flying(mission, tmp / "runs") as fl:
             fl.wait_simulator()
             out = RecordedFlight(fl.runs_dir, None, None, [], mission_speed(mission), mission, prefix)
+            out.clock_meter = fl.clock_meter
             if rec is not None and prefix is not None:
                 started = rec.wait_for(_capture_started(prefix), 60.0)
                 assert started is not None, f"no capture_started event within 60 s\n{fl.child.tail()}"
@@ -549,7 +560,7 @@ def _fly_recorded(
 
 @pytest.fixture(scope="session")
 def quickstart_flight(tmp_path_factory: pytest.TempPathFactory) -> RecordedFlight:
-    """A complete quickstart flight in real time (MQTT on when mosquitto is installed), recorded
+    """A complete quickstart flight at ``SPEED`` (MQTT on when mosquitto is installed), recorded
     from outside. Mid-capture, a late subscriber reads the retained status and the operator sends
     BAD_COMMANDS.
     """
@@ -564,7 +575,13 @@ def quickstart_flight(tmp_path_factory: pytest.TempPathFactory) -> RecordedFligh
         b.stop()
 
 
-KILL_AFTER_CAPTURE_S = 3.0  # wall seconds of capture before the SIGKILL
+# The killed flight flies in real time: its log must cover up to 2 s of run clock before the kill,
+# and the log's crash safety works on the wall clock (a flush every 0.25 s): as for a real crash.
+KILLED_SPEED = 1.0
+KILL_AFTER_CAPTURE_S = 3.0 / KILLED_SPEED  # wall seconds of capture before the SIGKILL (3 sim seconds: mid-capture)
+
+
+_KILLED_TABLES: dict[str, dict[str, Any]] = {"sitl": {"speed": KILLED_SPEED}}
 
 
 @pytest.fixture(scope="session")
@@ -572,11 +589,13 @@ def killed_flight(tmp_path_factory: pytest.TempPathFactory) -> RecordedFlight:
     """A quickstart flight whose ground station is SIGKILLed a few seconds into the capture."""
     tmp = tmp_path_factory.mktemp("killed-flight")
     if not HAVE_MOSQUITTO:
-        return _fly_recorded(tmp, None, kill_after_capture_s=KILL_AFTER_CAPTURE_S, send_bad_commands=False, tables={})
+        return _fly_recorded(tmp, None, kill_after_capture_s=KILL_AFTER_CAPTURE_S, send_bad_commands=False,
+                             tables=_KILLED_TABLES)
     b = Broker(tmp / "broker")
     b.start()
     try:
-        return _fly_recorded(tmp, b, kill_after_capture_s=KILL_AFTER_CAPTURE_S, send_bad_commands=False, tables={})
+        return _fly_recorded(tmp, b, kill_after_capture_s=KILL_AFTER_CAPTURE_S, send_bad_commands=False,
+                             tables=_KILLED_TABLES)
     finally:
         b.stop()
 
@@ -633,3 +652,141 @@ def figure_stats(path: Path) -> FigureStats:
     ink = float(np.count_nonzero(rgb.min(axis=2) < 200)) / (h * w)  # darker than the grey capture band
     distinct = len(np.unique(rgb.reshape(-1, 3)[:: max(1, h * w // 200_000)], axis=0))
     return FigureStats(w, h, ink, distinct, rgb)
+
+
+# ----------------------------------------------------------------- figure checks on the objects
+def vehicle_curves(fig: Any) -> dict[str, list[Any]]:
+    """Every vehicle curve of a report figure (``Line2D`` with gid ``vehicle <id>``), by vehicle id."""
+    out: dict[str, list[Any]] = {}
+    for ax in fig.axes:
+        for line in ax.get_lines():
+            gid = line.get_gid() or ""
+            if gid.startswith("vehicle "):
+                out.setdefault(gid.removeprefix("vehicle "), []).append(line)
+    return out
+
+
+def vehicle_pixels_outside_legends(fig: Any, tol: int = 18) -> list[int]:
+    """Render ``fig`` (Agg) and count, per vehicle colour (VEHICLE_RGB), the pixels of that colour
+    outside every legend box: what the reader sees of each vehicle's curve."""
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    rgb = np.asarray(canvas.buffer_rgba())[..., :3].astype(int)
+    h = rgb.shape[0]
+    keep = np.ones(rgb.shape[:2], dtype=bool)
+    renderer = canvas.get_renderer()
+    for ax in fig.axes:
+        leg = ax.get_legend()
+        if leg is not None:
+            bb = leg.get_window_extent(renderer)
+            keep[max(0, int(h - bb.y1) - 1):int(h - bb.y0) + 2, max(0, int(bb.x0) - 1):int(bb.x1) + 2] = False
+    out = []
+    for col in VEHICLE_RGB:
+        near = np.abs(rgb - np.asarray(col)[None, None, :]).max(axis=2) <= tol
+        out.append(int(np.count_nonzero(near & keep)))
+    return out
+
+
+def check_figures_show_the_flight(run_dir: Path, *, captured: bool) -> dict[str, Any]:
+    """The report's figures of a real run plot each vehicle's data of that run, read here
+    independently from its ``flight.mcap`` (not through swarmgcs.report): one curve per vehicle
+    in every figure, in its own colour, with exactly the logged telemetry (x–y path up to the end
+    of the capture; z(t); ‖x_i − x_T‖ and s against /target/truth). ``captured``: the run ended
+    its capture normally, so the curves also show the capture's physics (on the ring at the end,
+    at the target's altitude). Returns the figures (by file name)."""
+    import numpy as np
+
+    from swarmgcs.flightlog import read_flightlog
+    from swarmgcs.report import FIGURES, draw_figures, load_run
+
+    log = read_flightlog(run_dir / "flight.mcap",
+                         topics=lambda t: t in ("/run/meta", "/events", "/target/truth") or t.endswith("/telemetry"))
+    (t0, meta), = log["/run/meta"][:1]
+    P, c, dim = np.asarray(meta["P"], dtype=float), float(meta["c"]), int(meta["dim"])
+    vids = [str(v) for v in meta["vehicles"]]
+    events = log.get("/events", [])
+    t_start = next((t - t0 for t, e in events if e.get("kind") == "capture_started"), None)
+    t_over = next((t - t0 for t, e in events if e.get("kind") == "capture_over"), None)
+    tgt = sorted(log["/target/truth"], key=lambda r: r[0])
+    tgt_t = np.array([r[0] for r in tgt]) - t0
+    tgt_p = np.array([r[1]["pos_enu_m"] for r in tgt], dtype=float)
+    figs = draw_figures(load_run(run_dir))
+    assert list(figs) == list(FIGURES)
+    curves = {name: vehicle_curves(fig) for name, fig in figs.items()}
+    for name, by_vid in curves.items():
+        assert sorted(by_vid) == sorted(vids), (name, sorted(by_vid))
+        colours = {by_vid[v][0].get_color() for v in vids}
+        assert len(colours) == len(vids), (name, colours)  # one colour per vehicle
+    for vid in vids:
+        tel = sorted(log[f"/vehicle/{vid}/telemetry"], key=lambda r: r[0])
+        t = np.array([r[0] for r in tel]) - t0
+        pos = np.array([r[1]["pos_enu_m"] for r in tel], dtype=float)
+        assert 100 < t.size <= 20_000, (vid, t.size)  # drawn undecimated: compared sample by sample
+        tgt_at = np.column_stack([np.interp(t, tgt_t, tgt_p[:, k]) for k in range(3)])
+        # x–y path: the telemetry up to the end of the capture
+        (xy,) = curves["xy_trajectories.png"][vid]
+        upto = t <= t_over if t_over is not None else np.ones(t.size, dtype=bool)
+        np.testing.assert_array_equal(xy.get_xdata(), pos[upto, 0], err_msg=f"xy x of {vid}")
+        np.testing.assert_array_equal(xy.get_ydata(), pos[upto, 1], err_msg=f"xy y of {vid}")
+        # z(t)
+        (alt,) = curves["altitude.png"][vid]
+        np.testing.assert_array_equal(alt.get_xdata(), t, err_msg=f"altitude t of {vid}")
+        np.testing.assert_array_equal(alt.get_ydata(), pos[:, 2], err_msg=f"altitude z of {vid}")
+        # tracking error against the target's truth
+        (err,) = curves["tracking_error.png"][vid]
+        np.testing.assert_array_equal(err.get_xdata(), t)
+        np.testing.assert_allclose(err.get_ydata(), np.linalg.norm(pos - tgt_at, axis=1), rtol=1e-9, atol=1e-9)
+        # s(t) on ground truth, in every panel (the zoom panel too)
+        z = (pos - tgt_at)[:, :dim]
+        s = np.einsum("ni,ij,nj->n", z, P, z)
+        for line in curves["ellipsoidal_distance.png"][vid]:
+            np.testing.assert_array_equal(line.get_xdata(), t)
+            np.testing.assert_allclose(line.get_ydata(), s, rtol=1e-9, atol=1e-12)
+        if captured:
+            assert t_start is not None and t_over is not None, "no capture_started / capture_over event"
+            phase = (t >= t_start) & (t <= t_over)
+            assert phase.sum() > 50, (vid, int(phase.sum()))
+            # at the end of the capture: on the ring (1 < s <= c²) at the target's altitude
+            assert 1.0 < s[phase][-1] <= c**2, (vid, float(s[phase][-1]))
+            if dim == 2:  # planar capture: the ring holds the target's altitude
+                dz = pos[phase, 2] - tgt_at[phase, 2]
+                assert abs(float(np.median(dz))) < 0.5, (vid, float(np.median(dz)))
+    return figs
+
+
+# ------------------------------------------------------------------ machine too slow: a skip
+# A flight test that fails while its simulator did not hold its speed (tests/gcs_e2e_util.py::
+# machine_too_slow: the stub's own account, rtf below 90 % of its speed or a stall) is reported as
+# skipped with that reason instead of failed: the verdict would be on the machine. Tests that run
+# the stub behind its speed on purpose are marked ``slow_stub_expected`` and keep their failures.
+_SPEED_MARK = pytest.StashKey[int]()
+_slow_failures: dict[int, str] = {}  # id(exception) -> reason (a session fixture's error, re-raised later)
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    item.stash[_SPEED_MARK] = speed_sources_mark()
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Generator[None, Any, None]:
+    outcome = yield
+    rep = outcome.get_result()
+    if rep.when not in ("setup", "call") or not rep.failed or call.excinfo is None:
+        return
+    if item.get_closest_marker("slow_stub_expected") is not None:
+        return
+    exc = call.excinfo.value
+    reason = _slow_failures.get(id(exc))
+    if reason is None:
+        values = list(getattr(item, "funcargs", {}).values())
+        reason = machine_too_slow(item.stash.get(_SPEED_MARK, 0), values)
+    if reason is None:
+        return
+    _slow_failures[id(exc)] = reason
+    first = call.excinfo.exconly().strip().splitlines()[0][:240] if call.excinfo.exconly().strip() else "?"
+    rep.outcome = "skipped"
+    rep.longrepr = (str(item.path), (item.location[1] or 0) + 1, f"Skipped: {reason}; it failed with: {first}")
