@@ -444,14 +444,62 @@ def test_setpoint_type_masks(setpoint: LocalNedSetpoint, mask: int) -> None:
         {"vel_ned_m_s": (math.inf, 0.0, 0.0)},
         {"pos_ned_m": (None, None, -math.inf)},
         {"vel_ned_m_s": (0.0, 0.0, 0.0), "yaw_rad": math.nan},
-        {"yaw_rad": 0.0},
-        {"vel_ned_m_s": (None, None, None)},
     ],
-    ids=["nan", "inf", "inf-z", "nan-yaw", "no-axis", "all-none"],
+    ids=["nan", "inf", "inf-z", "nan-yaw"],
 )
-def test_bad_setpoints_rejected(kwargs: dict[str, Any]) -> None:
+def test_non_finite_setpoints_are_built_but_never_sent(kwargs: dict[str, Any]) -> None:
+    """Bad numbers are data (computed in flight): building the setpoint must not raise, sending it must."""
+    sp = LocalNedSetpoint(**kwargs)
+    assert not sp.finite and sp.problem is not None and "finite" in sp.problem
+
+    async def body(fake: FakeAutopilot, v: VehicleLink, conn: MavlinkConnection) -> None:
+        sent = conn.stats.codec.tx_messages
+        with pytest.raises(ValueError, match="not sent"):
+            v.send_setpoint(sp)
+        assert conn.stats.codec.tx_messages == sent
+
+    run(with_vehicle(body))
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [{"yaw_rad": 0.0}, {"vel_ned_m_s": (None, None, None)}, {"vel_ned_m_s": (0.0, 0.0)}],
+    ids=["no-axis", "all-none", "two-components"],
+)
+def test_malformed_setpoints_rejected(kwargs: dict[str, Any]) -> None:
     with pytest.raises(ValueError):
         LocalNedSetpoint(**kwargs)
+
+
+@pytest.mark.network
+def test_setpoint_stream_refuses_non_finite_setpoints_and_holds() -> None:
+    """A NaN from upstream (a control law fed bad data) never reaches the wire nor raises: the
+    stream sends the hold of the last good setpoint (same z, zero x-y velocity) and counts it."""
+
+    async def body(fake: FakeAutopilot, v: VehicleLink, conn: MavlinkConnection) -> None:
+        def setpoints() -> list[Msg]:
+            return [m for m in fake.received if m.get_type() == "SET_POSITION_TARGET_LOCAL_NED"]
+
+        async with v.setpoint_stream(rate_hz=50.0, max_age_s=0.5) as stream:
+            good = LocalNedSetpoint(pos_ned_m=(None, None, -7.0), vel_ned_m_s=(2.0, 1.0, None),
+                                    acc_ned_m_s2=(0.0, 0.0, None))
+            stream.update(good)
+            await fake.wait_for(lambda: any(m.vx == 2.0 for m in setpoints()))
+            for _ in range(5):
+                stream.update(LocalNedSetpoint(pos_ned_m=(None, None, -7.0), vel_ned_m_s=(math.nan, 1.0, None),
+                                               acc_ned_m_s2=(0.0, math.inf, None)))
+            assert stream.refused_count == 5 and stream.latest is not None and stream.latest.finite
+            n = len(setpoints())
+            await fake.wait_for(lambda: len(setpoints()) >= n + 3)
+            after = setpoints()[n - 1:]
+            assert all(math.isfinite(x) for m in setpoints() for x in (m.x, m.y, m.z, m.vx, m.vy, m.vz,
+                                                                        m.afx, m.afy, m.afz))
+            assert all((m.vx, m.vy, m.z) == (0.0, 0.0, -7.0) for m in after[1:]), [(m.vx, m.z) for m in after]
+            stream.update(good)  # good numbers again: live again
+            await fake.wait_for(lambda: setpoints()[-1].vx == 2.0)
+            assert stream.refused_count == 5
+
+    run(with_vehicle(body))
 
 
 @pytest.mark.network

@@ -48,6 +48,7 @@ from swarmgcs.mavlink.commands import (
     CommandSenderStats,
     LinkClosed,
 )
+from swarmgcs.mavlink.plausibility import PlausibilityLimits, TelemetryGate
 from swarmgcs.mavlink.px4 import Px4Mode, decode_custom_mode, do_set_mode_params, is_armed, mode_name
 from swarmgcs.mavlink.transport import (
     Address,
@@ -303,11 +304,19 @@ class VehicleState:
     battery: Battery | None
     last_statustext: StatusText | None
     link_closed: bool = False
+    implausible_since_s: float | None = None
+    """While the newest LOCAL_POSITION_NED samples are being dropped as implausible: the loop time
+    of the last accepted one (or of the first drop if none was ever accepted); None otherwise."""
 
     @property
     def heartbeat_age_s(self) -> float:
         """Seconds since the last autopilot HEARTBEAT at ``t_s``; inf if none yet."""
         return math.inf if self.heartbeat is None else self.t_s - self.heartbeat.rx_t_s
+
+    @property
+    def implausible_age_s(self) -> float:
+        """Seconds the vehicle's position telemetry has been implausible (0 when it is not)."""
+        return 0.0 if self.implausible_since_s is None else self.t_s - self.implausible_since_s
 
     @property
     def armed(self) -> bool:
@@ -339,7 +348,13 @@ class VehicleState:
         return self.landed_state in (LandedState.IN_AIR, LandedState.TAKEOFF, LandedState.LANDING)
 
     def link_ok(self, max_heartbeat_age_s: float = 2.0) -> bool:
-        return not self.link_closed and self.heartbeat_age_s <= max_heartbeat_age_s
+        """Heartbeats fresh and position telemetry not implausible for longer than the same age:
+        a vehicle whose telemetry stays implausible looks lost, like one that is silent."""
+        return (
+            not self.link_closed
+            and self.heartbeat_age_s <= max_heartbeat_age_s
+            and self.implausible_age_s <= max_heartbeat_age_s
+        )
 
 
 @dataclass(frozen=True, slots=True)
@@ -359,19 +374,23 @@ class LinkStats:
     foreign_messages: int
     """Messages from sysids with no VehicleLink (GCSs, unknown systems), our own echoes, sysid 0."""
     handler_errors: int
+    rejected: Mapping[str, int] = field(default_factory=dict)
+    """Connection-level drops by reason (``phantom_sysid``); per-vehicle drops are on each VehicleLink."""
 
 
 # --------------------------------------------------------------------------------------------
 # Offboard setpoints
 # --------------------------------------------------------------------------------------------
-def _check_vec(name: str, vec: OptVec3 | None) -> None:
+def _check_vec(name: str, vec: OptVec3 | None) -> str | None:
+    """Raises on a wrong shape (a programming error); returns a problem for non-finite values (data)."""
     if vec is None:
-        return
+        return None
     if len(vec) != 3:
         raise ValueError(f"{name} must have 3 components, got {len(vec)}")
     for v in vec:
         if v is not None and not math.isfinite(v):
-            raise ValueError(f"{name} has a non-finite component: {vec!r} (use None to leave an axis free)")
+            return f"{name} has a non-finite component: {vec!r}"
+    return None
 
 
 @dataclass(frozen=True, slots=True)
@@ -380,7 +399,12 @@ class LocalNedSetpoint:
 
     Examples (with ``yaw_rad=0.0``): velocity + acceleration → type_mask 2055; x–y velocity and
     acceleration with z position (planar capture; PX4 holds altitude) → 2339; velocity only with
-    yaw free → 3527. Non-finite values are rejected (``ValueError``).
+    yaw free → 3527.
+
+    Construction never raises on values: a non-finite component (computed in flight from bad data)
+    makes a setpoint that is not ``finite`` (``problem`` says why); :meth:`SetpointStream.update`
+    refuses it and holds, :meth:`VehicleLink.send_setpoint` raises ``ValueError``. A wrong shape
+    or a setpoint that controls no axis is a programming error: ``ValueError`` at construction.
     """
 
     pos_ned_m: OptVec3 | None = None
@@ -389,19 +413,28 @@ class LocalNedSetpoint:
     yaw_rad: float | None = None
     yaw_rate_rad_s: float | None = None
     _mask: int = field(default=0, init=False, repr=False, compare=False)
+    problem: str | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        _check_vec("pos_ned_m", self.pos_ned_m)
-        _check_vec("vel_ned_m_s", self.vel_ned_m_s)
-        _check_vec("acc_ned_m_s2", self.acc_ned_m_s2)
+        problems = [
+            _check_vec("pos_ned_m", self.pos_ned_m),
+            _check_vec("vel_ned_m_s", self.vel_ned_m_s),
+            _check_vec("acc_ned_m_s2", self.acc_ned_m_s2),
+        ]
         for name in ("yaw_rad", "yaw_rate_rad_s"):
             v = getattr(self, name)
-            if v is not None and not math.isfinite(v):
-                raise ValueError(f"{name} must be finite or None, got {v!r}")
+            if v is not None and not (isinstance(v, int | float) and math.isfinite(v)):
+                problems.append(f"{name} must be finite or None, got {v!r}")
         mask = self._compute_mask()
         if mask & 0x1FF == 0x1FF:
             raise ValueError("setpoint controls no position, velocity or acceleration axis")
         object.__setattr__(self, "_mask", mask)  # frozen: computed once (sent up to 50 times a second)
+        object.__setattr__(self, "problem", next((p for p in problems if p is not None), None))
+
+    @property
+    def finite(self) -> bool:
+        """Every controlled component is finite (only such setpoints are ever sent)."""
+        return self.problem is None
 
     @property
     def type_mask(self) -> int:
@@ -526,6 +559,14 @@ class VehicleLink:
         self.name = f"vehicle{sysid}"
         self._loop = asyncio.get_running_loop()
         self._addr: Address | None = None
+        self._gate = TelemetryGate(conn.plausibility)
+        self.rejected: collections.Counter[str] = collections.Counter()
+        """Frames of this sysid dropped, by reason: ``"<TYPE>:<reason>"`` from the plausibility gate
+        (see swarmgcs.mavlink.plausibility), ``"address"`` for frames from another address than
+        the pinned one."""
+        self._rejected_sources: set[Address] = set()
+        self._episode_t: dict[str, float] = {}
+        self._implausible_since: float | None = None
         self._updated = asyncio.Event()
         self._matchers: list[_Matcher] = []
         self._param_locks: dict[str, asyncio.Lock] = {}
@@ -569,6 +610,7 @@ class VehicleLink:
             battery=self._battery,
             last_statustext=self._statustext,
             link_closed=self._conn.closed,
+            implausible_since_s=self._implausible_since,
         )
 
     @property
@@ -583,8 +625,15 @@ class VehicleLink:
 
     @property
     def address(self) -> Address | None:
-        """Where this vehicle's messages came from last (UDP-in links); None for fixed peers."""
+        """The vehicle's pinned remote address (UDP links): learned from its first autopilot
+        HEARTBEAT on this connection; frames with its sysid from any other address are dropped
+        (``rejected["address"]``). None before that and on stream links (TCP, serial)."""
         return self._addr
+
+    @property
+    def reanchored(self) -> int:
+        """Times a self-consistent run of rejected samples was taken as the vehicle's new track."""
+        return self._gate.reanchored
 
     def heartbeat_age_s(self) -> float:
         return math.inf if self._hb is None else self._loop.time() - self._hb.rx_t_s
@@ -817,8 +866,11 @@ class VehicleLink:
     def send_setpoint(self, setpoint: LocalNedSetpoint) -> int:
         """Send one SET_POSITION_TARGET_LOCAL_NED (frame 1, targeted at this autopilot).
 
-        Returns the type_mask. Raises LinkClosed when the link is closed.
+        Returns the type_mask. Raises LinkClosed when the link is closed, ValueError for a setpoint
+        with a non-finite component (nothing is sent; a :class:`SetpointStream` holds instead).
         """
+        if setpoint.problem is not None:
+            raise ValueError(f"{self.name}: setpoint not sent: {setpoint.problem}")
         mask = setpoint.type_mask
         x, y, z = _fields(setpoint.pos_ned_m)
         vx, vy, vz = _fields(setpoint.vel_ned_m_s)
@@ -892,19 +944,64 @@ class VehicleLink:
         self._notify()
 
     def _handle(self, msg: MavMessage, addr: Address | None) -> None:
-        if addr is not None:
-            self._addr = addr
         mtype: str = msg.get_type()
+        autopilot = msg.get_srcComponent() == self.compid
+        pin = False
+        if addr is not None and addr != self._addr:
+            if self._addr is not None and not self._conn._address_change_allowed(self, msg, addr):
+                self._reject_address(addr, mtype)
+                return
+            # not pinned yet: the first autopilot HEARTBEAT pins (once it passes the gate, below)
+            pin = self._addr is not None or (autopilot and mtype == "HEARTBEAT")
+        now = self._loop.time()
+        if autopilot:
+            reason = self._gate.check(mtype, msg)
+            if reason is not None:
+                self._reject_sample(mtype, reason, now)
+                return
+            if mtype == "LOCAL_POSITION_NED":
+                self._implausible_since = None
+        if pin:
+            if self._addr is None:
+                _log.info("%s: address pinned to %s", self.name, _fmt_addr(addr))
+            else:
+                _log.warning("%s: address moved %s → %s (signed)", self.name, _fmt_addr(self._addr), _fmt_addr(addr))
+            self._addr = addr
         self.message_counts[mtype] += 1
         for matcher in tuple(self._matchers):
             if matcher.predicate(msg):
                 matcher.box.put(msg)
-        if msg.get_srcComponent() != self.compid:
+        if not autopilot:
             return
         handler = _HANDLERS.get(mtype)
         if handler is not None:
-            handler(self, msg, self._loop.time())
+            handler(self, msg, now)
             self._notify()
+
+    def _reject_address(self, addr: Address, mtype: str) -> None:
+        self.rejected["address"] += 1
+        if addr in self._rejected_sources or len(self._rejected_sources) >= _MAX_EVENT_SOURCES:
+            return
+        self._rejected_sources.add(addr)
+        _log.warning(
+            "%s: dropping frames with its sysid from %s (pinned to %s), first a %s",
+            self.name, _fmt_addr(addr), _fmt_addr(self._addr), mtype,
+        )
+        self._conn._event("address_rejected", self.sysid, {"source": _fmt_addr(addr), "pinned": _fmt_addr(self._addr),
+                                                           "message": mtype})
+
+    def _reject_sample(self, mtype: str, reason: str, now: float) -> None:
+        key = f"{mtype}:{reason}"
+        self.rejected[key] += 1
+        if mtype == "LOCAL_POSITION_NED" and self._implausible_since is None:
+            self._implausible_since = self._local.rx_t_s if self._local is not None else now
+        # one line per episode: a drop after EPISODE_GAP_S without one of this type starts a new one
+        last = self._episode_t.get(mtype)
+        self._episode_t[mtype] = now
+        if last is None or now - last > _EPISODE_GAP_S:
+            _log.warning("%s: implausible %s (%s): dropped (%d so far)", self.name, mtype, reason, self.rejected[key])
+            self._conn._event("telemetry_rejected", self.sysid, {"message": mtype, "reason": reason,
+                                                                 "count": self.rejected[key]})
 
     # Telemetry handlers: (self, msg, rx_t_s). Listed in _HANDLERS below.
     def _on_heartbeat(self, m: MavMessage, t: float) -> None:
@@ -1042,6 +1139,18 @@ class VehicleLink:
         self.autopilot_version = m
 
 
+_EPISODE_GAP_S: Final = 2.0
+"""Drops of one message type closer together than this are one episode (one log line, one event)."""
+_MAX_EVENT_SOURCES: Final = 64
+"""Distinct foreign addresses (or phantom sysids) given an event each; beyond that only counted."""
+
+
+def _fmt_addr(addr: Address | None) -> str:
+    if addr is None:
+        return "?"
+    return f"{addr[0]}:{addr[1]}" if len(addr) >= 2 else str(addr)
+
+
 _Handler = Callable[[VehicleLink, MavMessage, float], None]
 _HANDLERS: Final[dict[str, _Handler]] = {
     "HEARTBEAT": VehicleLink._on_heartbeat,
@@ -1088,6 +1197,10 @@ class SetpointStream:
     once it is older (the control loop missed its deadline) it sends ``sp.hold()`` instead: zero
     velocity and acceleration, keeping a commanded z position and yaw. Before any update it holds
     with zero velocity. ``holding`` says which; ``hold_count`` counts hold setpoints sent.
+
+    A setpoint with a non-finite component is never sent: ``update`` counts it in
+    ``refused_count`` and sends the hold of the last good setpoint instead (one log line per run of
+    refusals), so bad numbers from upstream can neither reach the vehicle nor raise in flight.
     """
 
     def __init__(self, link: VehicleLink, *, rate_hz: float = 20.0, max_age_s: float = 0.25) -> None:
@@ -1107,6 +1220,8 @@ class SetpointStream:
         self.holding = True
         self.sent_count = 0
         self.hold_count = 0
+        self.refused_count = 0
+        self._refusing = False
         self.error: BaseException | None = None
 
     _DEFAULT_HOLD: Final = LocalNedSetpoint(vel_ned_m_s=(0.0, 0.0, 0.0), acc_ned_m_s2=(0.0, 0.0, 0.0))
@@ -1120,8 +1235,21 @@ class SetpointStream:
         return self._task is not None and not self._task.done()
 
     def update(self, setpoint: LocalNedSetpoint) -> None:
-        """Send ``setpoint`` now and make it the one the stream keeps alive."""
+        """Send ``setpoint`` now and make it the one the stream keeps alive (a non-finite one is
+        refused: the hold of the last good setpoint is sent, and kept alive, instead)."""
         loop_t = asyncio.get_running_loop().time()
+        if setpoint.problem is not None:
+            self.refused_count += 1
+            if not self._refusing:
+                _log.warning("%s: setpoint refused (%s): holding", self._link.name, setpoint.problem)
+                self._refusing = True
+            setpoint = self._latest.hold() if self._latest is not None else self._DEFAULT_HOLD
+            if setpoint.problem is not None:
+                setpoint = self._DEFAULT_HOLD
+            self.hold_count += 1
+        elif self._refusing:
+            _log.info("%s: setpoints finite again after %d refused", self._link.name, self.refused_count)
+            self._refusing = False
         self._latest, self._latest_t = setpoint, loop_t
         self._transmit(setpoint, loop_t)
         self._last_was_fill = False
@@ -1203,6 +1331,14 @@ class MavlinkConnection:
     a TaskGroup; ``__aexit__`` stops them, fails pending commands/waits with
     :class:`LinkClosed` and closes the transport. A transport that closes by itself (TCP EOF,
     serial unplugged) closes the connection the same way.
+
+    Untrusted input: ``sysids`` (the vehicles this connection is for) keeps any other sysid from
+    becoming a vehicle (counted as ``rejected["phantom_sysid"]``); each vehicle's address is pinned
+    by its first heartbeat (see :attr:`VehicleLink.address`); received telemetry passes a
+    :class:`~swarmgcs.mavlink.plausibility.TelemetryGate` built with ``plausibility``. The GCS
+    HEARTBEAT goes to the pinned vehicles' addresses only. ``on_event(kind, sysid, detail)`` is
+    called once per drop episode / foreign source (``telemetry_rejected``, ``address_rejected``,
+    ``phantom_sysid``), never per frame.
     """
 
     def __init__(
@@ -1219,8 +1355,17 @@ class MavlinkConnection:
         rx_queue_size: int = 4096,
         connect_timeout_s: float = 5.0,
         serial_thread: bool | None = None,
+        sysids: Collection[int] | None = None,
+        plausibility: PlausibilityLimits | None = None,
+        on_event: Callable[[str, int, dict[str, Any]], None] | None = None,
     ) -> None:
         self.endpoint = parse_url(url) if isinstance(url, str) else url
+        self.sysids: frozenset[int] | None = None if sysids is None else frozenset(int(s) for s in sysids)
+        self.plausibility = plausibility or PlausibilityLimits()
+        self._on_event = on_event
+        self.rejected: collections.Counter[str] = collections.Counter()
+        """Connection-level drops: ``phantom_sysid`` (an autopilot sysid not in ``sysids``)."""
+        self._phantoms: set[int] = set()
         if not (math.isfinite(heartbeat_hz) and heartbeat_hz >= 0):
             raise ValueError(f"heartbeat_hz must be >= 0, got {heartbeat_hz!r}")
         self.name = name or self.endpoint.url
@@ -1332,6 +1477,7 @@ class MavlinkConnection:
             commands=self.commands.stats,
             foreign_messages=self._foreign,
             handler_errors=self._handler_errors,
+            rejected=dict(self.rejected),
         )
 
     def time_boot_ms(self) -> int:
@@ -1345,6 +1491,8 @@ class MavlinkConnection:
             raise ValueError(f"sysid must be 1..255, got {sysid}")
         if sysid == self.system_id:
             raise ValueError(f"sysid {sysid} is this ground station's own")
+        if self.sysids is not None and sysid not in self.sysids:
+            raise ValueError(f"sysid {sysid} is not one of this connection's vehicles {sorted(self.sysids)}")
         link = self._vehicles.get(sysid)
         if link is None:
             link = VehicleLink(self, sysid, self.autopilot_component_id)
@@ -1410,13 +1558,39 @@ class MavlinkConnection:
         link = self._vehicles.get(sysid)
         self._send_message(msg, None if link is None else link._addr)
 
+    def _event(self, kind: str, sysid: int, detail: dict[str, Any]) -> None:
+        if self._on_event is None:
+            return
+        try:
+            self._on_event(kind, sysid, detail)
+        except Exception:  # a recorder's failure must not stop the receive loop
+            _log.exception("%s: on_event(%s) failed", self.name, kind)
+
+    def _address_change_allowed(self, link: VehicleLink, msg: MavMessage, addr: Address) -> bool:
+        """May ``link``'s pinned address move to ``addr`` on the strength of ``msg``?
+
+        Never on an unsigned link: anyone can put a vehicle's sysid in a frame. This is the hook for
+        MAVLink 2 signing: a signed link may accept a frame from a new address when the frame's
+        signature was verified with the vehicle's key (the codec drops badly signed frames), so a
+        vehicle whose network address changes (DHCP, a roaming radio) keeps its link.
+        """
+        return bool(self.codec.signing_enabled and getattr(msg, "_signed", False))
+
     # -- tasks --------------------------------------------------------------------------------
+    def _heartbeat_targets(self) -> list[Address | None]:
+        """Where the GCS HEARTBEAT goes: on a UDP-in port, the pinned vehicles only (never an
+        address that merely sent something); on a fixed peer (UDP-out, TCP, serial) the peer."""
+        if self.endpoint.scheme != "udpin":
+            return [None]
+        return list(dict.fromkeys(v._addr for v in self._vehicles.values() if v._addr is not None))
+
     async def _heartbeat_loop(self) -> None:
         period = 1.0 / self._heartbeat_hz
         msg = mavlink2.MAVLink_heartbeat_message(MAV_TYPE_GCS, MAV_AUTOPILOT_INVALID, 0, 0, MAV_STATE_ACTIVE, 3)
         while not self._closed:
             try:
-                self._send_message(msg, None)
+                for addr in self._heartbeat_targets():
+                    self._send_message(msg, addr)
             except LinkClosed:
                 return
             await asyncio.sleep(period)
@@ -1451,8 +1625,6 @@ class MavlinkConnection:
             self._foreign += 1
             return
         mtype = msg.get_type()
-        if mtype == "COMMAND_ACK":
-            self.commands.handle_ack(msg)
         link = self._vehicles.get(sysid)
         if link is None:
             if (
@@ -1461,9 +1633,30 @@ class MavlinkConnection:
                 and int(msg.autopilot) != MAV_AUTOPILOT_INVALID
                 and int(msg.type) != MAV_TYPE_GCS
             ):
+                if self.sysids is not None and sysid not in self.sysids:
+                    self._phantom(sysid, addr)
+                    return
                 _log.info("%s: new vehicle sysid %d from %s", self.name, sysid, addr)
                 link = self.vehicle(sysid)
             else:
+                if mtype == "COMMAND_ACK" and (self.sysids is None or sysid in self.sysids):
+                    self.commands.handle_ack(msg)  # a command to a vehicle not heard yet (no pin to check)
                 self._foreign += 1
                 return
+        if mtype == "COMMAND_ACK":
+            moved = addr is not None and link._addr is not None and addr != link._addr
+            if moved and addr is not None and not self._address_change_allowed(link, msg, addr):
+                link._reject_address(addr, mtype)
+                return
+            self.commands.handle_ack(msg)
         link._handle(msg, addr)
+
+    def _phantom(self, sysid: int, addr: Address | None) -> None:
+        self.rejected["phantom_sysid"] += 1
+        self._foreign += 1
+        if sysid in self._phantoms or len(self._phantoms) >= _MAX_EVENT_SOURCES:
+            return
+        self._phantoms.add(sysid)
+        _log.warning("%s: heartbeat from sysid %d (%s), not a vehicle of this mission: ignored",
+                     self.name, sysid, _fmt_addr(addr))
+        self._event("phantom_sysid", sysid, {"source": _fmt_addr(addr)})
