@@ -13,9 +13,9 @@ when
 - a HEARTBEAT changes the vehicle's MAV_TYPE or autopilot (``identity``).
 
 Times are the vehicle's own (``time_boot_ms``), so the bounds hold whatever the simulator's speed
-factor. A run of at least ``reanchor_samples`` rejected samples that are consistent with each
-other, span at least ``reanchor_after_s`` of vehicle time and have no accepted sample between
-them becomes the new track (an EKF reset or a reboot of the real vehicle); samples interleaved
+factor. A run of at least ``reanchor_samples`` consecutive rejected samples that are consistent
+with each other, span at least ``reanchor_after_s`` of vehicle time and have no accepted (nor
+non-finite, nor out-of-range) sample between them becomes the new track (an EKF reset or a reboot of the real vehicle); samples interleaved
 with the genuine track never do, since every accepted sample restarts the run.
 
 Pure: no I/O, no clocks; the state is the last accepted sample per message type.
@@ -142,9 +142,9 @@ class TelemetryGate:
         """LOCAL_POSITION_NED: finite, within max_range_m and max_speed_m_s, monotonic, reachable."""
         lim = self.limits
         if not _finite(*pos_ned_m, *vel_ned_m_s):
-            return "non_finite"
+            return self._broken("LOCAL_POSITION_NED", "non_finite")
         if _speed(pos_ned_m) > lim.max_range_m or _speed(vel_ned_m_s) > lim.max_speed_m_s + lim.vel_slack_m_s:
-            return "out_of_range"
+            return self._broken("LOCAL_POSITION_NED", "out_of_range")
         return self._kinematic("LOCAL_POSITION_NED", _Sample(t_ms, pos_ned_m, vel_ned_m_s))
 
     def check_global_position(self, t_ms: int, lat_deg: float, lon_deg: float, alt_amsl_m: float,
@@ -152,12 +152,12 @@ class TelemetryGate:
         """GLOBAL_POSITION_INT (already in degrees, metres, m/s)."""
         lim = self.limits
         if not _finite(lat_deg, lon_deg, alt_amsl_m, rel_alt_m, *vel_ned_m_s):
-            return "non_finite"
+            return self._broken("GLOBAL_POSITION_INT", "non_finite")
         if (abs(lat_deg) > 90.0 or abs(lon_deg) > 180.0
                 or not lim.min_alt_amsl_m <= alt_amsl_m <= lim.max_alt_amsl_m
                 or abs(rel_alt_m) > lim.max_alt_amsl_m - lim.min_alt_amsl_m
                 or _speed(vel_ned_m_s) > lim.max_speed_m_s + lim.vel_slack_m_s):
-            return "out_of_range"
+            return self._broken("GLOBAL_POSITION_INT", "out_of_range")
         ref = self._geo_ref or (lat_deg, lon_deg)
         north = (lat_deg - ref[0]) * _EARTH_M_PER_DEG
         dlon = (lon_deg - ref[1] + 180.0) % 360.0 - 180.0
@@ -170,11 +170,11 @@ class TelemetryGate:
     def check_attitude(self, t_ms: int, roll: float, pitch: float, yaw: float, rates: Vec) -> str | None:
         lim = self.limits
         if not _finite(roll, pitch, yaw, *rates):
-            return "non_finite"
+            return self._broken("ATTITUDE", "non_finite")
         slack = 1e-3
         if (abs(roll) > math.pi + slack or abs(pitch) > math.pi / 2 + slack or abs(yaw) > 2 * math.pi + slack
                 or _speed(rates) > lim.max_rate_rad_s):
-            return "out_of_range"
+            return self._broken("ATTITUDE", "out_of_range")
         return self._kinematic("ATTITUDE", _Sample(t_ms, (0.0, 0.0, 0.0), None))
 
     def check_heartbeat(self, mav_type: int, autopilot: int, system_status: int) -> str | None:
@@ -209,6 +209,13 @@ class TelemetryGate:
         return None
 
     # -------------------------------------------------------------------------------- state
+    def _broken(self, key: str, reason: str) -> str:
+        """A sample that cannot be a position at all also ends any run of candidate samples."""
+        track = self._tracks.get(key)
+        if track is not None:
+            track.run.clear()
+        return reason
+
     def _kinematic(self, key: str, new: _Sample) -> str | None:
         track = self._tracks.setdefault(key, _Track())
         if track.last is None:
