@@ -15,8 +15,9 @@ when
 Times are the vehicle's own (``time_boot_ms``), so the bounds hold whatever the simulator's speed
 factor. A run of at least ``reanchor_samples`` consecutive rejected samples that are consistent
 with each other, span at least ``reanchor_after_s`` of vehicle time and have no accepted (nor
-non-finite, nor out-of-range) sample between them becomes the new track (an EKF reset or a reboot of the real vehicle); samples interleaved
-with the genuine track never do, since every accepted sample restarts the run.
+non-finite, nor out-of-range) sample between them becomes the new track (an EKF reset or a
+reboot of the real vehicle); samples interleaved with the genuine track never do, since every
+accepted sample restarts the run.
 
 Pure: no I/O, no clocks; the state is the last accepted sample per message type.
 """
