@@ -27,7 +27,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -52,6 +52,8 @@ from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
 from swarmgcs.frames import FrameStack, Geodetic, LocalFrame
 from swarmgcs.inputs import PeerStates, SensedFleet
 from swarmgcs.mavlink import CommandError, LinkClosed, LocalNedSetpoint, MavlinkConnection, WaitTimeout
+from swarmgcs.mavlink.link import rejected_summary
+from swarmgcs.mavlink.plausibility import PlausibilityLimits
 from swarmgcs.mission import TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
 from swarmgcs.rundir import make_run_dir
@@ -747,6 +749,8 @@ class Supervisor:
             "agent": self.agent,
             "peers_heard": self.peers.heard() if self.peers is not None else None,
             "zenoh_rejected": self.truth.rejected() if self.truth is not None else 0,
+            "mavlink_rejected": rejected_summary({v.name: v.link for v in self.vehicles},
+                                                 [v.conn for v in self.vehicles]),
             "mqtt": None
             if self.telemetry is None
             else {k: getattr(self.telemetry.stats, k) for k in _MQTT_STATS},
@@ -818,9 +822,18 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
         sup.truth = TruthCache(bus, prefix, sup.n)
         async with contextlib.AsyncExitStack() as stack:
             conns: dict[str, MavlinkConnection] = {}
+            # untrusted input (swarmgcs/mavlink/plausibility.py): only the mission's sysids become
+            # vehicles; telemetry the airframe cannot produce is dropped, counted, one event per episode
+            limits = PlausibilityLimits.for_commanded(mission.control.max_speed_m_s, mission.control.max_accel_m_s2)
+
+            def mav_event(index: dict[int, int]) -> Callable[[str, int, dict[str, Any]], None]:
+                return lambda kind, sid, d: sup._event(kind, index.get(sid, -1), {"sysid": sid, **d})
+
             for i in sup.owned:
                 if urls[i] not in conns:
-                    conns[urls[i]] = await stack.enter_async_context(MavlinkConnection(urls[i], name=urls[i]))
+                    index = {sysids[j]: j for j in sup.owned if urls[j] == urls[i]}
+                    conns[urls[i]] = await stack.enter_async_context(MavlinkConnection(
+                        urls[i], name=urls[i], sysids=index, plausibility=limits, on_event=mav_event(index)))
             sup.vehicles = [
                 VehicleMission(index=i, sysid=sysids[i], conn=conns[urls[i]], ctx=sup.ctx) for i in sup.owned
             ]

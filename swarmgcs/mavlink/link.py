@@ -567,6 +567,8 @@ class VehicleLink:
         self._rejected_sources: set[Address] = set()
         self._episode_t: dict[str, float] = {}
         self._implausible_since: float | None = None
+        self.setpoints_refused = 0
+        """Setpoints with a non-finite component refused by a SetpointStream (a hold was sent instead)."""
         self._updated = asyncio.Event()
         self._matchers: list[_Matcher] = []
         self._param_locks: dict[str, asyncio.Lock] = {}
@@ -1151,6 +1153,33 @@ def _fmt_addr(addr: Address | None) -> str:
     return f"{addr[0]}:{addr[1]}" if len(addr) >= 2 else str(addr)
 
 
+def rejected_summary(
+    links: Mapping[str, VehicleLink | None], conns: Collection[MavlinkConnection]
+) -> dict[str, Any]:
+    """What was refused at the MAVLink boundary, for a run summary: per vehicle name, frames dropped
+    by reason (``"<TYPE>:<reason>"``, ``"address"``), setpoints refused, re-anchors and the pinned
+    address; per connection, phantom sysids; ``total`` over all."""
+    vehicles: dict[str, Any] = {}
+    total = 0
+    for name, link in links.items():
+        if link is None:
+            vehicles[name] = None
+            continue
+        rejected = dict(sorted(link.rejected.items()))
+        total += sum(rejected.values()) + link.setpoints_refused
+        vehicles[name] = {
+            "rejected": rejected,
+            "setpoints_refused": link.setpoints_refused,
+            "reanchored": link.reanchored,
+            "address": _fmt_addr(link.address) if link.address is not None else None,
+        }
+    connections = {}
+    for conn in dict.fromkeys(conns):
+        connections[conn.name] = dict(conn.rejected)
+        total += sum(conn.rejected.values())
+    return {"total": total, "vehicles": vehicles, "connections": connections}
+
+
 _Handler = Callable[[VehicleLink, MavMessage, float], None]
 _HANDLERS: Final[dict[str, _Handler]] = {
     "HEARTBEAT": VehicleLink._on_heartbeat,
@@ -1240,6 +1269,7 @@ class SetpointStream:
         loop_t = asyncio.get_running_loop().time()
         if setpoint.problem is not None:
             self.refused_count += 1
+            self._link.setpoints_refused += 1
             if not self._refusing:
                 _log.warning("%s: setpoint refused (%s): holding", self._link.name, setpoint.problem)
                 self._refusing = True
