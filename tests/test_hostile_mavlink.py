@@ -178,6 +178,7 @@ def test_forged_frames_from_other_addresses_move_nothing_and_are_counted(tmp_pat
     # every forged frame was dropped at the pinned address, and counted
     rej = _vehicle_rejections(s, f"uav{victim}")
     assert rej == {"address": sent["forger"] + sent["hijacker"]}, ctx
+    assert all(_vehicle_rejections(s, f"uav{i}") == {} for i in range(N) if i != victim), ctx  # no false alarm
     assert s["mavlink_rejected"]["vehicles"][f"uav{victim}"]["address"] != f"127.0.0.1:{forger.port}", ctx
     sources = sorted(e["source"] for e in s["events"] if e["kind"] == "address_rejected")
     assert sources == sorted([f"127.0.0.1:{forger.port}", f"127.0.0.1:{hijacker.port}"]), ctx
@@ -329,6 +330,7 @@ def test_corrupt_telemetry_from_the_vehicles_own_address_is_gated(tmp_path: Path
             assert rej.get(key, 0) == n, (key, n, ctx)
     assert rej["LOCAL_POSITION_NED:non_finite"] >= sent["LOCAL_POSITION_NED:non_finite"] + 10, ctx
     assert set(rej) == set(sent), ctx  # nothing genuine was dropped
+    assert all(_vehicle_rejections(s, f"uav{i}") == {} for i in range(N) if i != victim), ctx
     assert s["mavlink_rejected"]["vehicles"][f"uav{victim}"]["reanchored"] == 0, ctx
     # one event per episode (per message type), not one per frame
     evs = Counter(e["message"] for e in s["events"] if e["kind"] == "telemetry_rejected" and e["vehicle"] == victim)
