@@ -183,7 +183,7 @@ def test_forged_frames_from_other_addresses_move_nothing_and_are_counted(tmp_pat
     sources = sorted(e["source"] for e in s["events"] if e["kind"] == "address_rejected")
     assert sources == sorted([f"127.0.0.1:{forger.port}", f"127.0.0.1:{hijacker.port}"]), ctx
     conn0 = s["mavlink_rejected"]["connections"][f"udpin://127.0.0.1:{_gcs_port(offset, 0)}"]
-    assert conn0 == {"phantom_sysid": sent["phantom"]}, ctx
+    assert conn0["phantom_sysid"] == sent["phantom"] and conn0["handler_errors"] == 0, ctx
     assert sorted(e["sysid"] for e in s["events"] if e["kind"] == "phantom_sysid") == [77, 78], ctx
     # nothing went back to the forgers: no setpoint, no command, no heartbeat
     assert forger.received == [] and hijacker.received == [] and phantom.received == [], (

@@ -184,3 +184,14 @@ def test_a_run_broken_by_garbage_is_never_a_new_track() -> None:
         else:
             assert g.check_local_position(t, (500.0, 0.0, -5.0), (0.0, 0.0, 0.0)) == "jump"
     assert g.reanchored == 0
+
+
+def test_a_future_stamp_cannot_lock_out_the_genuine_stream() -> None:
+    """A sample stamped 100 s ahead, received 1 ms after a genuine one, is dropped (the vehicle's clock
+    cannot run 1e5 times faster than the receiver's); the genuine stream goes on being accepted.
+    After a real 30 s outage at a 2× simulator speed-up, the 60 s step is fine."""
+    g = gate()
+    assert g.check_local_position(10_000, (0.0, 0.0, -5.0), (0.0, 0.0, 0.0), rx_t_s=100.0) is None
+    assert g.check_local_position(110_000, (1.0, 0.0, -5.0), (0.0, 0.0, 0.0), rx_t_s=100.001) == "time_forward"
+    assert g.check_local_position(10_020, (0.0, 0.0, -5.0), (0.0, 0.0, 0.0), rx_t_s=100.02) is None
+    assert g.check_local_position(70_020, (100.0, 0.0, -5.0), (0.0, 0.0, 0.0), rx_t_s=130.02) is None

@@ -957,7 +957,7 @@ class VehicleLink:
             pin = self._addr is not None or (autopilot and mtype == "HEARTBEAT")
         now = self._loop.time()
         if autopilot:
-            reason = self._gate.check(mtype, msg)
+            reason = self._gate.check(mtype, msg, now)
             if reason is not None:
                 self._reject_sample(mtype, reason, now)
                 return
@@ -1158,7 +1158,9 @@ def rejected_summary(
 ) -> dict[str, Any]:
     """What was refused at the MAVLink boundary, for a run summary: per vehicle name, frames dropped
     by reason (``"<TYPE>:<reason>"``, ``"address"``), setpoints refused, re-anchors and the pinned
-    address; per connection, phantom sysids; ``total`` over all."""
+    address; per connection, phantom sysids, undecodable frames (``bad_frames``: bad CRC, truncated,
+    garbage), messages of no vehicle (``foreign_messages``: includes the phantoms, other GCSs) and
+    ``handler_errors`` (0 unless a bug); ``total`` over all drops."""
     vehicles: dict[str, Any] = {}
     total = 0
     for name, link in links.items():
@@ -1175,8 +1177,10 @@ def rejected_summary(
         }
     connections = {}
     for conn in dict.fromkeys(conns):
-        connections[conn.name] = dict(conn.rejected)
-        total += sum(conn.rejected.values())
+        bad = conn.codec.stats.rx_bad
+        connections[conn.name] = {**dict(conn.rejected), "bad_frames": bad, "foreign_messages": conn._foreign,
+                                  "handler_errors": conn._handler_errors}
+        total += sum(conn.rejected.values()) + bad
     return {"total": total, "vehicles": vehicles, "connections": connections}
 
 

@@ -7,7 +7,10 @@ when
 - a field is not finite (``non_finite``), or outside what the message can mean
   (``out_of_range``: latitude beyond ±90°, a local position farther than ``max_range_m``, a speed
   beyond ``max_speed_m_s``, a system_status that does not exist, …);
-- its vehicle timestamp (``time_boot_ms``) is older than the last accepted one (``time_backwards``);
+- its vehicle timestamp (``time_boot_ms``) is older than the last accepted one (``time_backwards``),
+  or ahead of it by more than the receive clock allows (``time_forward``: vehicle Δt beyond
+  ``max_time_rate``·(receive Δt) + ``time_slack_s``; a future-stamped sample would otherwise
+  make every genuine one after it look old);
 - it is farther from the last accepted sample than the airframe can fly in the time between them
   (``jump``: ``|Δp| > v_max·Δt + pos_slack_m``; ``velocity_jump``: ``|Δv| > a_max·Δt + vel_slack_m_s``);
 - a HEARTBEAT changes the vehicle's MAV_TYPE or autopilot (``identity``).
@@ -30,7 +33,7 @@ from typing import Any, Final
 
 __all__ = ["GATED_TYPES", "REASONS", "PlausibilityLimits", "TelemetryGate"]
 
-REASONS: Final = ("non_finite", "out_of_range", "time_backwards", "jump", "velocity_jump", "identity")
+REASONS: Final = ("non_finite", "out_of_range", "time_backwards", "time_forward", "jump", "velocity_jump", "identity")
 """Every reason :meth:`TelemetryGate.check` can give."""
 
 _EARTH_M_PER_DEG: Final = 111_319.49  # metres per degree of latitude (WGS-84 mean, equirectangular)
@@ -58,9 +61,13 @@ class PlausibilityLimits:
     vel_slack_m_s: float = 1.0
     reanchor_samples: int = 5
     reanchor_after_s: float = 0.5
+    max_time_rate: float = 20.0
+    """Vehicle seconds per receive second a stream may advance (a simulator's speed-up, with margin)."""
+    time_slack_s: float = 1.0
 
     def __post_init__(self) -> None:
-        for name in ("max_speed_m_s", "max_accel_m_s2", "max_range_m", "max_rate_rad_s", "reanchor_after_s"):
+        for name in ("max_speed_m_s", "max_accel_m_s2", "max_range_m", "max_rate_rad_s", "reanchor_after_s",
+                     "max_time_rate", "time_slack_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be finite and > 0, got {v!r}")
@@ -99,6 +106,7 @@ class _Sample:
     t_ms: int
     pos_m: Vec
     vel_m_s: Vec | None
+    rx_t_s: float | None = None
 
 
 @dataclass(slots=True)
@@ -113,6 +121,9 @@ def kinematic_reason(prev: _Sample, new: _Sample, lim: PlausibilityLimits) -> st
     if new.t_ms < prev.t_ms:
         return "time_backwards"
     dt = (new.t_ms - prev.t_ms) / 1000.0
+    if (new.rx_t_s is not None and prev.rx_t_s is not None
+            and dt > lim.max_time_rate * max(new.rx_t_s - prev.rx_t_s, 0.0) + lim.time_slack_s):
+        return "time_forward"
     if _norm(new.pos_m, prev.pos_m) > lim.max_speed_m_s * dt + lim.pos_slack_m:
         return "jump"
     if (new.vel_m_s is not None and prev.vel_m_s is not None
@@ -135,21 +146,24 @@ class TelemetryGate:
         self.reanchored = 0
 
     # ------------------------------------------------------------------------------ dispatch
-    def check(self, mtype: str, msg: MavMessage) -> str | None:
+    def check(self, mtype: str, msg: MavMessage, rx_t_s: float | None = None) -> str | None:
+        """Why ``msg`` (of type ``mtype``) must be dropped, or None; ``rx_t_s`` is its receive time
+        (any monotonic clock, seconds), which bounds how far its vehicle time may advance."""
         fn = _CHECKS.get(mtype)
-        return None if fn is None else fn(self, msg)
+        return None if fn is None else fn(self, msg, rx_t_s)
 
-    def check_local_position(self, t_ms: int, pos_ned_m: Vec, vel_ned_m_s: Vec) -> str | None:
+    def check_local_position(self, t_ms: int, pos_ned_m: Vec, vel_ned_m_s: Vec,
+                             rx_t_s: float | None = None) -> str | None:
         """LOCAL_POSITION_NED: finite, within max_range_m and max_speed_m_s, monotonic, reachable."""
         lim = self.limits
         if not _finite(*pos_ned_m, *vel_ned_m_s):
             return self._broken("LOCAL_POSITION_NED", "non_finite")
         if _speed(pos_ned_m) > lim.max_range_m or _speed(vel_ned_m_s) > lim.max_speed_m_s + lim.vel_slack_m_s:
             return self._broken("LOCAL_POSITION_NED", "out_of_range")
-        return self._kinematic("LOCAL_POSITION_NED", _Sample(t_ms, pos_ned_m, vel_ned_m_s))
+        return self._kinematic("LOCAL_POSITION_NED", _Sample(t_ms, pos_ned_m, vel_ned_m_s, rx_t_s))
 
     def check_global_position(self, t_ms: int, lat_deg: float, lon_deg: float, alt_amsl_m: float,
-                              rel_alt_m: float, vel_ned_m_s: Vec) -> str | None:
+                              rel_alt_m: float, vel_ned_m_s: Vec, rx_t_s: float | None = None) -> str | None:
         """GLOBAL_POSITION_INT (already in degrees, metres, m/s)."""
         lim = self.limits
         if not _finite(lat_deg, lon_deg, alt_amsl_m, rel_alt_m, *vel_ned_m_s):
@@ -163,12 +177,13 @@ class TelemetryGate:
         north = (lat_deg - ref[0]) * _EARTH_M_PER_DEG
         dlon = (lon_deg - ref[1] + 180.0) % 360.0 - 180.0
         east = dlon * _EARTH_M_PER_DEG * math.cos(math.radians(ref[0]))
-        reason = self._kinematic("GLOBAL_POSITION_INT", _Sample(t_ms, (north, east, -alt_amsl_m), vel_ned_m_s))
+        reason = self._kinematic("GLOBAL_POSITION_INT", _Sample(t_ms, (north, east, -alt_amsl_m), vel_ned_m_s, rx_t_s))
         if reason is None and self._geo_ref is None:
             self._geo_ref = ref
         return reason
 
-    def check_attitude(self, t_ms: int, roll: float, pitch: float, yaw: float, rates: Vec) -> str | None:
+    def check_attitude(self, t_ms: int, roll: float, pitch: float, yaw: float, rates: Vec,
+                       rx_t_s: float | None = None) -> str | None:
         lim = self.limits
         if not _finite(roll, pitch, yaw, *rates):
             return self._broken("ATTITUDE", "non_finite")
@@ -176,7 +191,7 @@ class TelemetryGate:
         if (abs(roll) > math.pi + slack or abs(pitch) > math.pi / 2 + slack or abs(yaw) > 2 * math.pi + slack
                 or _speed(rates) > lim.max_rate_rad_s):
             return self._broken("ATTITUDE", "out_of_range")
-        return self._kinematic("ATTITUDE", _Sample(t_ms, (0.0, 0.0, 0.0), None))
+        return self._kinematic("ATTITUDE", _Sample(t_ms, (0.0, 0.0, 0.0), None, rx_t_s))
 
     def check_heartbeat(self, mav_type: int, autopilot: int, system_status: int) -> str | None:
         if not 0 <= system_status <= _MAV_STATE_MAX:
@@ -242,36 +257,36 @@ class TelemetryGate:
         return reason
 
 
-def _local(g: TelemetryGate, m: MavMessage) -> str | None:
+def _local(g: TelemetryGate, m: MavMessage, rx: float | None) -> str | None:
     return g.check_local_position(int(m.time_boot_ms), (float(m.x), float(m.y), float(m.z)),
-                                  (float(m.vx), float(m.vy), float(m.vz)))
+                                  (float(m.vx), float(m.vy), float(m.vz)), rx)
 
 
-def _global(g: TelemetryGate, m: MavMessage) -> str | None:
+def _global(g: TelemetryGate, m: MavMessage, rx: float | None) -> str | None:
     return g.check_global_position(int(m.time_boot_ms), int(m.lat) * 1e-7, int(m.lon) * 1e-7, int(m.alt) / 1000.0,
                                    int(m.relative_alt) / 1000.0,
-                                   (int(m.vx) / 100.0, int(m.vy) / 100.0, int(m.vz) / 100.0))
+                                   (int(m.vx) / 100.0, int(m.vy) / 100.0, int(m.vz) / 100.0), rx)
 
 
-def _attitude(g: TelemetryGate, m: MavMessage) -> str | None:
+def _attitude(g: TelemetryGate, m: MavMessage, rx: float | None) -> str | None:
     return g.check_attitude(int(m.time_boot_ms), float(m.roll), float(m.pitch), float(m.yaw),
-                            (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed)))
+                            (float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed)), rx)
 
 
-def _heartbeat(g: TelemetryGate, m: MavMessage) -> str | None:
+def _heartbeat(g: TelemetryGate, m: MavMessage, rx: float | None) -> str | None:
     return g.check_heartbeat(int(m.type), int(m.autopilot), int(m.system_status))
 
 
-def _home(g: TelemetryGate, m: MavMessage) -> str | None:
+def _home(g: TelemetryGate, m: MavMessage, rx: float | None) -> str | None:
     return g.check_origin(int(m.latitude) * 1e-7, int(m.longitude) * 1e-7, int(m.altitude) / 1000.0,
                           (float(m.x), float(m.y), float(m.z)))
 
 
-def _origin(g: TelemetryGate, m: MavMessage) -> str | None:
+def _origin(g: TelemetryGate, m: MavMessage, rx: float | None) -> str | None:
     return g.check_origin(int(m.latitude) * 1e-7, int(m.longitude) * 1e-7, int(m.altitude) / 1000.0)
 
 
-def _gps_raw(g: TelemetryGate, m: MavMessage) -> str | None:
+def _gps_raw(g: TelemetryGate, m: MavMessage, rx: float | None) -> str | None:
     return g.check_gps_raw(int(m.fix_type), int(m.lat) * 1e-7, int(m.lon) * 1e-7, int(m.alt) / 1000.0)
 
 
