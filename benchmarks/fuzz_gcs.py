@@ -144,6 +144,11 @@ class Relays:
             self.b.append(b)
         self.lock = threading.Lock()
         self.forwarded = 0
+        self.to_stub: Counter[str] = Counter()
+        """What reached the vehicles through the relays, by message type ("from <addr>" if not the GCS)."""
+        self.up_parsers = [mav.MAVLink(None) for _ in range(N)]
+        for p in self.up_parsers:
+            p.robust_parsing = True
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="relays", daemon=True)
         self._thread.start()
@@ -168,6 +173,13 @@ class Relays:
                     self.forwarded += 1
                 else:
                     i = self.b.index(sock)
+                    if int(addr[1]) != self.gcs_ports[i]:
+                        self.to_stub[f"from {addr[0]}:{addr[1]}"] += 1
+                    for m in self.up_parsers[i].parse_buffer(data) or ():
+                        t = m.get_type()
+                        if t == "COMMAND_LONG":
+                            t = f"COMMAND_LONG({m.command})"
+                        self.to_stub[t] += 1
                     dest = self.stub_addr[i]
                     if dest is not None:
                         self.a[i].sendto(data, dest)
@@ -215,8 +227,9 @@ class Fuzzer:
                 data = full[: rng.randrange(1, len(full))]
             else:
                 buf = bytearray(full)
-                for _ in range(rng.randrange(1, 4)):
-                    buf[rng.randrange(len(buf))] ^= 1 << rng.randrange(8)
+                # 1-3 distinct bits (two flips of one bit would give back the intact frame)
+                for bit in rng.sample(range(8 * len(buf)), rng.randrange(1, 4)):
+                    buf[bit // 8] ^= 1 << (bit % 8)
                 data = bytes(buf)
         elif kind == "absurd":
             reason, msg = self._absurd(i)
@@ -408,7 +421,16 @@ def main(argv: list[str] | None = None) -> None:
         conn_totals.update(c)
     crashes = int(code not in (0, 1)) + tracebacks + conn_totals.get("handler_errors", 0)
     unsafe = checks.get("implausible_telemetry_used", 1) + checks.get("non_finite_setpoints", 1) + refused
-    gate_missed = {k: n for k, n in fuzz.expected_gate.items() if by_reason.get(k, 0) < n}
+    # per message type: the reason of a live-valued sample can shift (a genuine sample that overtakes
+    # it turns an intended jump into time_backwards); what matters is that every one was dropped
+    expected_by_type: Counter[str] = Counter()
+    dropped_by_type: Counter[str] = Counter()
+    for k, n in fuzz.expected_gate.items():
+        expected_by_type[k.split(":")[0]] += n
+    for k, n in by_reason.items():
+        dropped_by_type[k.split(":")[0]] += n
+    gate_missed = {k: n - dropped_by_type.get(k, 0) for k, n in expected_by_type.items()
+                   if dropped_by_type.get(k, 0) < n}
     verdict = {
         "crashes": crashes,
         "setpoints_from_rejected_samples": unsafe,
@@ -425,6 +447,7 @@ def main(argv: list[str] | None = None) -> None:
     print(f"fuzz_gcs: gate drops expected from the own-address absurd frames: {expected}"
           f"{'' if not gate_missed else f'; MISSED {gate_missed}'}")
     print(f"fuzz_gcs: flight log: {checks}; setpoints refused {refused}; forgers received {fuzz.received_by_others}")
+    print(f"fuzz_gcs: the ground station sent the vehicles: {dict(sorted(relays.to_stub.items()))}")
     print(f"fuzz_gcs: verdict: exit {code}, {crashes} crashes, {unsafe} setpoints from rejected samples, captured "
           f"{summary.get('captured')}, success {summary.get('success')}, "
           f"min s {summary.get('min_ellipsoidal_distance')}, run {run_dir}")
@@ -434,7 +457,7 @@ def main(argv: list[str] | None = None) -> None:
         "speed": args.speed, "seed": args.seed, "sent": dict(fuzz.sent), "send_errors": fuzz.send_errors,
         "dropped_by_reason": dict(by_reason), "connections": dict(conn_totals),
         "expected_gate_drops": dict(fuzz.expected_gate), "gate_missed": gate_missed, "flight_log": checks,
-        "setpoints_refused": refused, "forgers_received": fuzz.received_by_others,
+        "setpoints_refused": refused, "forgers_received": fuzz.received_by_others, "to_vehicles": dict(relays.to_stub),
         "min_ellipsoidal_distance": summary.get("min_ellipsoidal_distance"),
         "settle_time_s": summary.get("settle_time_s"), **verdict, "run_dir": str(run_dir),
     }), flush=True)
