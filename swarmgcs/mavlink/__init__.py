@@ -9,6 +9,7 @@ Typical use::
         await vehicle.arm()
 """
 
+from swarmgcs.mavlink.autopilot import Autopilot, autopilot_for
 from swarmgcs.mavlink.codec import (
     CodecStats,
     MavlinkCodec,
@@ -61,7 +62,9 @@ from swarmgcs.mavlink.link import (
     VehicleNotReady,
     VehicleState,
     WaitTimeout,
+    rejected_summary,
 )
+from swarmgcs.mavlink.plausibility import PlausibilityLimits, TelemetryGate
 from swarmgcs.mavlink.px4 import (
     Px4MainMode,
     Px4Mode,
@@ -90,6 +93,7 @@ __all__ = [
     "MAV_RESULT_TEMPORARILY_REJECTED",
     "MAV_RESULT_UNSUPPORTED",
     "Attitude",
+    "Autopilot",
     "Battery",
     "CodecStats",
     "CommandAck",
@@ -119,11 +123,13 @@ __all__ = [
     "ParamError",
     "ParamTimeout",
     "ParamValue",
+    "PlausibilityLimits",
     "Px4MainMode",
     "Px4Mode",
     "SetpointStream",
     "StatusText",
     "SysStatus",
+    "TelemetryGate",
     "Transport",
     "TransportClosed",
     "TransportStats",
@@ -131,6 +137,7 @@ __all__ = [
     "VehicleNotReady",
     "VehicleState",
     "WaitTimeout",
+    "autopilot_for",
     "custom_mode_parts",
     "decode_custom_mode",
     "decode_param_value",
@@ -143,4 +150,5 @@ __all__ = [
     "mode_name",
     "open_transport",
     "parse_url",
+    "rejected_summary",
 ]

@@ -1,11 +1,11 @@
 """PX4 flight modes on the wire: the HEARTBEAT ``custom_mode`` union and DO_SET_MODE parameters.
 
 PX4 packs ``custom_mode`` as the C union ``{uint16 reserved; uint8 main_mode; uint8 sub_mode}``,
-so ``custom_mode = main << 16 | sub << 24`` (PX4_FACTS §1, checked against a real PX4 v1.16 in §7).
+so ``custom_mode = main << 16 | sub << 24`` (PX4's px4_custom_mode.h; checked against a real PX4 v1.16).
 
 Armed state comes from HEARTBEAT ``base_mode`` bit 128 (MAV_MODE_FLAG_SAFETY_ARMED) only, never
 from the mode: after an automatic disarm PX4 shows the last user mode again (e.g. OFFBOARD while
-disarmed, PX4_FACTS §5/§7 item 6).
+disarmed, as a real PX4 v1.16 did).
 """
 
 from __future__ import annotations
@@ -15,6 +15,8 @@ import enum
 __all__ = [
     "MAV_MODE_FLAG_CUSTOM_MODE_ENABLED",
     "MAV_MODE_FLAG_SAFETY_ARMED",
+    "PX4",
+    "Px4Autopilot",
     "Px4MainMode",
     "Px4Mode",
     "custom_mode_parts",
@@ -147,3 +149,25 @@ def do_set_mode_params(mode: Px4Mode) -> tuple[float, float, float]:
     """
     main, sub = mode.value
     return float(MAV_MODE_FLAG_CUSTOM_MODE_ENABLED), float(main), float(sub)
+
+
+class Px4Autopilot:
+    """PX4 behind the autopilot seam (swarmgcs/mavlink/autopilot.py)."""
+
+    name = "PX4"
+
+    def decode_mode(self, custom_mode: int) -> Px4Mode | None:
+        return decode_custom_mode(custom_mode)
+
+    def mode_name(self, custom_mode: int) -> str:
+        return mode_name(custom_mode)
+
+    def is_armed(self, base_mode: int) -> bool:
+        return is_armed(base_mode)
+
+    def set_mode_params(self, mode: Px4Mode) -> tuple[float, ...]:
+        return do_set_mode_params(mode)
+
+
+PX4 = Px4Autopilot()
+"""The PX4 implementation (stateless: one instance serves every vehicle)."""
