@@ -52,7 +52,7 @@ from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
 from swarmgcs.frames import FrameStack, Geodetic, LocalFrame
 from swarmgcs.inputs import PeerStates, SensedFleet
 from swarmgcs.mavlink import CommandError, LinkClosed, LocalNedSetpoint, MavlinkConnection, WaitTimeout
-from swarmgcs.mavlink.link import rejected_summary
+from swarmgcs.mavlink.connection import rejected_summary
 from swarmgcs.mavlink.plausibility import PlausibilityLimits
 from swarmgcs.mission import TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
