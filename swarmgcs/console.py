@@ -9,12 +9,14 @@ failure stops writing to that stream for good (everything also goes to the run's
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from pathlib import Path
 from typing import Any, TextIO
 
-__all__ = ["console_alive", "say", "verdict"]
+__all__ = ["SafeFileHandler", "console_alive", "say", "verdict"]
 
 log = logging.getLogger("swarmgcs.console")
 _dead: set[str] = set()
@@ -41,6 +43,42 @@ def console_alive(err: bool = True) -> bool:
     return ("stderr" if err else "stdout") not in _dead
 
 
+class SafeFileHandler(logging.FileHandler):
+    """The run's ``gcs.log``: a write error (disk full, the file system gone read-only) is reported
+    once through ``on_error`` and the handler goes quiet, instead of logging's ``--- Logging
+    error ---`` traceback on stderr for every record."""
+
+    def __init__(self, path: Path, on_error: Callable[[str], None]) -> None:
+        super().__init__(path, encoding="utf-8")
+        self._on_error = on_error
+        self.failed = False
+
+    def emit(self, record: logging.LogRecord) -> None:
+        if not self.failed:
+            super().emit(record)
+
+    def handleError(self, record: logging.LogRecord) -> None:
+        if self.failed:
+            return
+        self.failed = True
+        exc = sys.exc_info()[1]
+        with contextlib.suppress(Exception):  # the report itself must not raise inside logging
+            self._on_error(f"{type(exc).__name__}: {exc}" if exc is not None else "write failed")
+
+    def flush(self) -> None:
+        try:
+            super().flush()
+        except (OSError, ValueError) as exc:
+            if not self.failed:
+                self.failed = True
+                with contextlib.suppress(Exception):
+                    self._on_error(f"{type(exc).__name__}: {exc}")
+
+    def close(self) -> None:
+        with contextlib.suppress(OSError, ValueError):
+            super().close()
+
+
 def verdict(summary: Mapping[str, Any], label: str) -> str:
     """The one-line outcome of a run (``summary.json`` keys), figures rounded for a reader."""
     st = summary.get("settle_time_s")
@@ -50,4 +88,6 @@ def verdict(summary: Mapping[str, Any], label: str) -> str:
         f" (judged on {summary['judged_on']}), settle {'-' if st is None else f'{st:.1f}'} s,"
         f" min s {'-' if min_s is None else f'{min_s:.3f}'}, violations {summary['distancing_violations']},"
         f" lost {summary['vehicles_lost']}, failed {summary['vehicles_failed']}"
+        + (f", re-attached {summary['vehicles_reattached']}" if summary.get("vehicles_reattached") else "")
+        + ("" if summary.get("summary_written", True) else " (summary.json NOT written)")
     )

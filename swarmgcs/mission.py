@@ -1,9 +1,10 @@
-"""One vehicle's mission: the state machine of DESIGN §9.
+"""One vehicle's mission: its state machine (docs/safety.md lists what ends it and how).
 
 WAIT_LINK → PREFLIGHT → ARM → TAKEOFF → PRESTREAM → OFFBOARD → CAPTURE → END → DONE, with LOST
 (heartbeat older than control.link_timeout_s), FAILSAFE (PX4 left OFFBOARD by itself) and FAILED
 (a command was refused or a wait ran out). A vehicle that is already armed and in the air when the
-ground station starts is re-attached: it skips ARM and TAKEOFF.
+ground station starts is re-attached: it skips ARM and TAKEOFF. A LOST vehicle heard again within
+``REATTACH_WINDOW_S`` is re-attached too, and landed (END → DONE).
 
 Every wait has a deadline in *sim* seconds (scaled by the simulator's speed factor when one is
 known) and races the fleet's stop request, so Ctrl-C/SIGTERM lands every vehicle from wherever it
@@ -64,6 +65,10 @@ class Phase(enum.StrEnum):
 
 TERMINAL = {Phase.DONE, Phase.LOST, Phase.FAILSAFE, Phase.FAILED}
 END_TIMEOUT_S = 30.0  # the landing at the end (or on Ctrl-C / SIGTERM) is bounded by this, in wall time
+REATTACH_WINDOW_S = 30.0
+"""How long (sim s) a LOST vehicle's mission waits to hear it again: longer than PX4's offboard-loss
+failsafe takes to land it from capture altitude (COM_OF_LOSS_T + the descent), so a vehicle heard
+again is either still in the air (then it is landed) or seen landed and disarmed."""
 
 
 class StopRequested(Exception):
@@ -95,6 +100,10 @@ class MissionContext:
         (mavlink2.MAVLINK_MSG_ID_ODOMETRY, 0.0),
     )
     on_event: Callable[[str, int, dict[str, Any]], None] = lambda kind, vid, detail: None
+    links_gone: str | None = None
+    """Set (with ``stop``) when no vehicle can be reached any more (the simulator child died): the
+    missions end LOST at once instead of commanding vehicles that are not there."""
+    reattach_window_s: float = REATTACH_WINDOW_S
 
     def wall(self, sim_s: float) -> float:
         return sim_s / self.speed
@@ -133,6 +142,7 @@ class VehicleMission:
     land_requested: asyncio.Event = field(default_factory=asyncio.Event)
     first_setpoint_t: float | None = None
     last_setpoint_t: float | None = None
+    link_losses: int = 0  # times the vehicle was LOST (and possibly heard again)
     _enu_cache: tuple[object, LocalFrame, tuple[np.ndarray, np.ndarray]] | None = field(
         default=None, init=False, repr=False
     )
@@ -204,19 +214,77 @@ class VehicleMission:
 
     # --------------------------------------------------------------------------------- the task
     async def run(self) -> None:
-        """The whole mission of this vehicle; never raises except CancelledError."""
+        """The whole mission of this vehicle; never raises except CancelledError.
+
+        Whatever ends it (the mission's end, a stop, a refused command, a bug in the ground
+        station, a cancellation from outside) the vehicle is sent its safe command and waited for,
+        bounded and shielded (:meth:`_end`). An unexpected exception is reported to the fleet as an
+        ``internal_error`` event (the supervisor then brings every vehicle down)."""
         try:
             await self._fly()
+            if self.phase is Phase.LOST:
+                await self._reattach()
         except StopRequested:
             pass
         except (CommandError, WaitTimeout, LinkClosed, VehicleNotReady, OSError, ValueError) as err:
-            self.error = f"{type(err).__name__}: {err}"
-            log.error("%s: %s in %s", self.name, self.error, self.phase)
-            self.ctx.on_event("error", self.index, {"phase": str(self.phase), "error": self.error})
+            if self.ctx.links_gone is None:
+                self.error = f"{type(err).__name__}: {err}"
+                log.error("%s: %s in %s", self.name, self.error, self.phase)
+                self.ctx.on_event("error", self.index, {"phase": str(self.phase), "error": self.error})
+                self.set_phase(Phase.FAILED, error=self.error)
+        except asyncio.CancelledError:
+            self.stream = None
+            await self._end_bounded()
+            raise
+        except Exception as err:  # a bug: this vehicle is brought down, the fleet is told
+            self.error = f"internal error: {type(err).__name__}: {err}"
+            log.exception("%s: internal error in %s", self.name, self.phase)
+            phase = str(self.phase)
             self.set_phase(Phase.FAILED, error=self.error)
+            self.ctx.on_event("internal_error", self.index, {"task": f"{self.name}.mission", "phase": phase,
+                                                             "error": f"{type(err).__name__}: {err}"})
         finally:
             self.stream = None
-        await asyncio.shield(self._end())
+        await self._end_bounded()
+
+    async def _end_bounded(self) -> None:
+        """:meth:`_end`, shielded from cancellation; it never raises (a failure is logged)."""
+        if self.ctx.links_gone is not None and self.link is not None:
+            self.set_phase(Phase.LOST, reason=self.ctx.links_gone)  # nothing left to command
+            return
+        try:
+            await asyncio.shield(self._end())
+        except asyncio.CancelledError:
+            raise
+        except Exception:
+            log.exception("%s: the end of the mission failed", self.name)
+            if self.phase not in TERMINAL:
+                self.set_phase(Phase.FAILED, error="end: internal error")
+
+    async def _reattach(self) -> None:
+        """LOST: wait (bounded by ``reattach_window_s``) to hear the vehicle again. Heard: it is
+        re-attached (phase END) and :meth:`_end` lands it (or sees it already landed, disarmed)."""
+        assert self.link is not None
+        ctx = self.ctx
+        self.link_losses += 1
+        try:
+            st = await self._race(
+                self.link.wait_for(
+                    lambda s: s.link_ok(ctx.link_timeout_wall_s()),
+                    ctx.deadline(ctx.reattach_window_s),
+                    what="heard again after the link loss",
+                )
+            )
+        except WaitTimeout:
+            log.warning("%s: not heard again within %.0f s of sim time: stays LOST", self.name, ctx.reattach_window_s)
+            return
+        self.reattached = True
+        mode = st.heartbeat.mode_name if st.heartbeat else "?"
+        ctx.on_event("reattached", self.index, {"after": "LOST", "mode": mode, "armed": st.armed})
+        self.set_phase(Phase.END, reattached=True, armed=st.armed)
+        if st.armed:  # still flying (PX4's failsafe may be bringing it down): land it; _end waits for disarm
+            self.land_requested.set()
+            await self.link.land(policy=self._policy())
 
     async def _fly(self) -> None:
         ctx = self.ctx

@@ -19,7 +19,7 @@ from pathlib import Path
 from types import TracebackType
 from typing import IO
 
-__all__ = ["SitlError", "SitlProcess", "free_tcp_port", "signal_on_parent_death"]
+__all__ = ["SitlError", "SitlProcess", "exit_text", "free_tcp_port", "signal_on_parent_death"]
 
 _PR_SET_PDEATHSIG = 1
 
@@ -48,6 +48,11 @@ def signal_on_parent_death(sig: int) -> Callable[[], None]:
 
 
 _die_with_parent = signal_on_parent_death(signal.SIGKILL)
+
+
+def exit_text(returncode: int) -> str:
+    """How a child ended, from its return code: ``signal 9`` (killed by a signal) or ``status 1``."""
+    return f"signal {-returncode}" if returncode < 0 else f"status {returncode}"
 
 
 class SitlProcess:
@@ -121,6 +126,11 @@ class SitlProcess:
             await self._stop()
             raise
         return self
+
+    async def wait_exit(self) -> int:
+        """Wait until the child exits, for any reason; its return code (negative: the signal)."""
+        assert self._proc is not None, "not started"
+        return await self._proc.wait()
 
     async def __aexit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None

@@ -27,7 +27,7 @@ import os
 import signal
 import sys
 import time
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -47,16 +47,23 @@ from swarmgcs.capture import (
 from swarmgcs.capture.errors import BoundedErrors
 from swarmgcs.capture.reference import feedback_setpoint, limit_norm, reference_step
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
-from swarmgcs.console import say, verdict
+from swarmgcs.console import SafeFileHandler, say, verdict
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
 from swarmgcs.frames import FrameStack, Geodetic, LocalFrame
 from swarmgcs.inputs import PeerStates, SensedFleet
-from swarmgcs.mavlink import CommandError, LinkClosed, LocalNedSetpoint, MavlinkConnection, WaitTimeout
-from swarmgcs.mission import TERMINAL, MissionContext, Phase, VehicleMission
+from swarmgcs.mavlink import (
+    CommandError,
+    CommandPolicy,
+    LinkClosed,
+    LocalNedSetpoint,
+    MavlinkConnection,
+    WaitTimeout,
+)
+from swarmgcs.mission import END_TIMEOUT_S, TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
-from swarmgcs.rundir import make_run_dir
+from swarmgcs.rundir import open_run_dir
 from swarmgcs.sensing import SimClock
-from swarmgcs.sitlproc import SitlError, SitlProcess
+from swarmgcs.sitlproc import SitlError, SitlProcess, exit_text
 from swarmgcs.telemetry import OperatorCommand, Telemetry
 
 __all__ = ["RunOptions", "run_mission"]
@@ -146,6 +153,13 @@ class Supervisor:
         self._frames: FrameStack | None = None  # the last tick's vehicles' frames, stacked
         self._ticked = asyncio.Event()  # set by the capture loop after each tick (the monitor follows it)
         self._own_captured = False  # agent: our vehicle contained and held (shared with the peers)
+        # what went wrong with the ground station itself (exit status 3): swarmgcs/supervisor.py "containment"
+        self.crash: dict[str, Any] | None = None  # the first internal error: task, phase, error
+        self.output_errors: list[dict[str, str]] = []  # run folder, gcs.log, flight log, summary.json
+        self.sim_exit: dict[str, Any] | None = None  # the simulator child died under the flight
+        self.sitl: SitlProcess | None = None
+        self.signal_t: float | None = None  # monotonic time of the first Ctrl-C / SIGTERM / SIGHUP
+        self.final: dict[str, Any] = {}  # the summary with the safety keys (set at the end of the run)
 
     @property
     def settle_hold_s(self) -> float:
@@ -183,10 +197,16 @@ class Supervisor:
     def _event(self, kind: str, vid: int, detail: dict[str, Any]) -> None:
         ev = {"t_s": round(self.sim_now(), 3), "kind": kind, "vehicle": vid, **detail}
         self.stats.events.append(ev)
-        if self.flightlog is not None:
-            self.flightlog.write("/events", ev["t_s"], {k: v for k, v in ev.items() if k != "t_s"})
-        if self.telemetry is not None:
-            self.telemetry.publish_event({"sim_t_s": ev["t_s"], **{k: v for k, v in ev.items() if k != "t_s"}})
+        try:  # an output that fails must not end the mission that reported the event
+            if self.flightlog is not None:
+                self.flightlog.write("/events", ev["t_s"], {k: v for k, v in ev.items() if k != "t_s"})
+            if self.telemetry is not None:
+                self.telemetry.publish_event({"sim_t_s": ev["t_s"], **{k: v for k, v in ev.items() if k != "t_s"}})
+        except Exception as err:
+            log.exception("event %s not published", kind)
+            self.contain("events", err)
+        if kind == "internal_error" and vid >= 0:  # a vehicle mission hit a bug: the whole fleet comes down
+            self.contain(str(detail.get("task")), str(detail.get("error")), phase=str(detail.get("phase")), emit=False)
         if kind != "phase":
             log.warning("event: %s", ev)
         if kind in ("error", "end_failed") and not self.opts.json_out:
@@ -194,6 +214,142 @@ class Supervisor:
             name = f"uav{vid}"
             where = f" in {detail['phase']}" if "phase" in detail else ""
             say(f"swarmgcs: {name} FAILED{where}: {detail.get('error')}")
+
+    # ----------------------------------------------------------------------------- containment
+    def fleet_phase(self) -> str:
+        """Where the flight is, for an error report: STARTUP, CAPTURE, END (or LANDING after a stop)."""
+        if self.ctx.stop.is_set():
+            return "LANDING"
+        if self.capture_started is not None:
+            return "END" if self.ctx.capture_over.is_set() else "CAPTURE"
+        return "STARTUP"
+
+    def contain(self, task: str, err: BaseException | str, *, phase: str | None = None, emit: bool = True) -> None:
+        """An unexpected error in a task: recorded (the first one), told in one console line (the
+        traceback is in gcs.log), and every mission brought to its safe end: vehicles in capture do
+        the mission's ``end_action`` (land, or hold), the others land (swarmgcs/mission.py ``_end``)."""
+        text = err if isinstance(err, str) else _describe(err)
+        if self.crash is None:
+            where = phase if phase is not None else self.fleet_phase()
+            self.crash = {
+                "task": task,
+                "error": text,
+                "phase": where,
+                "t_s": round(self.sim_now(), 3),
+                "vehicle_phases": {v.name: str(v.phase) for v in self.vehicles},
+            }
+            action = "holding" if self.mission.control.end_action == "hold" else "landing"
+            say(f"swarmgcs: internal error in {task} during {where}: {text}: {action} every vehicle (see gcs.log)")
+            if emit:
+                self._event("internal_error", -1, {"task": task, "phase": where, "error": text})
+        else:
+            log.error("further internal error in %s: %s", task, text)
+        self.ctx.stop.set()
+        self.ctx.capture_over.set()
+
+    async def guard(self, task: str, coro: Coroutine[Any, Any, None]) -> None:
+        """Run a fleet task; an exception in it is contained (:meth:`contain`), never propagated."""
+        try:
+            await coro
+        except asyncio.CancelledError:
+            raise
+        except Exception as err:
+            log.error("internal error in %s", task, exc_info=err)
+            self.contain(task, err)
+
+    def output_error(self, what: str, err: BaseException | str) -> None:
+        """An output that cannot be written: one console line, recorded; the flight goes on."""
+        text = err if isinstance(err, str) else _describe(err)
+        if any(e["output"] == what for e in self.output_errors):
+            return
+        self.output_errors.append({"output": what, "error": text})
+        log.error("output %s: %s", what, text)
+        say(f"swarmgcs: cannot write {what}: {text} (the flight goes on)")
+
+    async def watch_simulator(self, sitl: SitlProcess) -> None:
+        """The simulator child must live as long as the flight: its death is named, every mission
+        ends LOST at once (nothing is left to command), exit status 3."""
+        code = await sitl.wait_exit()
+        t = self.sim_now()
+        how = exit_text(code)
+        self.sim_exit = {"returncode": code, "how": how, "t_s": round(t, 1)}
+        self.ctx.links_gone = f"simulator exited ({how})"
+        self.ctx.stop.set()
+        self.ctx.capture_over.set()
+        say(f"swarmgcs: simulator exited ({how}) at t = {t:.1f} s: vehicles lost")
+        self._event("simulator_exited", -1, {"how": how, "returncode": code})
+
+    async def land_before_stopping_simulator(self) -> None:
+        """Never stop the simulator child under a flying vehicle: every vehicle still armed on a live
+        link is landed (bounded), then every vehicle the simulator's truth shows in the air is waited
+        for (bounded; a vehicle out of reach is landed by PX4's own failsafe). The operator is told why.
+        Never raises."""
+        try:
+            await self._land_before_stop()
+        except Exception:
+            log.exception("landing before the simulator stops")
+
+    async def _land_before_stop(self) -> None:
+        if self.sitl is None or self.sim_exit is not None:
+            return
+        wall_timeout = self.ctx.link_timeout_wall_s()
+        flying = [v for v in self.vehicles
+                  if v.link is not None and v.link.state.link_ok(wall_timeout) and v.link.state.armed]
+        if flying:
+            names = ", ".join(v.name for v in flying)
+            say(f"swarmgcs: {names} still in the air: landing before stopping the simulator")
+            self._event("land_before_stop", -1, {"vehicles": [v.index for v in flying]})
+
+            async def land(v: VehicleMission) -> None:
+                assert v.link is not None
+                try:
+                    await v.link.land(policy=CommandPolicy(timeout_s=0.5, retries=3))
+                    await v.link.wait_for(lambda s: not s.armed, END_TIMEOUT_S, what="disarmed before the stop")
+                except (CommandError, WaitTimeout, LinkClosed) as err:
+                    log.error("%s: not landed before the simulator stops: %s", v.name, err)
+
+            try:
+                async with asyncio.timeout(END_TIMEOUT_S + 5.0), asyncio.TaskGroup() as tg:
+                    for v in flying:
+                        tg.create_task(land(v), name=f"{v.name}.land")
+            except TimeoutError:
+                log.error("landing before the simulator stops: timed out")
+        truth = self.truth
+        if truth is None:
+            return
+
+        def in_air() -> list[VehicleMission]:
+            out = []
+            for v in self.vehicles:
+                box = truth.vehicles[v.index] if v.index < len(truth.vehicles) else None
+                tv = box.value if box is not None else None
+                if tv is not None and box is not None and box.age_s() < 2.0 and (tv.armed or not tv.on_ground):
+                    out.append(v)
+            return out
+
+        up = in_air()
+        if not up:
+            return
+        say(f"swarmgcs: {', '.join(v.name for v in up)} still in the air (simulator truth): "
+            "waiting for the landing before stopping the simulator")
+        self._event("wait_landing_before_stop", -1, {"vehicles": [v.index for v in up]})
+        deadline = time.monotonic() + END_TIMEOUT_S
+        while up and time.monotonic() < deadline:
+            await asyncio.sleep(0.25)  # polling the truth cache (Zenoh callbacks fill it), bounded
+            up = in_air()
+        if up:
+            say(f"swarmgcs: {', '.join(v.name for v in up)} still in the air after {END_TIMEOUT_S:.0f} s: "
+                "stopping the simulator anyway")
+
+    def safety_summary(self) -> dict[str, Any]:
+        """What went wrong with the ground station itself (merged into summary.json)."""
+        return {
+            "error": self.crash,
+            "output_errors": list(self.output_errors),
+            "simulator_exit": self.sim_exit,
+            "link_losses": {v.name: v.link_losses for v in self.vehicles if v.link_losses},
+            "vehicles_reattached": sum(1 for v in self.vehicles if v.link_losses and v.reattached),
+        }
 
     def _takeoff_alt(self, frame: LocalFrame) -> float:
         tz = self.altitude_enu_m if self.altitude_enu_m is not None else target_state(self.mission.target, 0.0)[0][2]
@@ -770,15 +926,21 @@ async def _signals(sup: Supervisor) -> AsyncIterator[None]:
         # Stop first, talk after: the console may be gone (SIGHUP: the terminal or SSH session
         # closed), and nothing said to it may keep the vehicles from landing.
         count["n"] += 1
+        now = time.monotonic()
         if count["n"] == 1:
+            sup.signal_t = now
             sup.ctx.land_all = True
             sup.ctx.stop.set()
             sup.ctx.capture_over.set()
             sup._event("shutdown", -1, {"signal": signame})
             say(f"\nswarmgcs: {signame}: landing every vehicle (again to exit at once)")
-        elif signame == "SIGINT":  # a second Ctrl-C: the operator wants out now
+        elif signame == "SIGINT" and _exit_at_once(sup, now):  # a second Ctrl-C: the operator wants out now
             say("swarmgcs: exiting now")
             os._exit(130)
+        elif signame == "SIGINT":  # the same keypress twice, or `timeout -s INT` (one intent)
+            count["n"] = 1
+            log.warning("SIGINT %.2f s after the first, before the landing started: counted as one",
+                        now - (sup.signal_t or now))
         else:  # a repeated SIGTERM / SIGHUP: the landing goes on (it is bounded)
             log.warning("%s while landing: ignored (a second Ctrl-C exits at once)", signame)
 
@@ -838,36 +1000,79 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
                     say("swarmgcs: agent mode: [mqtt] telemetry is off (run it from one process)")
             elif mission.mqtt is not None:
                 sup.telemetry = await stack.enter_async_context(Telemetry(mission.mqtt, mission.name, range(sup.n)))
-            async with asyncio.TaskGroup() as tg:
-                op = None
-                if sup.telemetry is not None:
-                    op = tg.create_task(sup.operator_loop(sup.telemetry), name="fleet.operator")
-                cap = tg.create_task(sup.capture_loop(), name="fleet.capture")
-                mon = tg.create_task(sup.monitor_loop(), name="fleet.monitor")
-                ui = tg.create_task(sup.ui_loop(live), name="fleet.ui")
-                async with asyncio.TaskGroup() as missions:
-                    for v in sup.vehicles:
-                        missions.create_task(v.run(), name=f"{v.name}.mission")
-                # every mission has ended (landed, held, lost or failed): stop the fleet loops
-                sup.missions_done.set()
-                sup.ctx.capture_over.set()
-                for t in (cap, mon, op):
-                    if t is not None:
-                        t.cancel()
-                await ui
+            try:
+                async with asyncio.TaskGroup() as tg:
+                    # every fleet task is guarded: an exception in one is contained (Supervisor.contain)
+                    op = None
+                    if sup.telemetry is not None:
+                        op = tg.create_task(sup.guard("fleet.operator", sup.operator_loop(sup.telemetry)),
+                                            name="fleet.operator")
+                    cap = tg.create_task(sup.guard("fleet.capture", sup.capture_loop()), name="fleet.capture")
+                    mon = tg.create_task(sup.guard("fleet.monitor", sup.monitor_loop()), name="fleet.monitor")
+                    ui = tg.create_task(sup.guard("fleet.ui", sup.ui_loop(live)), name="fleet.ui")
+                    simw = None
+                    if sup.sitl is not None:
+                        simw = tg.create_task(sup.guard("fleet.simulator", sup.watch_simulator(sup.sitl)),
+                                              name="fleet.simulator")
+                    async with asyncio.TaskGroup() as missions:
+                        for v in sup.vehicles:
+                            missions.create_task(v.run(), name=f"{v.name}.mission")
+                    # every mission has ended (landed, held, lost or failed): stop the fleet loops
+                    sup.missions_done.set()
+                    sup.ctx.capture_over.set()
+                    for t in (cap, mon, op, simw):
+                        if t is not None:
+                            t.cancel()
+                    await ui
+            finally:  # also when a task group failed: the simulator is never stopped under a vehicle
+                await asyncio.shield(sup.land_before_stopping_simulator())
 
 
 async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]]:
-    run_dir = make_run_dir(opts.runs_dir, mission.name)
-    logging.basicConfig(
-        filename=run_dir / "gcs.log", level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s"
-    )
+    """Fly, then write the verdict. Whatever fails on the way (a task, an output, the simulator)
+    the vehicles are brought down first and the verdict is still returned (exit status 3)."""
+    run_dir, dir_error = open_run_dir(opts.runs_dir, mission.name)
     sup = Supervisor(mission, opts, run_dir)
+    if dir_error is not None:
+        sup.output_error("the run folder", f"{dir_error}; this run's files go to {run_dir}")
+    handler = _open_gcs_log(sup)
+    try:
+        code = await _fly_and_judge(sup, mission, opts)
+    finally:
+        if handler is not None:
+            logging.getLogger().removeHandler(handler)
+            with contextlib.suppress(Exception):
+                handler.close()
+    summary = sup.final
+    return code, summary
+
+
+def _open_gcs_log(sup: Supervisor) -> logging.Handler | None:
+    """gcs.log on the root logger (INFO): a handler whose write errors are one console line, once."""
+    try:
+        handler = SafeFileHandler(sup.run_dir / "gcs.log", on_error=lambda e: sup.output_error("gcs.log", e))
+    except OSError as err:
+        sup.output_error("gcs.log", err)
+        return None
+    handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+    root = logging.getLogger()
+    root.addHandler(handler)
+    if root.level > logging.INFO or root.level == logging.NOTSET:
+        root.setLevel(logging.INFO)
+    return handler
+
+
+async def _fly_and_judge(sup: Supervisor, mission: Mission, opts: RunOptions) -> int:
+    run_dir = sup.run_dir
     live = opts.live if opts.live is not None else (sys.stdout.isatty() and not opts.json_out)
     code = 0
     cap = mission.capture
     if opts.flight_log:
-        sup.flightlog = FlightLog(run_dir / "flight.mcap").open()
+        try:
+            sup.flightlog = FlightLog(run_dir / "flight.mcap").open()
+        except OSError as err:
+            sup.output_error("flight.mcap", err)
+    if sup.flightlog is not None:
         sup.flightlog.write_meta(
             0.0,
             mission=mission.name,
@@ -887,6 +1092,7 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
         try:
             if mission.sitl is not None and not sup.agent:  # an agent never starts a simulator
                 async with SitlProcess(opts.mission_path, run_dir / "sitl.log") as sitl:
+                    sup.sitl = sitl
                     if not opts.json_out:
                         say(f"swarmgcs: simulator up ({sitl.ready_line})")
                     await _fly(sup, [sitl.zenoh_endpoint], live)
@@ -895,14 +1101,74 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
         except SitlError as err:
             say(f"swarmgcs: error: {err}")
             code = 3
+        except Exception as err:  # escaped every task (the missions have ended: a TaskGroup waits for them)
+            log.error("internal error in the flight", exc_info=err)
+            sup.contain("fleet", err)
     fl, sup.flightlog = sup.flightlog, None
     if fl is not None:
-        await fl.aclose()
-    summary = sup.summary()
-    write_summary_json(run_dir, jsonable(summary))
+        try:
+            await fl.aclose()
+        except Exception as err:
+            sup.output_error("flight.mcap", err)
+        if fl.stats.error is not None:
+            sup.output_error("flight.mcap", fl.stats.error)
+    try:
+        summary = sup.summary()
+    except Exception as err:  # a bug in the figures must not lose the verdict
+        log.error("summary failed", exc_info=err)
+        sup.contain("summary", err)
+        summary = _minimal_summary(sup)
+    def merged() -> dict[str, Any]:
+        out = {**summary, **sup.safety_summary()}
+        failed = code == 3 or sup.crash is not None or sup.sim_exit is not None or bool(sup.output_errors)
+        out["success"] = bool(summary["success"] and not out["link_losses"] and not failed)
+        return out
+
+    try:
+        write_summary_json(run_dir, jsonable(merged()))
+    except (OSError, ValueError, TypeError) as err:
+        sup.output_error("summary.json", err)
+    final = merged()
+    final["summary_written"] = not any(e["output"] == "summary.json" for e in sup.output_errors)
+    if sup.crash is not None or sup.sim_exit is not None or sup.output_errors:
+        code = 3  # a runtime failure of the ground station, whatever the vehicles did
     if code == 0:
-        code = 0 if summary["success"] else 1
-    return code, summary
+        code = 0 if final["success"] else 1
+    sup.final = final
+    return code
+
+
+def _minimal_summary(sup: Supervisor) -> dict[str, Any]:
+    """The verdict's keys when the full summary could not be computed."""
+    return {
+        "mission": sup.mission.name,
+        "judged_on": "telemetry",
+        "captured": False,
+        "settle_time_s": None,
+        "min_ellipsoidal_distance": None,
+        "distancing_violations": 0,
+        "vehicles_lost": sum(1 for v in sup.vehicles if v.phase is Phase.LOST),
+        "vehicles_failed": sum(1 for v in sup.vehicles if v.phase in (Phase.FAILED, Phase.FAILSAFE)),
+        "vehicles": {v.name: {"sysid": v.sysid, "final_phase": str(v.phase), "error": v.error} for v in sup.vehicles},
+        "events": sup.stats.events[-500:],
+        "run_dir": str(sup.run_dir),
+        "success": False,
+    }
+
+
+def _describe(err: BaseException) -> str:
+    """One line for an exception (the first leaf of an exception group)."""
+    while isinstance(err, BaseExceptionGroup) and err.exceptions:
+        err = err.exceptions[0]
+    return f"{type(err).__name__}: {err}"
+
+
+def _exit_at_once(sup: Supervisor, now: float) -> bool:
+    """A second Ctrl-C exits at once only when it is a second press: at least 1 s after the first
+    (``timeout -s INT`` and a bouncing key send two within milliseconds) and after the landing started."""
+    if sup.signal_t is None or now - sup.signal_t < 1.0:
+        return False
+    return any(v.phase is Phase.END or v.phase in TERMINAL for v in sup.vehicles) or not sup.vehicles
 
 
 def _drop_inward(acc: np.ndarray, z: np.ndarray, P: np.ndarray, guard: np.ndarray) -> np.ndarray:
@@ -947,12 +1213,17 @@ def _finite(x: float) -> float | None:
 
 
 def run_mission(mission: Mission, opts: RunOptions) -> int:
-    """Fly the mission; print the outcome; return the exit status (DESIGN §10)."""
+    """Fly the mission; print the outcome; return the exit status (README, "Exit status")."""
     try:
         vehicle_urls(mission)
     except ConfigError:
         raise
-    code, summary = asyncio.run(_main(mission, opts))
+    try:
+        code, summary = asyncio.run(_main(mission, opts))
+    except Exception as err:  # before the flight started (nothing flies yet): one line, exit 3
+        log.error("internal error", exc_info=err)
+        say(f"swarmgcs: internal error: {_describe(err)}")
+        return 3
     if opts.json_out:
         say(json.dumps(jsonable({k: v for k, v in summary.items() if k != "events"})), err=False)
     else:

@@ -1,9 +1,10 @@
 """Ground-station faults end to end (issue 5, acceptance 3), judged on the simulator's ground truth.
 
-- **link cut** mid-capture (``[sitl] faults``: vehicle 1's link goes silent in both directions):
-  the ground station marks it LOST and the others stay captured; the stub's truth shows the cut
-  vehicle failing safe through PX4's offboard-loss failsafe (leaves OFFBOARD within COM_OF_LOSS_T,
-  descends in place, lands, disarms) while the others stay in OFFBOARD;
+- **link cut** mid-capture (``[sitl] faults``: vehicle 1's link goes silent in both directions for
+  20 s): the ground station marks it LOST and the others stay captured; the stub's truth shows the
+  cut vehicle failing safe through PX4's offboard-loss failsafe (leaves OFFBOARD within
+  COM_OF_LOSS_T, descends in place, lands, disarms) while the others stay in OFFBOARD; when its
+  link comes back the ground station re-attaches it (seen landed and disarmed: DONE);
 - **SIGKILL** of the ground station mid-capture (stub started separately): every vehicle leaves
   OFFBOARD within COM_OF_LOSS_T + a margin, none keeps flying on its last setpoint (no climb, no
   horizontal travel beyond a braking distance), all land and disarm; the crash-safe flight log is
@@ -122,11 +123,14 @@ def _assert_failed_safe(track: list[schema.VehicleTruth], t_loss: float, what: s
 
 # ----------------------------------------------------------------------------------- link cut
 def test_link_cut_mid_capture_others_stay_captured(tmp_path: Path) -> None:
-    """Vehicle 1's link is cut mid-capture: it ends LOST and fails safe; the other three stay captured."""
+    """Vehicle 1's link is cut mid-capture: it is LOST and fails safe; the other three stay captured;
+    heard again after the cut, it is re-attached (landed, disarmed)."""
     offset, n, cut = 500, 4, 1
-    # Sim timeline: ready at 11 s, CAPTURE from ~19 s; the link of vehicle 1 dies at 40 s for 30 s.
-    # settle_hold_s keeps the capture phase running well past the cut.
-    t0, t1 = 40.0, 70.0
+    # Sim timeline: ready at 11 s, CAPTURE from ~19 s; the link of vehicle 1 dies at 40 s for 20 s
+    # (LOST at ~43 s, landed by its failsafe by ~55 s, heard again at 60 s: inside the re-attach
+    # window of swarmgcs/mission.py, 30 s after LOST). settle_hold_s keeps the capture phase
+    # running well past the cut.
+    t0, t1 = 40.0, 60.0
     mission = _base("fault_linkcut", n, settle_hold_s=20.0, duration_s=120.0, altitude_m=5.0)
     mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset,
                        "faults": [{"vehicle": cut, "outages_s": [[t0, t1]]}]}
@@ -143,15 +147,18 @@ def test_link_cut_mid_capture_others_stay_captured(tmp_path: Path) -> None:
            f"events {[e for e in s['events'] if e['kind'] != 'phase'][:10]}")
     # the ground station: the cut vehicle LOST from CAPTURE, the rest captured and landed normally
     assert s["judged_on"] == "truth", ctx
-    assert s["vehicles"][f"uav{cut}"]["final_phase"] == "LOST", ctx
     assert any(e["kind"] == "phase" and e["vehicle"] == cut and e["from"] == "CAPTURE" and e["to"] == "LOST"
                for e in s["events"]), f"the cut did not happen mid-capture\n{ctx}"
+    # heard again after the cut: re-attached, seen landed and disarmed
+    assert s["vehicles"][f"uav{cut}"]["final_phase"] == "DONE" and s["vehicles"][f"uav{cut}"]["reattached"], ctx
+    assert any(e["kind"] == "reattached" and e["vehicle"] == cut and e["armed"] is False for e in s["events"]), ctx
+    assert s["link_losses"] == {f"uav{cut}": 1} and s["vehicles_reattached"] == 1, ctx
     assert all(s["vehicles"][f"uav{i}"]["final_phase"] == "DONE" for i in others), ctx
-    assert s["vehicles_lost"] == 1 and s["vehicles_failed"] == 0, ctx
+    assert s["vehicles_failed"] == 0, ctx
     assert s["captured"] is True and s["distancing_violations"] == 0, ctx
     assert all(1.0 < v <= s["containment_c"] ** 2 for k, v in s["final_ellipsoidal_distance"].items()
                if int(k) != cut), ctx
-    assert r.code == 1, ctx  # a lost vehicle is not a success (DESIGN §10)
+    assert r.code == 1 and s["success"] is False, ctx  # a vehicle lost for a while is not a success (README)
     # the truth: the cut vehicle fell back through the offboard-loss failsafe ...
     print(_assert_failed_safe(track, t0, f"uav{cut}"))
     print(f"others: captured {s['captured']}, settle {s['settle_time_s']} s, min s {s['min_ellipsoidal_distance']}, "
