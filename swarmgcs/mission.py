@@ -143,6 +143,7 @@ class VehicleMission:
     first_setpoint_t: float | None = None
     last_setpoint_t: float | None = None
     link_losses: int = 0  # times the vehicle was LOST (and possibly heard again)
+    cancelled_in: str | None = None  # the phase its mission was in when cancelled from outside
     _enu_cache: tuple[object, LocalFrame, tuple[np.ndarray, np.ndarray]] | None = field(
         default=None, init=False, repr=False
     )
@@ -233,6 +234,7 @@ class VehicleMission:
                 self.ctx.on_event("error", self.index, {"phase": str(self.phase), "error": self.error})
                 self.set_phase(Phase.FAILED, error=self.error)
         except asyncio.CancelledError:
+            self.cancelled_in = str(self.phase)
             self.stream = None
             await self._end_bounded()
             raise

@@ -230,7 +230,9 @@ class Supervisor:
         the mission's ``end_action`` (land, or hold), the others land (swarmgcs/mission.py ``_end``)."""
         text = err if isinstance(err, str) else _describe(err)
         if self.crash is None:
-            where = phase if phase is not None else self.fleet_phase()
+            # a failure that cancelled the missions from outside is placed where they were then
+            cancelled = [v.cancelled_in for v in self.vehicles if v.cancelled_in is not None]
+            where = phase if phase is not None else cancelled[0] if cancelled else self.fleet_phase()
             self.crash = {
                 "task": task,
                 "error": text,
@@ -264,7 +266,7 @@ class Supervisor:
             return
         self.output_errors.append({"output": what, "error": text})
         log.error("output %s: %s", what, text)
-        say(f"swarmgcs: cannot write {what}: {text} (the flight goes on)")
+        say(f"swarmgcs: cannot write {what}: {text}" + ("" if self.missions_done.is_set() else " (the flight goes on)"))
 
     async def watch_simulator(self, sitl: SitlProcess) -> None:
         """The simulator child must live as long as the flight: its death is named, every mission

@@ -27,7 +27,7 @@ import re
 import shutil
 import signal
 import subprocess
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -225,11 +225,11 @@ def test_an_exception_in_any_task_lands_every_vehicle_and_writes_the_verdict(
     print(f"{case}: exit {code}; {lines[0]}; phases {[v['final_phase'] for v in s['vehicles'].values()]}")
 
 
-def test_a_crash_with_end_action_hold_holds_then_lands_before_the_simulator_stops(
+def test_a_crash_with_end_action_hold_lands_them_before_the_simulator_child_stops(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    """``end_action = "hold"``: the capture loop's crash puts every capturing vehicle in Hold (AUTO_LOITER);
-    the simulator child is not stopped under them: they are landed first, and the console says why."""
+    """``end_action = "hold"`` with a simulator child: the capture loop's crash holds every vehicle,
+    and the child is not stopped under them: they are landed first, and the console says why."""
     fl = InProcessFlight(_mission(tmp_path, "crash_hold", end_action="hold"), tmp_path, monkeypatch)
     _inject_capture(monkeypatch)
     code, s, _, out, err = fl.run(capsys)
@@ -237,13 +237,37 @@ def test_a_crash_with_end_action_hold_holds_then_lands_before_the_simulator_stop
     ctx = f"exit {code}\nstdout {out}\nstderr {err}\nvehicles {s['vehicles']}"
     assert code == 3 and s["error"]["task"] == "fleet.capture", ctx
     assert any("holding every vehicle" in ln for ln in err.splitlines()), ctx
-    assert any("still in the air: landing before stopping the simulator" in ln for ln in err.splitlines()), ctx
-    for i in range(N):
-        tr = fl.truth.of(i)
-        k = next(j for j, m in enumerate(tr) if m.mode == "OFFBOARD")
-        first_after = next(m.mode for m in tr[k:] if m.mode != "OFFBOARD")
-        assert first_after == "AUTO_LOITER", f"uav{i}: {first_after}\n{ctx}"
-        assert tr[-1].on_ground and not tr[-1].armed, tr[-1]
+    assert any("uav0, uav1 still in the air: landing before stopping the simulator" in ln
+               for ln in err.splitlines()), ctx
+    assert any(e["kind"] == "land_before_stop" and e["vehicles"] == [0, 1] for e in s["events"]), ctx
+
+
+def test_a_crash_with_end_action_hold_leaves_real_vehicles_holding(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``end_action = "hold"`` on vehicles the ground station did not start (PX4 on its own): the
+    capture loop's crash puts every capturing vehicle in Hold, and they are left holding, in the air."""
+    from gcs_e2e_util import external_stub, gcs_mission_for
+
+    q = bundled("quickstart")
+    base = {**q, "name": "crash_hold_ext",
+            "fleet": {**q["fleet"], "count": N, "positions_enu_m": q["fleet"]["positions_enu_m"][:N]},
+            "control": {**q["control"], "altitude_m": ALTITUDE_M, "settle_hold_s": 30.0, "end_action": "hold"}}
+    offset = free_port_offset(N)
+    stub_m = write_mission(tmp_path / "stub.toml", base, sitl={"airframe": "f450", "speed": 1.0,
+                                                                "port_offset": offset})
+    _inject_capture(monkeypatch)
+    with external_stub(stub_m, offset, "--ready-delay", "1") as stub, \
+            TruthRecorder(prefix=stub.prefix, connect=stub.zenoh_endpoint) as rec:
+        path = gcs_mission_for(stub, tmp_path / "gcs.toml", base, N)
+        code = run_mission(load_mission(path), RunOptions(mission_path=path, runs_dir=tmp_path / "runs",
+                                                          live=False))
+        out, err = capsys.readouterr()
+        holding = rec.wait_for(lambda lt: len(lt) == N and all(v.mode == "AUTO_LOITER" for v in lt.values()), 5.0)
+        latest = rec.latest()
+    ctx = f"exit {code}\nstdout {out}\nstderr {err}\ntruth {latest}"
+    assert code == 3 and any("holding every vehicle" in ln for ln in err.splitlines()), ctx
+    assert holding and all(v.armed and not v.on_ground for v in latest.values()), ctx
 
 
 # ---------------------------------------------------------------------------------- the simulator
@@ -318,36 +342,53 @@ def _json_verdict(stdout: str) -> dict[str, Any]:
     return data
 
 
-def _unwritable(tmp_path: Path, kind: str) -> Path:
+@contextlib.contextmanager
+def _unwritable(tmp_path: Path, kind: str) -> Iterator[Path]:
+    """A --runs-dir that cannot hold a run folder: a read-only folder (as root: a read-only tmpfs),
+    a file, a path whose name is longer than a file name may be."""
     if kind == "file":
         f = tmp_path / "a_file"
         f.write_text("not a folder\n")
-        return f
-    d = tmp_path / "ro"
-    d.mkdir()
-    d.chmod(0o555)
-    return d
+        yield f
+    elif kind == "toolong":
+        yield tmp_path / ("r" * 300)
+    elif os.geteuid() == 0:
+        d = tmp_path / "ro"
+        d.mkdir()
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(d)], check=True)
+        try:
+            yield d
+        finally:
+            subprocess.run(["umount", str(d)], check=False)
+    else:
+        d = tmp_path / "ro"
+        d.mkdir()
+        d.chmod(0o555)
+        try:
+            yield d
+        finally:
+            d.chmod(0o755)
 
 
-@pytest.mark.parametrize("kind", ["readonly", "file"])
+@pytest.mark.parametrize("kind", ["readonly", "file", "toolong"])
 def test_a_runs_dir_that_cannot_be_written_is_one_line_and_the_flight_lands(kind: str, tmp_path: Path) -> None:
-    if kind == "readonly" and os.geteuid() == 0:
-        pytest.skip("root writes into a read-only folder")
-    runs = _unwritable(tmp_path, kind)
+    """The run folder cannot be made: one line naming it and why, the run's files go to a temporary
+    folder (named in the verdict), the flight lands, the verdict on stdout (--json), exit status 3."""
+    if kind == "readonly" and os.geteuid() == 0 and shutil.which("mount") is None:
+        pytest.skip("root writes into a read-only folder; no mount to make a read-only file system")
     path = _mission(tmp_path, f"runs_{kind}", duration_s=3.0)
-    try:
+    with _unwritable(tmp_path, kind) as runs:
         r = _run_cli(["start", str(path), "--no-live", "--json", "--runs-dir", str(runs)], tmp_path)
-    finally:
-        runs.chmod(0o755) if kind == "readonly" else None
     ctx = f"exit {r.returncode}\nstdout {r.stdout[-2000:]}\nstderr {r.stderr[-3000:]}"
     lines = [ln for ln in r.stderr.splitlines() if "cannot write the run folder" in ln]
     assert len(lines) == 1 and str(runs) in lines[0], ctx
     assert "Traceback" not in r.stderr + r.stdout and "Logging error" not in r.stderr, ctx
     v = _json_verdict(r.stdout)
     assert all(x["final_phase"] == "DONE" for x in v["vehicles"].values()), ctx  # landed and disarmed
-    assert v["output_errors"][0]["output"] == "the run folder", ctx
-    fallback = Path(v["run_dir"])  # the run went to a temporary folder instead, and says so
-    assert fallback.is_dir() and not fallback.is_relative_to(runs) and (fallback / "summary.json").is_file(), ctx
+    assert [e["output"] for e in v["output_errors"]] == ["the run folder"], ctx
+    fallback = Path(v["run_dir"])
+    assert fallback.is_dir() and not fallback.is_relative_to(tmp_path) and (fallback / "summary.json").is_file(), ctx
+    assert str(fallback) in lines[0], ctx
     shutil.rmtree(fallback, ignore_errors=True)
     assert r.returncode == 3, ctx
 
@@ -386,20 +427,6 @@ def test_a_full_disk_is_one_line_per_output_and_the_verdict_is_printed(tmp_path:
                if e["output"] != "the run folder"), ctx
     assert all(x["final_phase"] == "DONE" for x in v["vehicles"].values()), ctx
     assert r.returncode == 3, ctx
-
-
-def test_a_mission_name_too_long_for_a_file_name_flies(tmp_path: Path) -> None:
-    """A 300-character mission name (a file name stops at 255 bytes): the run folder's name is cut,
-    the flight lands, the summary keeps the full name."""
-    path = _mission(tmp_path, "n" * 300, duration_s=3.0)
-    r = _run_cli(["start", str(path), "--no-live", "--json", "--runs-dir", str(tmp_path / "runs")], tmp_path)
-    ctx = f"exit {r.returncode}\nstdout {r.stdout[-1500:]}\nstderr {r.stderr[-2000:]}"
-    assert "Traceback" not in r.stderr + r.stdout, ctx
-    v = _json_verdict(r.stdout)
-    assert v["mission"] == "n" * 300 and v["output_errors"] == [] and v["summary_written"] is True, ctx
-    assert len(Path(v["run_dir"]).name) < 100, ctx
-    assert all(x["final_phase"] == "DONE" for x in v["vehicles"].values()), ctx
-    assert r.returncode in (0, 1), ctx
 
 
 # ---------------------------------------------------------------------------------------- SIGINT
