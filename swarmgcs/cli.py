@@ -1,7 +1,9 @@
 """The ``swarmgcs`` command line.
 
-Exit status: 0 success; 1 the mission ran but did not capture / had a violation; 2 bad input
-(mission file, arguments); 3 a runtime failure (link, vehicle, simulator).
+Exit status: 0 success; 1 the mission ran but did not capture / had a violation / lost or failed a
+vehicle; 2 bad input (mission file, arguments); 3 a runtime failure of the ground station (the
+simulator did not start or died, an internal error, an output that could not be written); 130 a
+second Ctrl-C (docs/safety.md).
 """
 
 from __future__ import annotations

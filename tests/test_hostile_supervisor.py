@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import free_port_offset
+from conftest import HAVE_MOSQUITTO, free_port_offset, unique_prefix
 from gcs_e2e_util import (
     SWARMGCS,
     TruthRecorder,
@@ -64,6 +64,12 @@ def _mission(tmp_path: Path, name: str, n: int = N, **control: Any) -> Path:
     m = {**q, "name": name, "fleet": fleet, "control": ctl,
          "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": free_port_offset(n)}}
     return write_mission(tmp_path / f"{name}.toml", m)
+
+
+def load_toml(path: Path) -> dict[str, Any]:
+    import tomllib
+
+    return tomllib.loads(path.read_text())
 
 
 def _landed_disarmed(latest: dict[int, schema.VehicleTruth], n: int = N) -> bool:
@@ -223,6 +229,35 @@ def test_an_exception_in_any_task_lands_every_vehicle_and_writes_the_verdict(
         assert "AUTO_LAND" in after, f"uav{i}: modes after OFFBOARD {after}\n{ctx}"
         assert tr[-1].on_ground and not tr[-1].armed, tr[-1]
     print(f"{case}: exit {code}; {lines[0]}; phases {[v['final_phase'] for v in s['vehicles'].values()]}")
+
+
+@pytest.mark.skipif(not HAVE_MOSQUITTO, reason="mosquitto is not installed")
+def test_an_exception_in_the_operator_loop_lands_every_vehicle(
+    broker: Any, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The MQTT operator loop (``fleet.operator``, on when the mission has ``[mqtt]``) raises mid-capture."""
+    from swarmgcs.supervisor import _wait_event
+
+    path = _mission(tmp_path, "crash_operator")
+    mqtt = broker.config(topic_prefix=unique_prefix()).model_dump(exclude_none=True)
+    write_mission(path, load_toml(path), mqtt=mqtt)
+
+    async def operator(self: Supervisor, tm: Any) -> None:
+        while not _capturing_for(self, 1.0):
+            if await _wait_event(self.missions_done, 0.05):
+                return
+        raise LookupError("injected fault in the operator loop")
+
+    monkeypatch.setattr(Supervisor, "operator_loop", operator)
+    fl = InProcessFlight(path, tmp_path, monkeypatch)
+    code, s, _, out, err = fl.run(capsys)
+    assert fl.truth.wait_for(_landed_disarmed, 5.0), fl.truth.latest()
+    ctx = f"exit {code}\nstdout {out}\nstderr {err}"
+    lines = [ln for ln in err.splitlines() if "internal error" in ln]
+    assert len(lines) == 1 and "fleet.operator during CAPTURE: LookupError: injected" in lines[0], ctx
+    assert "Traceback" not in out + err and code == 3 and s["error"]["task"] == "fleet.operator", ctx
+    for i in range(N):
+        assert any(m.mode == "AUTO_LAND" for m in fl.truth.of(i)), f"uav{i} not landed\n{ctx}"
 
 
 def test_a_crash_with_end_action_hold_lands_them_before_the_simulator_child_stops(
