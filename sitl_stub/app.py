@@ -12,7 +12,7 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -70,6 +70,7 @@ class StubConfig:
     sensing: SensorParams | None = None
     """UVDAR-like relative sensing published on Zenoh (``uav/<id>/sense/*``); None: off."""
     sensing_seed: int = 0
+    zenoh_security: Any = None  # a mission's [zenoh] (TLS, user/password) for the Zenoh session
 
     @property
     def zenoh_enabled(self) -> bool:
@@ -231,7 +232,8 @@ class Stub:
                 from sitl_stub.zenoh_bridge import TruthPublisher
 
                 self.truth = TruthPublisher(cfg.zenoh_prefix, cfg.vehicles, listen=cfg.zenoh_listen,
-                                            connect=cfg.zenoh_connect, mode=cfg.zenoh_mode)
+                                            connect=cfg.zenoh_connect, mode=cfg.zenoh_mode,
+                                            security=cfg.zenoh_security)
                 self.truth.__enter__()
                 if cfg.sensing is not None and cfg.target is not None:
                     from sitl_stub.sensing import SensingPublisher

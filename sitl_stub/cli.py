@@ -90,6 +90,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="Zenoh listen endpoint, e.g. tcp/127.0.0.1:7447 (repeatable)")
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
                    help="Zenoh connect endpoint (repeatable)")
+    p.add_argument("--zenoh-auth-from-mission", action="store_true",
+                   help="use the mission's [zenoh] TLS and user/password (the ground station passes this)")
     p.add_argument("--zenoh-prefix", default=None, help="key prefix (default <mission zenoh.prefix>/<mission name>)")
     p.add_argument("--ready-delay", type=float, default=11.0, metavar="S",
                    help="sim seconds from boot to GPS fix / pre-arm OK (PX4 SITL: ~11; default 11)")
@@ -225,6 +227,7 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
         ready_delay_s=args.ready_delay, rate_hz=args.rate_hz, gcs_link=not args.no_gcs_link,
         param_overrides=overrides, seed=args.seed, sensing=sensing,
         sensing_seed=(mission.fleet.seed + 303) if mission is not None else 0,
+        zenoh_security=mission.zenoh if mission is not None and args.zenoh_auth_from_mission else None,
     )
     return cfg, args.log_level
 

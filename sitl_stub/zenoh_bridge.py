@@ -14,6 +14,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Sequence
 from types import TracebackType
+from typing import Any
 
 import zenoh
 
@@ -29,10 +30,10 @@ class TruthPublisher:
     """A Zenoh session publishing the stub's ground truth; use as a context manager."""
 
     def __init__(self, prefix: str, n_vehicles: int, *, listen: Sequence[str], connect: Sequence[str],
-                 mode: str = "peer", sender: str = "sitl_stub") -> None:
+                 mode: str = "peer", sender: str = "sitl_stub", security: Any = None) -> None:
         self.prefix = prefix.rstrip("/")
         self.sender = sender
-        self._conf = zenoh_config(listen, connect, mode=mode)
+        self._conf = zenoh_config(listen, connect, mode=mode, security=security)
         self._n = n_vehicles
         self._session: zenoh.Session | None = None
         self._pub_target: zenoh.Publisher | None = None

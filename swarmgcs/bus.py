@@ -26,11 +26,14 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from types import TracebackType
-from typing import Any, Generic, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, TypeVar
 
 import zenoh
 
 from swarmgcs import schema
+
+if TYPE_CHECKING:
+    from swarmgcs.config import Zenoh
 
 __all__ = [
     "FUTURE_TOLERANCE_S",
@@ -38,9 +41,11 @@ __all__ = [
     "Latest",
     "TruthCache",
     "ZenohBus",
+    "agent_sender_allows",
     "clock_box",
     "clock_now",
     "future_limit",
+    "rejected_senders",
     "zenoh_config",
 ]
 
@@ -61,14 +66,48 @@ _CLOCK_SLACK_S = 1.0
 
 
 def zenoh_config(
-    listen: Sequence[str], connect: Sequence[str], *, mode: str = "peer", multicast_scouting: bool = False
+    listen: Sequence[str],
+    connect: Sequence[str],
+    *,
+    mode: str = "peer",
+    multicast_scouting: bool = False,
+    security: Zenoh | None = None,
 ) -> zenoh.Config:
-    """A zenoh.Config with explicit endpoints and (by default) no multicast scouting."""
+    """A zenoh.Config with explicit endpoints and (by default) no multicast scouting.
+
+    ``security`` (a mission's ``[zenoh]``): its ``tls`` becomes Zenoh's mutual TLS
+    (``transport/link/tls``: the one certificate for listening and connecting, ``enable_mtls``,
+    and ``transport/link/protocols = ["tls"]``, so no plain link is opened or accepted); its
+    ``user``/password and ``users_file`` become Zenoh's user/password authentication
+    (``transport/auth/usrpwd``: the credentials this node opens links with, and the dictionary it
+    accepts links against). The password is read here and never logged."""
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "true" if multicast_scouting else "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if security is not None:
+        tls = security.tls
+        if tls is not None:
+            conf.insert_json5("transport/link/protocols", json.dumps(["tls"]))
+            conf.insert_json5("transport/link/tls", json.dumps({
+                "root_ca_certificate": tls.root_ca,
+                "listen_certificate": tls.cert,
+                "listen_private_key": tls.key,
+                "connect_certificate": tls.cert,
+                "connect_private_key": tls.key,
+                "enable_mtls": True,
+                "verify_name_on_connect": tls.verify_name,
+            }))
+        usrpwd: dict[str, str] = {}
+        password = security.password_text()
+        if security.user is not None and password:
+            usrpwd["user"] = security.user
+            usrpwd["password"] = password
+        if security.users_file is not None:
+            usrpwd["dictionary_file"] = security.users_file
+        if usrpwd:
+            conf.insert_json5("transport/auth/usrpwd", json.dumps(usrpwd))
     return conf
 
 
@@ -77,10 +116,24 @@ class _Rejects:
     malformed: int = 0  # not the schema (or a number out of range), or the wrong version
     future: int = 0  # stamped ahead of the simulator's clock
     out_of_order: int = 0  # older than the held sample
+    sender: int = 0  # a ``sender`` not allowed to publish this key ([zenoh] allowed_senders)
     resync: int = 0  # not a rejection: held sample replaced by a consistent older run
 
     def total(self) -> int:
-        return self.malformed + self.future + self.out_of_order
+        return self.malformed + self.future + self.out_of_order + self.sender
+
+
+# distinct rejected senders remembered per key (the rest are counted under "<other>"): a sender
+# name is chosen by whoever publishes, so the table must stay bounded
+_MAX_SENDERS = 32
+
+
+def agent_sender_allows(sender: str, vid: int) -> bool:
+    """What ``swarmgcs agent`` sends on ``uav/<vid>/state``: ``agent-<ids>`` (ids joined by '-')
+    with ``vid`` among the ids."""
+    if not sender.startswith("agent-"):
+        return False
+    return str(vid) in sender[len("agent-"):].split("-")
 
 
 def future_limit(box: Latest[schema.Clock]) -> float | None:
@@ -120,7 +173,9 @@ class Latest(Generic[T]):
         *,
         now: Callable[[], float | None] | None = None,
         future_s: float = FUTURE_TOLERANCE_S,
+        allow: Callable[[str], bool] | None = None,
     ) -> None:
+        # ``allow(sender)``: whether that sender may publish this key (None: anyone).
         # without a source, on_sample is called from Zenoh's thread and stores with single
         # reference assignments (atomic under the GIL); readers on any thread see a whole sample.
         # ``now()``: the simulator's time (None while unknown); samples stamped more than
@@ -135,6 +190,8 @@ class Latest(Generic[T]):
         self._last_log = 0.0
         self._now = now
         self._future_s = future_s
+        self._allow = allow
+        self.rejected_senders: dict[str, int] = {}
         self._behind_t_s = -math.inf  # the last rejected older sample's stamp
         self._behind_run = 0  # how many older samples in a row, in order among themselves
 
@@ -161,6 +218,14 @@ class Latest(Generic[T]):
         except schema.SchemaError as err:
             self.rejects.malformed += 1
             self._warn(f"{self.key}: rejected malformed sample: {err}")
+            return
+        if self._allow is not None and not self._allow(msg.sender):
+            self.rejects.sender += 1
+            name = msg.sender[:64]
+            if name not in self.rejected_senders and len(self.rejected_senders) >= _MAX_SENDERS:
+                name = "<other>"
+            self.rejected_senders[name] = self.rejected_senders.get(name, 0) + 1
+            self._warn(f"{self.key}: rejected a sample from sender {msg.sender[:64]!r} (not allowed to publish it)")
             return
         now = self._now() if self._now is not None else None
         if now is not None and msg.t_s > now + self._future_s:
@@ -196,7 +261,11 @@ class Latest(Generic[T]):
 
 
 class ZenohBus:
-    """A Zenoh session with scoped subscriptions; close() undeclares everything."""
+    """A Zenoh session with scoped subscriptions; close() undeclares everything.
+
+    ``security`` (a mission's ``[zenoh]``): the session's TLS / user-password (see
+    :func:`zenoh_config`) and the senders allowed on each key (:meth:`allow_for`); without it
+    every sender is accepted (tests and tools that build a bare bus)."""
 
     def __init__(
         self,
@@ -205,8 +274,12 @@ class ZenohBus:
         *,
         mode: str = "peer",
         multicast_scouting: bool = False,
+        security: Zenoh | None = None,
     ) -> None:
-        self._conf = zenoh_config(listen, connect, mode=mode, multicast_scouting=multicast_scouting)
+        self._conf = zenoh_config(
+            listen, connect, mode=mode, multicast_scouting=multicast_scouting, security=security
+        )
+        self.security = security
         self._session: zenoh.Session | None = None
         self._subs: list[Any] = []
         self._lock = threading.Lock()
@@ -219,6 +292,19 @@ class ZenohBus:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+    def allow_for(self, kind: str, vid: int | None = None) -> Callable[[str], bool] | None:
+        """Which senders may publish ``kind`` (``target_truth``, ``vehicle_truth``, ``clock``,
+        ``agent_state`` of vehicle ``vid``): None without ``security`` (anyone)."""
+        if self.security is None:
+            return None
+        allowed = getattr(self.security.allowed_senders, kind)
+        if allowed is None:  # agent_state by default: the agent that flies vid
+            if vid is None:
+                return None
+            return lambda sender: agent_sender_allows(sender, vid)
+        names = frozenset(allowed)
+        return names.__contains__
 
     @property
     def session(self) -> zenoh.Session:
@@ -234,17 +320,19 @@ class ZenohBus:
         pull: bool = True,
         now: Callable[[], float | None] | None = None,
         future_s: float = FUTURE_TOLERANCE_S,
+        allow: Callable[[str], bool] | None = None,
     ) -> Latest[T]:
         """The newest sample of ``key``: pulled from a one-slot ring channel when read (read it
         from one thread only, the event loop's), or with ``pull=False`` pushed by a callback on
         Zenoh's thread (any thread may read it; for a low-rate topic read from several threads).
-        ``now``/``future_s``: reject samples stamped in the future (see :class:`Latest`)."""
+        ``now``/``future_s``: reject samples stamped in the future (see :class:`Latest`);
+        ``allow(sender)``: reject samples from other senders."""
         sub: Any
         if pull:
             sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
-            box: Latest[T] = Latest(key, kind, sub, now=now, future_s=future_s)
+            box: Latest[T] = Latest(key, kind, sub, now=now, future_s=future_s, allow=allow)
         else:
-            box = Latest(key, kind, now=now, future_s=future_s)
+            box = Latest(key, kind, now=now, future_s=future_s, allow=allow)
             sub = self.session.declare_subscriber(key, box.on_sample)
         with self._lock:
             self._subs.append(sub)
@@ -283,7 +371,9 @@ def clock_box(bus: ZenohBus, prefix: str) -> Latest[schema.Clock]:
         age = time.monotonic() - box._rx_monotonic_s
         return msg.t_s + age * max(msg.speed, 1e-3) * 2.0 + _CLOCK_SLACK_S
 
-    box = bus.latest(schema.key_clock(prefix), schema.Clock, pull=False, now=bound, future_s=0.0)
+    box = bus.latest(
+        schema.key_clock(prefix), schema.Clock, pull=False, now=bound, future_s=0.0, allow=bus.allow_for("clock")
+    )
     return box
 
 
@@ -301,9 +391,13 @@ class TruthCache:
         def now() -> float | None:
             return future_limit(clock)
 
-        self.target = bus.latest(schema.key_target_truth(prefix), schema.TargetTruth, now=now)
+        self.target = bus.latest(
+            schema.key_target_truth(prefix), schema.TargetTruth, now=now, allow=bus.allow_for("target_truth")
+        )
+        allow_v = bus.allow_for("vehicle_truth")
         self.vehicles = [
-            bus.latest(schema.key_vehicle_truth(prefix, i), schema.VehicleTruth, now=now) for i in range(n_vehicles)
+            bus.latest(schema.key_vehicle_truth(prefix, i), schema.VehicleTruth, now=now, allow=allow_v)
+            for i in range(n_vehicles)
         ]
 
     def now(self) -> float | None:
@@ -323,3 +417,12 @@ class TruthCache:
             for k, v in asdict(b.rejects).items():
                 out[k] = out.get(k, 0) + v
         return out
+
+    def rejected_by_sender(self) -> dict[str, dict[str, int]]:
+        """Samples rejected for their ``sender``: per key, per sender name."""
+        return rejected_senders(self.boxes())
+
+
+def rejected_senders(boxes: Sequence[Latest[Any]]) -> dict[str, dict[str, int]]:
+    """{key: {sender: rejected samples}} over the boxes that rejected any."""
+    return {b.key: dict(b.rejected_senders) for b in boxes if b.rejected_senders}

@@ -159,7 +159,7 @@ class PeerStates:
     """Other processes' vehicles (``uav/<id>/state``) and the publisher of our own."""
 
     def __init__(self, bus: ZenohBus, prefix: str, n_vehicles: int, owned: Iterable[int], sender: str) -> None:
-        from swarmgcs.bus import clock_box, future_limit
+        from swarmgcs.bus import clock_box, future_limit, rejected_senders
 
         self.owned = frozenset(owned)
         self.sender = sender
@@ -168,12 +168,18 @@ class PeerStates:
         self._clock = clock_box(bus, prefix)
         clock = self._clock
         self.peers: dict[int, Latest[schema.AgentState]] = {
-            j: bus.latest(schema.key_agent_state(prefix, j), schema.AgentState, now=lambda: future_limit(clock))
+            j: bus.latest(
+                schema.key_agent_state(prefix, j),
+                schema.AgentState,
+                now=lambda: future_limit(clock),
+                allow=bus.allow_for("agent_state", j),
+            )
             for j in range(n_vehicles)
             if j not in self.owned
         }
         self._pubs = {i: bus.session.declare_publisher(schema.key_agent_state(prefix, i)) for i in self.owned}
         self.put_errors = 0
+        self._rejected_senders = rejected_senders
 
     def close(self) -> None:
         pubs, self._pubs = self._pubs, {}
@@ -225,6 +231,10 @@ class PeerStates:
             for k, v in vars(box.rejects).items():
                 out[k] = out.get(k, 0) + v
         return out
+
+    def rejected_by_sender(self) -> dict[str, dict[str, int]]:
+        """Peer-state samples rejected for their ``sender``: per key, per sender name."""
+        return self._rejected_senders([self._clock, *self.peers.values()])
 
     def heard(self) -> int:
         return sum(1 for box in self.peers.values() if box.value is not None)

@@ -17,7 +17,10 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
-from typing import IO
+from typing import IO, TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from swarmgcs.config import Zenoh
 
 __all__ = ["SitlError", "SitlProcess", "free_tcp_port", "signal_on_parent_death"]
 
@@ -61,11 +64,16 @@ class SitlProcess:
         zenoh_port: int | None = None,
         extra_args: list[str] | None = None,
         ready_timeout_s: float = 30.0,
+        zenoh: Zenoh | None = None,
     ) -> None:
+        # zenoh: the mission's [zenoh]; with TLS the child listens on tls/, and with TLS or
+        # user/password it uses the mission's credentials (sitl-stub --zenoh-auth-from-mission)
+        self._scheme = "tls" if zenoh is not None and zenoh.tls is not None else "tcp"
+        auth = ["--zenoh-auth-from-mission"] if zenoh is not None and zenoh.authenticated else []
         self.mission_path = mission_path
         self.log_path = log_path
         self.zenoh_port = zenoh_port or free_tcp_port()
-        self.extra_args = extra_args or []
+        self.extra_args = [*auth, *(extra_args or [])]
         self.ready_timeout_s = ready_timeout_s
         self.ready_line = ""
         self._proc: asyncio.subprocess.Process | None = None
@@ -73,7 +81,7 @@ class SitlProcess:
 
     @property
     def zenoh_endpoint(self) -> str:
-        return f"tcp/127.0.0.1:{self.zenoh_port}"
+        return f"{self._scheme}/127.0.0.1:{self.zenoh_port}"
 
     @property
     def pid(self) -> int | None:

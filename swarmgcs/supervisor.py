@@ -751,6 +751,7 @@ class Supervisor:
                 "truth": self.truth.rejected_by_reason() if self.truth is not None else {},
                 "peers": self.peers.rejected_by_reason() if self.peers is not None else {},
             },
+            "security": self._security_summary(),  # links authenticated, rejections (docs/security.md)
             "mqtt": None
             if self.telemetry is None
             else {k: getattr(self.telemetry.stats, k) for k in _MQTT_STATS},
@@ -760,6 +761,21 @@ class Supervisor:
         }
         out["success"] = bool(out["captured"] and out["distancing_violations"] == 0 and not lost and not failed)
         return out
+
+    def _security_summary(self) -> dict[str, Any]:
+        z, mq = self.mission.zenoh, self.mission.mqtt
+        by_sender: dict[str, dict[str, int]] = {}
+        if self.truth is not None:
+            by_sender.update(self.truth.rejected_by_sender())
+        if self.peers is not None:
+            by_sender.update(self.peers.rejected_by_sender())
+        return {
+            "zenoh": {"tls": z.tls is not None, "usrpwd": z.user is not None, "accepts_users": z.users_file is not None,
+                      "rejected_sender": sum(sum(d.values()) for d in by_sender.values()),
+                      "rejected_by_sender": by_sender},
+            "mqtt": None if mq is None else {"tls": mq.tls is not False, "client_cert": bool(
+                getattr(mq.tls, "cert", None)), "password": mq.username is not None},
+        }
 
 
 # ------------------------------------------------------------------------------------ entry
@@ -816,8 +832,9 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
         # Peers that only connect to a hub never get each other's samples (docs/zenoh.md §4): the
         # ground station (and every agent) also listens on loopback, any port, so that gossip links
         # it directly to the other agents and to any other publisher connected to the same hub.
-        listen = ["tcp/127.0.0.1:0"]
-    bus = ZenohBus(listen, zc, mode=mission.zenoh.mode, multicast_scouting=mission.zenoh.multicast_scouting)
+        listen = [f"{'tls' if mission.zenoh.tls is not None else 'tcp'}/127.0.0.1:0"]
+    bus = ZenohBus(listen, zc, mode=mission.zenoh.mode, multicast_scouting=mission.zenoh.multicast_scouting,
+                   security=mission.zenoh)
     with bus:
         sup.truth = TruthCache(bus, prefix, sup.n)
         async with contextlib.AsyncExitStack() as stack:
@@ -890,7 +907,7 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
     async with _signals(sup):
         try:
             if mission.sitl is not None and not sup.agent:  # an agent never starts a simulator
-                async with SitlProcess(opts.mission_path, run_dir / "sitl.log") as sitl:
+                async with SitlProcess(opts.mission_path, run_dir / "sitl.log", zenoh=mission.zenoh) as sitl:
                     if not opts.json_out:
                         say(f"swarmgcs: simulator up ({sitl.ready_line})")
                     await _fly(sup, [sitl.zenoh_endpoint], live)

@@ -633,3 +633,93 @@ def figure_stats(path: Path) -> FigureStats:
     ink = float(np.count_nonzero(rgb.min(axis=2) < 200)) / (h * w)  # darker than the grey capture band
     distinct = len(np.unique(rgb.reshape(-1, 3)[:: max(1, h * w // 200_000)], axis=0))
     return FigureStats(w, h, ink, distinct, rgb)
+
+
+# ------------------------------------------------------------------------------------ test PKI
+@dataclass(frozen=True)
+class Pki:
+    """A certificate authority and leaf certificates made for one test run (never committed).
+
+    ``ca`` is the CA's PEM certificate; ``cert(name)`` / ``key(name)`` a leaf's PEM files, its
+    common name ``name`` and its subject alternative names 127.0.0.1 and localhost (server and
+    client use). ``rogue`` is a second, unrelated CA with a leaf of the same names: a valid-looking
+    certificate that the first CA never signed."""
+
+    dir: Path
+    ca: Path
+    names: tuple[str, ...]
+
+    def cert(self, name: str) -> Path:
+        return self.dir / f"{name}.crt"
+
+    def key(self, name: str) -> Path:
+        return self.dir / f"{name}.key"
+
+
+def make_pki(out: Path, names: tuple[str, ...], ca_name: str = "swarmgcs-test-ca") -> Pki:
+    """Write a CA and one leaf per name into ``out`` (EC P-256 keys, valid one day)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    out.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.UTC)
+    life = (now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=1))
+
+    def write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
+        path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+        path.chmod(0o600)
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, ca_name)])
+    ca_cert = (
+        x509.CertificateBuilder().subject_name(ca_subject).issuer_name(ca_subject)
+        .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(life[0]).not_valid_after(life[1])
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True, content_commitment=False,
+                                     key_encipherment=False, data_encipherment=False, key_agreement=False,
+                                     encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    ca_path = out / "ca.crt"
+    ca_path.write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
+    write_key(out / "ca.key", ca_key)
+    for name in names:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .issuer_name(ca_subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(life[0]).not_valid_after(life[1])
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
+                                                        x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+                           critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )
+        (out / f"{name}.crt").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        write_key(out / f"{name}.key", key)
+    return Pki(out, ca_path, names)
+
+
+@pytest.fixture(scope="session")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
+    """The test CA with leaves for the simulator, the ground station, an agent, a broker and an
+    operator."""
+    return make_pki(tmp_path_factory.mktemp("pki"), ("sitl", "gcs", "agent", "broker", "operator", "forger"))
+
+
+@pytest.fixture(scope="session")
+def rogue_pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
+    """An unrelated CA with leaves of the same names (certificates the test CA never signed)."""
+    return make_pki(tmp_path_factory.mktemp("rogue-pki"), ("sitl", "gcs", "forger"), ca_name="rogue-ca")
