@@ -184,7 +184,7 @@ def test_user_password_a_wrong_password_cannot_connect(tmp_path: Path) -> None:
     key = schema.key_target_truth(PREFIX)
     with ExitStack() as st:
         sim = st.enter_context(_session([sim_ep], [], sim_sec))
-        bus, truth = st.enter_context(_ground_station(sim_ep, gcs_sec, gcs_ep))
+        _bus, truth = st.enter_context(_ground_station(sim_ep, gcs_sec, gcs_ep))
         wrong = st.enter_context(_session([], [sim_ep, gcs_ep], Zenoh.model_validate(
             {"user": "gcs", "password": "guess"})))
         anon = st.enter_context(_session([], [sim_ep, gcs_ep], None))
