@@ -19,8 +19,9 @@ Topics under ``<topic_prefix>/<mission>/`` (DESIGN §8, payloads in docs/telemet
   caller acknowledges the commands it takes from :attr:`Telemetry.commands` with :meth:`Telemetry.ack`.
 
 Authorisation is the broker's: username/password (a mosquitto ``password_file``,
-``allow_anonymous false``) and optionally TLS (``ssl`` context from ``ca_file``); an ACL file can
-restrict who may write ``cmd`` (docs/telemetry.md).
+``allow_anonymous false``) and optionally TLS (``tls = true`` or ``tls = {ca, cert, key}``: the
+broker verified against the CA, and a client certificate when given); the broker's ACL file
+decides who may write ``cmd`` (operators) and who only reads (dashboards) (docs/telemetry.md).
 
 Non-blocking contract: :meth:`Telemetry.publish_state`, :meth:`Telemetry.publish_event` and
 :meth:`Telemetry.ack` are synchronous, O(1), never await and never raise; call them from the
@@ -582,9 +583,19 @@ class Telemetry:
         return self._enc.encode(body)
 
     def _tls_context(self) -> ssl.SSLContext | None:
-        if not self.config.tls:
+        """None (plain TCP), or TLS that verifies the broker's certificate and host name against
+        ``tls.ca`` / ``ca_file`` (the system CAs when neither is given) and, with ``tls.cert`` +
+        ``tls.key``, presents this client's certificate (brokers with ``require_certificate``)."""
+        tls = self.config.tls
+        if tls is False:
             return None
-        return ssl.create_default_context(cafile=self.config.ca_file)
+        if tls is True:
+            return ssl.create_default_context(cafile=self.config.ca_file)
+        ctx = ssl.create_default_context(cafile=tls.ca or self.config.ca_file)
+        ctx.minimum_version = ssl.TLSVersion.TLSv1_2
+        if tls.cert is not None:
+            ctx.load_cert_chain(tls.cert, tls.key)
+        return ctx
 
     async def _link(self) -> None:
         backoff = self._backoff_initial_s

@@ -62,6 +62,7 @@ needs_mosquitto = pytest.mark.skipif(
 
 GCS_USER, GCS_PASS = "gcs", "gcs-secret"
 OP_USER, OP_PASS = "operator", "op-secret"
+DASH_USER, DASH_PASS = "dashboard", "dash-secret"
 PREFIX = "swarmgcs-test"
 
 
@@ -75,17 +76,30 @@ def _free_port() -> int:
 class Broker:
     """A mosquitto process on 127.0.0.1 with a generated config and password file."""
 
-    def __init__(self, workdir: Path) -> None:
+    def __init__(self, workdir: Path, *, tls: Pki | None = None, acl: str | None = None) -> None:
+        """``tls``: the listener speaks only TLS with the PKI's ``broker`` certificate (clients
+        verify it against ``tls.ca``); ``acl``: the text of a mosquitto ACL file. The password file
+        also holds DASH_USER (a read-only dashboard when the ACL says so)."""
         assert MOSQUITTO is not None and MOSQUITTO_PASSWD is not None
         self.dir = workdir
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = _free_port()
+        self.tls = tls
         pw = self.dir / "passwd"
         subprocess.run([MOSQUITTO_PASSWD, "-b", "-c", str(pw), GCS_USER, GCS_PASS], check=True, timeout=10)
         subprocess.run([MOSQUITTO_PASSWD, "-b", str(pw), OP_USER, OP_PASS], check=True, timeout=10)
+        subprocess.run([MOSQUITTO_PASSWD, "-b", str(pw), DASH_USER, DASH_PASS], check=True, timeout=10)
+        extra = ""
+        if tls is not None:
+            extra += f"cafile {tls.ca}\ncertfile {tls.cert('broker')}\nkeyfile {tls.key('broker')}\n"
+            extra += "tls_version tlsv1.2\n"
+        if acl is not None:
+            (self.dir / "acl").write_text(acl)
+            extra += f"acl_file {self.dir / 'acl'}\n"
         self.conf = self.dir / "mosquitto.conf"
         self.conf.write_text(
             f"listener {self.port} 127.0.0.1\n"
+            f"{extra}"
             "allow_anonymous false\n"
             f"password_file {pw}\n"
             "persistence false\n"
@@ -136,8 +150,16 @@ class Broker:
             "queue_size": 1000,
             "topic_prefix": PREFIX,
         }
+        if self.tls is not None:
+            base["tls"] = {"ca": str(self.tls.ca)}
         base.update(kw)
-        return Mqtt(**base)
+        return Mqtt.model_validate(base)
+
+    def client_tls(self) -> Any:
+        """An ``ssl.SSLContext`` that verifies this broker (None without TLS)."""
+        import ssl
+
+        return None if self.tls is None else ssl.create_default_context(cafile=str(self.tls.ca))
 
     def operator(self, **kw: Any) -> Any:
         """An aiomqtt client logged in as the operator (not connected until ``async with``)."""
@@ -145,6 +167,8 @@ class Broker:
 
         kw.setdefault("username", OP_USER)
         kw.setdefault("password", OP_PASS)
+        if self.tls is not None:
+            kw.setdefault("tls_context", self.client_tls())
         return aiomqtt.Client("127.0.0.1", self.port, timeout=5.0, **kw)
 
 

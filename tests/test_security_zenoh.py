@@ -56,8 +56,9 @@ def _wait(pred: Callable[[], bool], timeout_s: float, what: str) -> None:
 
 
 @contextmanager
-def _session(listen: list[str], connect: list[str], security: Zenoh | None) -> Iterator[zenoh.Session]:
-    s = zenoh.open(zenoh_config(listen, connect, security=security))
+def _session(listen: list[str], connect: list[str], security: Zenoh | None,
+             mode: str = "peer") -> Iterator[zenoh.Session]:
+    s = zenoh.open(zenoh_config(listen, connect, mode=mode, security=security))
     try:
         yield s
     finally:
@@ -239,3 +240,64 @@ def test_config_relative_files_are_found_beside_the_mission(pki: Pki, tmp_path: 
     assert m.zenoh.tls.root_ca == str((d / "pki" / "ca.crt").resolve())
     assert m.zenoh.authenticated
     assert m.zenoh.allowed_senders.target_truth == ["sitl_stub"]
+
+
+# ------------------------------------------------------------------------------------ router ACL
+DOCS_ZENOH = Path(__file__).resolve().parent.parent / "docs" / "zenoh.md"
+
+
+def _router_config_from_docs() -> str:
+    text = DOCS_ZENOH.read_text()
+    marker = text.index("tests/test_security_zenoh.py reads the json5 block below")
+    start = text.index("```json5\n", marker) + len("```json5\n")
+    return text[start:text.index("```", start)]
+
+
+def test_the_documented_router_acl_lets_each_identity_publish_only_its_keys(tmp_path: Path) -> None:
+    from conftest import make_pki
+
+    p = make_pki(tmp_path / "pki", ("router", "sitl", "gcs", "forger", "agent-0", "agent-1"))
+    conf = zenoh.Config.from_json5(_router_config_from_docs())
+    ep = f"tls/127.0.0.1:{_port()}"
+    conf.insert_json5("listen/endpoints", f'["{ep}"]')
+    for k, v in (("root_ca_certificate", p.ca), ("listen_certificate", p.cert("router")),
+                 ("listen_private_key", p.key("router"))):
+        conf.insert_json5(f"transport/link/tls/{k}", f'"{v}"')
+    prefix = "swarm/m"
+    key = schema.key_target_truth(prefix)
+
+    def agent_state(vid: int, sender: str) -> bytes:
+        return schema.encode(schema.AgentState(t_s=0.0, sender=sender, id=vid, pos_enu_m=(0.0, 0.0, 5.0),
+                                               vel_enu_m_s=(0.0, 0.0, 0.0), phase="capture"))
+
+    with ExitStack() as st:
+        router = zenoh.open(conf)
+        st.callback(router.close)
+        bus = st.enter_context(ZenohBus([], [ep], mode="client", security=_tls(p, "gcs")))
+        truth = TruthCache(bus, prefix, 2)
+        states: list[str] = []
+        bus.subscribe(f"{prefix}/uav/*/state", lambda s: states.append(str(s.key_expr)))
+        nodes = {name: st.enter_context(_session([], [ep], _tls(p, name), mode="client"))
+                 for name in ("sitl", "forger", "agent-1")}
+        genuine = nodes["sitl"].declare_publisher(key)
+        # the forger (a certificate of the CA, no policy) and agent-1 claim to be the simulator;
+        # agent-1 also writes vehicle 0's state under vehicle 0's agent name
+        forgers = [(nodes["forger"].declare_publisher(key), "sitl_stub"),
+                   (nodes["agent-1"].declare_publisher(key), "sitl_stub")]
+        own = nodes["agent-1"].declare_publisher(schema.key_agent_state(prefix, 1))
+        other = nodes["agent-1"].declare_publisher(schema.key_agent_state(prefix, 0))
+
+        def genuine_arrived() -> bool:
+            genuine.put(_target(0))
+            return truth.target.value is not None
+
+        _wait(genuine_arrived, 10.0, "the genuine target through the router")
+        seen = _fly_target(truth, genuine, forgers, n=100)
+        for _ in range(20):
+            other.put(agent_state(0, "agent-0"))
+            own.put(agent_state(1, "agent-1"))
+        _wait(lambda: len(states) >= 20, 10.0, "agent-1's own states through the router")
+        assert seen and max(seen) >= 90
+        assert all(x < FORGED_X for x in seen), "a forged target passed the router"
+        assert truth.target.rejects.total() == 0  # stopped by the router, not by the sender check
+        assert set(states) == {schema.key_agent_state(prefix, 1)}
