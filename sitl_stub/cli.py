@@ -122,6 +122,8 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
             mission = load_mission(args.mission)
         except ConfigError as err:
             raise _ArgError(str(err)) from None
+    if args.zenoh_auth_from_mission and mission is None:
+        raise _ArgError("--zenoh-auth-from-mission needs --mission")
     sitl = mission.sitl if mission is not None else None
     n = args.vehicles
     spawn = None
