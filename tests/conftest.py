@@ -212,7 +212,9 @@ class MqttRecorder:
     the callbacks append under a condition variable.
     """
 
-    def __init__(self, port: int, topic_filter: str, *, username: str = OP_USER, password: str = OP_PASS) -> None:
+    def __init__(self, port: int, topic_filter: str, *, username: str = OP_USER, password: str = OP_PASS,
+                 ca: Path | None = None) -> None:
+        """``ca``: connect over TLS, verifying the broker against this CA (a ``Broker(tls=...)``)."""
         import paho.mqtt.client as mqtt
 
         self.port = port
@@ -227,6 +229,8 @@ class MqttRecorder:
             clean_session=True,
         )
         self._client.username_pw_set(username, password)
+        if ca is not None:
+            self._client.tls_set(ca_certs=str(ca))
         self._client.on_connect = self._on_connect
         self._client.on_subscribe = self._on_subscribe
         self._client.on_message = self._on_message
@@ -657,6 +661,19 @@ def figure_stats(path: Path) -> FigureStats:
     ink = float(np.count_nonzero(rgb.min(axis=2) < 200)) / (h * w)  # darker than the grey capture band
     distinct = len(np.unique(rgb.reshape(-1, 3)[:: max(1, h * w // 200_000)], axis=0))
     return FigureStats(w, h, ink, distinct, rgb)
+
+
+def mqtt_acl(prefix: str) -> str:
+    """The Mosquitto ACL of docs/telemetry.md for topic prefix ``prefix``: the ground station
+    (GCS_USER) publishes its telemetry and reads ``cmd``; the operator may publish ``cmd``; the
+    dashboard (DASH_USER) only reads."""
+    return (
+        f"user {GCS_USER}\n"
+        f"topic write {prefix}/+/status\ntopic write {prefix}/+/vehicle/#\n"
+        f"topic write {prefix}/+/events\ntopic write {prefix}/+/cmd/ack\ntopic read {prefix}/+/cmd\n\n"
+        f"user {OP_USER}\ntopic read {prefix}/#\ntopic write {prefix}/+/cmd\n\n"
+        f"user {DASH_USER}\ntopic read {prefix}/#\n"
+    )
 
 
 # ------------------------------------------------------------------------------------ test PKI

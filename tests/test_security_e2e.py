@@ -1,9 +1,12 @@
-"""A flight whose Zenoh links are mutually authenticated: ``swarmgcs start`` of the quickstart
-mission with ``[zenoh] tls`` and user/password; the bundled simulator (its child) gets the same
-credentials (sitl-stub --zenoh-auth-from-mission) and listens on ``tls/``. Mid-flight, a holder of
-a valid certificate and password publishes ``target/truth`` 40 m off under its own ``sender``, and
-a node with a certificate of another CA tries to connect: the fleet captures the genuine target,
-and summary.json ``security`` reports the authenticated link and the rejected samples.
+"""A flight whose links are authenticated: ``swarmgcs start`` of the quickstart mission with
+``[zenoh] tls`` and user/password, and ``[mqtt]`` over TLS with a password to a Mosquitto started
+by the test (a certificate made in the test, the ACL of docs/telemetry.md). The bundled simulator
+(its child) gets the same Zenoh credentials (sitl-stub --zenoh-auth-from-mission) and listens on
+``tls/``. Mid-flight, a holder of a valid certificate and password publishes ``target/truth`` 40 m
+off under its own ``sender``, a node with a certificate of another CA tries to connect, the
+read-only dashboard account sends ``land`` and the operator a ``resume``: the fleet captures the
+genuine target without landing, only the operator's command is acknowledged, and summary.json
+``security`` reports the authenticated links and the rejected samples.
 
 Run under the flight lock: ``flock /tmp/swarmgcs-e2e.lock pytest -q tests/test_security_e2e.py``.
 """
@@ -15,13 +18,26 @@ from pathlib import Path
 
 import pytest
 import zenoh
-from conftest import COMPLETE_TABLES, Pki, e2e_mission, flying
+from conftest import (
+    COMPLETE_TABLES,
+    DASH_PASS,
+    DASH_USER,
+    Broker,
+    MqttRecorder,
+    Pki,
+    e2e_mission,
+    flying,
+    mqtt_acl,
+    needs_mosquitto,
+    topic_json,
+    unique_prefix,
+)
 
 from swarmgcs import schema
 from swarmgcs.bus import zenoh_config
 from swarmgcs.config import Zenoh
 
-pytestmark = [pytest.mark.e2e, pytest.mark.network]
+pytestmark = [pytest.mark.e2e, pytest.mark.network, needs_mosquitto]
 
 
 def test_flight_over_mutual_tls_and_passwords_captures_and_rejects_forgers(
@@ -37,10 +53,25 @@ def test_flight_over_mutual_tls_and_passwords_captures_and_rejects_forgers(
         "tls": {"root_ca": str(pki.ca), "cert": str(pki.cert("gcs")), "key": str(pki.key("gcs"))},
         "user": "gcs", "password_file": "gcs.pass", "users_file": "zenoh-users.txt",  # beside the mission
     }
-    mission = e2e_mission(tmp_path / "mission.toml", zenoh=zt,
+    topic_prefix = unique_prefix()
+    broker = Broker(tmp_path / "broker", tls=pki, acl=mqtt_acl(topic_prefix))
+    broker.start()
+    try:
+        _fly(pki, rogue_pki, tmp_path, zt, broker, topic_prefix)
+    finally:
+        broker.stop()
+
+
+def _fly(pki: Pki, rogue_pki: Pki, tmp_path: Path, zt: dict[str, object], broker: Broker, topic_prefix: str) -> None:
+    mqtt = broker.config(topic_prefix=topic_prefix)
+    mission = e2e_mission(tmp_path / "mission.toml", zenoh=zt, mqtt=mqtt,
                           control={**COMPLETE_TABLES["control"], "duration_s": 40.0})
     prefix = "swarm/quickstart"
-    with flying(mission, tmp_path / "runs") as fl:
+    cmd, ack = f"{topic_prefix}/quickstart/cmd", f"{topic_prefix}/quickstart/cmd/ack"
+    with flying(mission, tmp_path / "runs") as fl, \
+            MqttRecorder(broker.port, f"{topic_prefix}/#", ca=pki.ca) as op, \
+            MqttRecorder(broker.port, f"{topic_prefix}/#", username=DASH_USER, password=DASH_PASS,
+                         ca=pki.ca) as dash:
         fl.wait_simulator()
         up = fl.child.wait_line(r"zenoh (tls/127\.0\.0\.1:\d+)", 1.0)
         assert up is not None, fl.child.tail()
@@ -71,6 +102,15 @@ def test_flight_over_mutual_tls_and_passwords_captures_and_rejects_forgers(
                 time.sleep(0.05)  # 20 Hz, the simulator's truth rate
             assert rogue.info.peers_zid() == []
             assert forger.info.peers_zid() != []
+            # the dashboard may read but not command; the operator's command is taken (and
+            # refused by the mission logic: nothing is on hold), proving the path works
+            dash.publish(cmd, b'{"id": "dash-land", "action": "land", "vehicles": "all"}')
+            mark = op.count()
+            op.publish(cmd, b'{"id": "op-resume", "action": "resume", "vehicles": [0]}')
+            got = op.wait_for(topic_json(ack, lambda b: b.get("id") == "op-resume"), 10.0, since=mark)
+            assert got is not None, fl.child.tail()
+            assert got.json()["ok"] is False and "not on hold" in got.json()["reason"]
+            assert any(m.topic.endswith("/vehicle/0/state") for m in dash.snapshot())  # the dashboard reads
         finally:
             forger.close()
             rogue.close()
@@ -83,3 +123,9 @@ def test_flight_over_mutual_tls_and_passwords_captures_and_rejects_forgers(
     rejected = sec["rejected_by_sender"].get(schema.key_target_truth(prefix), {})
     assert rejected.get("forger", 0) > 0, sec
     assert "sitl_stub" not in rejected  # the genuine simulator's samples all passed
+    acks = [m.json().get("id") for m in op.snapshot() if m.topic == ack]
+    assert "dash-land" not in acks and "op-resume" in acks
+    assert summary["mqtt"]["commands_expired"] == 0
+    # only the operator's command reached the mission logic (events are kept per run)
+    assert [e.get("id") for e in summary["events"] if e.get("kind") == "operator"] == ["op-resume"]
+    assert summary["security"]["mqtt"] == {"tls": True, "client_cert": False, "password": True}

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import aiomqtt
 import pytest
-from conftest import DASH_PASS, DASH_USER, PREFIX, Broker, Pki, needs_mosquitto
+from conftest import DASH_PASS, DASH_USER, PREFIX, Broker, Pki, mqtt_acl, needs_mosquitto
 
 from swarmgcs.config import ConfigError, mission_from_dict
 from swarmgcs.telemetry import Telemetry
@@ -23,21 +23,7 @@ from swarmgcs.telemetry import Telemetry
 pytestmark = [pytest.mark.network, needs_mosquitto]
 
 # docs/telemetry.md "Authorisation" (with the test's topic prefix)
-ACL = f"""\
-user gcs
-topic write {PREFIX}/+/status
-topic write {PREFIX}/+/vehicle/#
-topic write {PREFIX}/+/events
-topic write {PREFIX}/+/cmd/ack
-topic read {PREFIX}/+/cmd
-
-user operator
-topic read {PREFIX}/#
-topic write {PREFIX}/+/cmd
-
-user dashboard
-topic read {PREFIX}/#
-"""
+ACL = mqtt_acl(PREFIX)
 
 
 @pytest.fixture(scope="module")
