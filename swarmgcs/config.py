@@ -544,6 +544,9 @@ class Mission(_Strict):
         if not self.vehicles and self.sitl is None:
             # Not an error for `sim`; `start` checks it (see vehicle_urls()).
             pass
+        if self.sitl is not None and self.zenoh.user is not None and self.zenoh.users_file is None:
+            raise ValueError("zenoh.users_file: the bundled simulator accepts the ground station's Zenoh link "
+                             "only against a users_file holding its user:password")
         return self
 
 

@@ -301,3 +301,9 @@ def test_the_documented_router_acl_lets_each_identity_publish_only_its_keys(tmp_
         assert all(x < FORGED_X for x in seen), "a forged target passed the router"
         assert truth.target.rejects.total() == 0  # stopped by the router, not by the sender check
         assert set(states) == {schema.key_agent_state(prefix, 1)}
+
+
+def test_config_a_password_with_the_bundled_simulator_needs_users_file() -> None:
+    with pytest.raises(ConfigError) as err:
+        mission_from_dict({"name": "sec", "sitl": {}, "zenoh": {"user": "gcs", "password": "x"}})
+    assert "zenoh.users_file" in str(err.value)
