@@ -66,6 +66,7 @@ needs_mosquitto = pytest.mark.skipif(
 
 GCS_USER, GCS_PASS = "gcs", "gcs-secret"
 OP_USER, OP_PASS = "operator", "op-secret"
+DASH_USER, DASH_PASS = "dashboard", "dash-secret"
 PREFIX = "swarmgcs-test"
 
 
@@ -79,17 +80,30 @@ def _free_port() -> int:
 class Broker:
     """A mosquitto process on 127.0.0.1 with a generated config and password file."""
 
-    def __init__(self, workdir: Path) -> None:
+    def __init__(self, workdir: Path, *, tls: Pki | None = None, acl: str | None = None) -> None:
+        """``tls``: the listener speaks only TLS with the PKI's ``broker`` certificate (clients
+        verify it against ``tls.ca``); ``acl``: the text of a mosquitto ACL file. The password file
+        also holds DASH_USER (a read-only dashboard when the ACL says so)."""
         assert MOSQUITTO is not None and MOSQUITTO_PASSWD is not None
         self.dir = workdir
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = _free_port()
+        self.tls = tls
         pw = self.dir / "passwd"
         subprocess.run([MOSQUITTO_PASSWD, "-b", "-c", str(pw), GCS_USER, GCS_PASS], check=True, timeout=10)
         subprocess.run([MOSQUITTO_PASSWD, "-b", str(pw), OP_USER, OP_PASS], check=True, timeout=10)
+        subprocess.run([MOSQUITTO_PASSWD, "-b", str(pw), DASH_USER, DASH_PASS], check=True, timeout=10)
+        extra = ""
+        if tls is not None:
+            extra += f"cafile {tls.ca}\ncertfile {tls.cert('broker')}\nkeyfile {tls.key('broker')}\n"
+            extra += "tls_version tlsv1.2\n"
+        if acl is not None:
+            (self.dir / "acl").write_text(acl)
+            extra += f"acl_file {self.dir / 'acl'}\n"
         self.conf = self.dir / "mosquitto.conf"
         self.conf.write_text(
             f"listener {self.port} 127.0.0.1\n"
+            f"{extra}"
             "allow_anonymous false\n"
             f"password_file {pw}\n"
             "persistence false\n"
@@ -140,8 +154,16 @@ class Broker:
             "queue_size": 1000,
             "topic_prefix": PREFIX,
         }
+        if self.tls is not None:
+            base["tls"] = {"ca": str(self.tls.ca)}
         base.update(kw)
-        return Mqtt(**base)
+        return Mqtt.model_validate(base)
+
+    def client_tls(self) -> Any:
+        """An ``ssl.SSLContext`` that verifies this broker (None without TLS)."""
+        import ssl
+
+        return None if self.tls is None else ssl.create_default_context(cafile=str(self.tls.ca))
 
     def operator(self, **kw: Any) -> Any:
         """An aiomqtt client logged in as the operator (not connected until ``async with``)."""
@@ -149,6 +171,8 @@ class Broker:
 
         kw.setdefault("username", OP_USER)
         kw.setdefault("password", OP_PASS)
+        if self.tls is not None:
+            kw.setdefault("tls_context", self.client_tls())
         return aiomqtt.Client("127.0.0.1", self.port, timeout=5.0, **kw)
 
 
@@ -192,7 +216,9 @@ class MqttRecorder:
     the callbacks append under a condition variable.
     """
 
-    def __init__(self, port: int, topic_filter: str, *, username: str = OP_USER, password: str = OP_PASS) -> None:
+    def __init__(self, port: int, topic_filter: str, *, username: str = OP_USER, password: str = OP_PASS,
+                 ca: Path | None = None) -> None:
+        """``ca``: connect over TLS, verifying the broker against this CA (a ``Broker(tls=...)``)."""
         import paho.mqtt.client as mqtt
 
         self.port = port
@@ -207,6 +233,8 @@ class MqttRecorder:
             clean_session=True,
         )
         self._client.username_pw_set(username, password)
+        if ca is not None:
+            self._client.tls_set(ca_certs=str(ca))
         self._client.on_connect = self._on_connect
         self._client.on_subscribe = self._on_subscribe
         self._client.on_message = self._on_message
@@ -790,3 +818,106 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     first = call.excinfo.exconly().strip().splitlines()[0][:240] if call.excinfo.exconly().strip() else "?"
     rep.outcome = "skipped"
     rep.longrepr = (str(item.path), (item.location[1] or 0) + 1, f"Skipped: {reason}; it failed with: {first}")
+
+
+def mqtt_acl(prefix: str) -> str:
+    """The Mosquitto ACL of docs/telemetry.md for topic prefix ``prefix``: the ground station
+    (GCS_USER) publishes its telemetry and reads ``cmd``; the operator may publish ``cmd``; the
+    dashboard (DASH_USER) only reads."""
+    return (
+        f"user {GCS_USER}\n"
+        f"topic write {prefix}/+/status\ntopic write {prefix}/+/vehicle/#\n"
+        f"topic write {prefix}/+/events\ntopic write {prefix}/+/cmd/ack\ntopic read {prefix}/+/cmd\n\n"
+        f"user {OP_USER}\ntopic read {prefix}/#\ntopic write {prefix}/+/cmd\n\n"
+        f"user {DASH_USER}\ntopic read {prefix}/#\n"
+    )
+
+
+# ------------------------------------------------------------------------------------ test PKI
+@dataclass(frozen=True)
+class Pki:
+    """A certificate authority and leaf certificates made for one test run (never committed).
+
+    ``ca`` is the CA's PEM certificate; ``cert(name)`` / ``key(name)`` a leaf's PEM files, its
+    common name ``name`` and its subject alternative names 127.0.0.1 and localhost (server and
+    client use). ``rogue`` is a second, unrelated CA with a leaf of the same names: a valid-looking
+    certificate that the first CA never signed."""
+
+    dir: Path
+    ca: Path
+    names: tuple[str, ...]
+
+    def cert(self, name: str) -> Path:
+        return self.dir / f"{name}.crt"
+
+    def key(self, name: str) -> Path:
+        return self.dir / f"{name}.key"
+
+
+def make_pki(out: Path, names: tuple[str, ...], ca_name: str = "swarmgcs-test-ca") -> Pki:
+    """Write a CA and one leaf per name into ``out`` (EC P-256 keys, valid one day)."""
+    import datetime
+    import ipaddress
+
+    from cryptography import x509
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    out.mkdir(parents=True, exist_ok=True)
+    now = datetime.datetime.now(datetime.UTC)
+    life = (now - datetime.timedelta(minutes=5), now + datetime.timedelta(days=1))
+
+    def write_key(path: Path, key: ec.EllipticCurvePrivateKey) -> None:
+        path.write_bytes(key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                                           serialization.NoEncryption()))
+        path.chmod(0o600)
+
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca_subject = x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, ca_name)])
+    ca_cert = (
+        x509.CertificateBuilder().subject_name(ca_subject).issuer_name(ca_subject)
+        .public_key(ca_key.public_key()).serial_number(x509.random_serial_number())
+        .not_valid_before(life[0]).not_valid_after(life[1])
+        .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+        .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                     content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                     key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+        .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), critical=False)
+        .sign(ca_key, hashes.SHA256())
+    )
+    ca_path = out / "ca.crt"
+    ca_path.write_bytes(ca_cert.public_bytes(serialization.Encoding.PEM))
+    write_key(out / "ca.key", ca_key)
+    for name in names:
+        key = ec.generate_private_key(ec.SECP256R1())
+        cert = (
+            x509.CertificateBuilder()
+            .subject_name(x509.Name([x509.NameAttribute(NameOID.COMMON_NAME, name)]))
+            .issuer_name(ca_subject).public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(life[0]).not_valid_after(life[1])
+            .add_extension(x509.SubjectAlternativeName([x509.DNSName("localhost"),
+                                                        x509.IPAddress(ipaddress.ip_address("127.0.0.1"))]),
+                           critical=False)
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.ExtendedKeyUsage([ExtendedKeyUsageOID.SERVER_AUTH, ExtendedKeyUsageOID.CLIENT_AUTH]),
+                           critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+            .sign(ca_key, hashes.SHA256())
+        )
+        (out / f"{name}.crt").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
+        write_key(out / f"{name}.key", key)
+    return Pki(out, ca_path, names)
+
+
+@pytest.fixture(scope="session")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
+    """The test CA with leaves for the simulator, the ground station, an agent, a broker and an
+    operator."""
+    return make_pki(tmp_path_factory.mktemp("pki"), ("sitl", "gcs", "agent", "broker", "operator", "forger"))
+
+
+@pytest.fixture(scope="session")
+def rogue_pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
+    """An unrelated CA with leaves of the same names (certificates the test CA never signed)."""
+    return make_pki(tmp_path_factory.mktemp("rogue-pki"), ("sitl", "gcs", "forger"), ca_name="rogue-ca")
