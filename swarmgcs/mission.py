@@ -125,9 +125,6 @@ class VehicleMission:
     error: str | None = None
     reattached: bool = False
     capture_t0: float | None = None
-    # reference-model state (mission ENU, capture dimension), owned by the fleet controller
-    ref_x: np.ndarray | None = None
-    ref_v: np.ndarray | None = None
     limit_ticks: int = 0
     setpoints_sent: int = 0
     land_requested: asyncio.Event = field(default_factory=asyncio.Event)
@@ -304,7 +301,8 @@ class VehicleMission:
         if self.phase is not Phase.HOLD or self.link is None:
             return f"{self.name} is {self.phase}, not on hold"
         await self.link.set_mode(Px4Mode.OFFBOARD, confirm_timeout_s=self.ctx.deadline(3.0), policy=self._policy())
-        self.ref_x = self.ref_v = None  # re-start the reference model from the measured state
+        # the controller restarts the reference model from the measured state (the vehicle was
+        # not controlled while on hold)
         self.set_phase(Phase.CAPTURE, by="operator")
         return None
 

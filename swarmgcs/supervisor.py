@@ -35,17 +35,8 @@ from typing import Any
 import numpy as np
 
 from swarmgcs.bus import TruthCache, ZenohBus
-from swarmgcs.capture import (
-    CaptureParams,
-    capture_control,
-    closing_speed_guard,
-    ellipsoidal_distance,
-    interaction_from_offsets,
-    interaction_term,
-    target_state,
-)
-from swarmgcs.capture.errors import BoundedErrors
-from swarmgcs.capture.reference import feedback_setpoint, limit_norm, reference_step
+from swarmgcs.capture import CaptureParams, ellipsoidal_distance, target_state
+from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, Neighbours, TargetEstimate
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
 from swarmgcs.console import say, verdict
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
@@ -128,14 +119,9 @@ class Supervisor:
             on_event=self._event,
         )
         self.vehicles: list[VehicleMission] = []
-        self.errors = BoundedErrors(
-            (self.n, self.d),
-            cap.b_v,
-            cap.b_a,
-            mission.estimation.errors,
-            mission.estimation.error_tau_s,
-            np.random.default_rng(mission.fleet.seed + 101),
-        )
+        self.controller = Controller(ControllerConfig.from_mission(mission))
+        rng = np.random.default_rng(mission.fleet.seed + 101)
+        self.ctl_state = self.controller.initial_state((self.n, self.d), rng)
         c = cap.c
         hold = self.settle_hold_s
         self.mon_est = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
@@ -270,100 +256,63 @@ class Supervisor:
                 self.peers.publish(v.index, sim_t, m[0], m[1], str(v.phase), captured=self._own_captured)
 
     def _tick(self, active: list[VehicleMission], tgt: tuple[np.ndarray, ...] | None, dt_sim: float) -> None:
-        d = self.d
-        ctl = self.mission.control
-        p = self.params
-        meas = []
-        vs = []
+        """One control tick: the fleet's arrays to the controller (swarmgcs.capture.controller),
+        its setpoints to the vehicles; a vehicle without a usable estimate holds."""
+        d, n = self.d, self.n
+        fresh = max(0.3 / self.speed, 0.05)
+        pos = np.full((n, d), np.nan)
+        vel = np.full((n, d), np.nan)
+        asked = np.zeros(n, dtype=bool)
         for v in active:
-            m = v.measured_enu(max_age_s=max(0.3 / self.speed, 0.05))
+            m = v.measured_enu(max_age_s=fresh)
             if m is not None:
-                meas.append(m)
-                vs.append(v)
-        if not vs:
+                pos[v.index], vel[v.index] = m[0][:d], m[1][:d]
+                asked[v.index] = True
+        if not asked.any():
             return
+        vs = [v for v in active if asked[v.index]]
+        idx = np.array([v.index for v in vs])
         now = self.sim_now()
         if tgt is None:  # the target from each vehicle's own relative sensing
             assert self.sensed is not None
-            est = self.sensed.targets([v.index for v in vs], now)
-            for row in np.flatnonzero(~est.usable).tolist():
-                v = vs[row]
-                assert v.stream is not None
-                v.stream.update(v._hold_setpoint())  # estimate lost beyond coast_s: hold (event raised)
-                self.stats.lost_target_ticks[v.index] = self.stats.lost_target_ticks.get(v.index, 0) + 1
-            keep = np.flatnonzero(est.usable)
-            if keep.size == 0:
-                return
-            vs = [vs[row] for row in keep.tolist()]
-            meas = [meas[row] for row in keep.tolist()]
-            pT, vhat, ahat = est.pos_enu_m[keep], est.vel_enu_m_s[keep], est.acc_enu_m_s2[keep]
-            # The closing-speed guard must hold for the true target velocity: tighten it by the
-            # larger of the mission's b_v and the filter's own online bound on its velocity error.
-            guard_b_v: float | np.ndarray = np.maximum(self.mission.capture.b_v, est.bound_vel_m_s[keep])
-        x = np.array([m[0][:d] for m in meas])
-        vel = np.array([m[1][:d] for m in meas])
-        if tgt is not None:
-            guard_b_v = self.mission.capture.b_v
-            idx = np.array([v.index for v in vs])
-            pT, vT, aT = (a[:d] for a in tgt)
-            ev_all, ea_all = self.errors.step(
-                dt_sim, np.zeros((self.n, d)) if self.errors.mode == "random" else self._z_all(pT), p.P
-            )
-            vhat = vT + ev_all[idx]
-            ahat = aT + ea_all[idx]
-        h = self._interaction(vs, x, now)
-        cap_cfg = self.mission.capture
-        if ctl.setpoint_mode == "reference":
-            xr = np.array([v.ref_x if v.ref_x is not None else x[k] for k, v in enumerate(vs)])
-            vr0 = np.array([v.ref_v if v.ref_v is not None else vel[k] for k, v in enumerate(vs)])
-            u = capture_control(xr, vr0, pT, vhat, ahat, p, h=h)
-            xr, vr, acc, limited = reference_step(
-                xr, vr0, u, p.mass_kg, dt_sim, x, vel, ctl.reanchor_gain, ctl.max_speed_m_s, ctl.max_accel_m_s2
-            )
-            w, guard = closing_speed_guard(
-                x - pT, vr - vhat, p.P, cap_cfg.closing_rate_s, cap_cfg.closing_margin_m, guard_b_v
-            )
-            vr = vhat + w
-            vcmd = vr
-            acc = _drop_inward(acc, x - pT, p.P, guard)
-            for k, v in enumerate(vs):
-                v.ref_x, v.ref_v = xr[k], vr[k]
+            est = self.sensed.targets(idx.tolist(), now)
+            pT, vT, aT = (np.full((n, d), np.nan) for _ in range(3))
+            usable = np.zeros(n, dtype=bool)
+            bound = np.zeros(n)
+            pT[idx], vT[idx], aT[idx] = est.pos_enu_m[:, :d], est.vel_enu_m_s[:, :d], est.acc_enu_m_s2[:, :d]
+            usable[idx], bound[idx] = est.usable, est.bound_vel_m_s
+            target = TargetEstimate(pT, vT, aT, usable=usable, bound_vel_m_s=bound)
+            for vid in idx[~est.usable].tolist():  # estimate lost beyond coast_s: hold (event raised)
+                self.stats.lost_target_ticks[vid] = self.stats.lost_target_ticks.get(vid, 0) + 1
         else:
-            u = capture_control(x, vel, pT, vhat, ahat, p, h=h)
-            vcmd, acc, limited = feedback_setpoint(
-                vel, u, p.mass_kg, ctl.feedback_tau_s, ctl.max_speed_m_s, ctl.max_accel_m_s2
-            )
-            w, guard = closing_speed_guard(
-                x - pT, vcmd - vhat, p.P, cap_cfg.closing_rate_s, cap_cfg.closing_margin_m, guard_b_v
-            )
-            vcmd, _ = limit_norm(vhat + w, ctl.max_speed_m_s)
-            acc = _drop_inward(acc, x - pT, p.P, guard)
-        for k in np.flatnonzero(limited).tolist():
-            vs[k].limit_ticks += 1
-        self._send_all(vs, vcmd, acc)
+            target = TargetEstimate(*(a[:d] for a in tgt))
+        sp, flags, self.ctl_state = self.controller.step(
+            self.ctl_state, Measured(pos, vel, active=asked), target, self._neighbours(idx, now), dt_sim
+        )
+        for v in vs:
+            if flags.hold[v.index]:
+                assert v.stream is not None
+                v.stream.update(v._hold_setpoint())
+            elif flags.limited[v.index]:
+                v.limit_ticks += 1
+        go = [v for v in vs if flags.commanded[v.index]]
+        if go:
+            gi = np.array([v.index for v in go])
+            self._send_all(go, sp.vel_m_s[gi], sp.acc_m_s2[gi])
 
-    def _interaction(self, vs: list[VehicleMission], x: np.ndarray, now: float) -> np.ndarray:
-        """The neighbour term h_i of eq. 5: from sensed neighbours, or from positions (our own
-        vehicles' telemetry, plus the peers' shared states when other processes fly them)."""
-        p = self.params
+    def _neighbours(self, idx: np.ndarray, now: float) -> Neighbours | None:
+        """Where the neighbour term h_i of eq. 5 comes from: sensed neighbours, or positions (our
+        own vehicles' telemetry, plus the peers' shared states when other processes fly them)."""
         if self.neighbors_from_sensing:
             assert self.sensed is not None
-            off, valid = self.sensed.neighbor_offsets([v.index for v in vs], now)
-            return interaction_from_offsets(off, valid, p.repulsion_kind, p.sigma, p.r_v_m)
+            off, valid = self.sensed.neighbor_offsets(idx.tolist(), now)
+            full = np.zeros((self.n, *off.shape[1:]))
+            fvalid = np.zeros((self.n, *valid.shape[1:]), dtype=bool)
+            full[idx], fvalid[idx] = off, valid
+            return Neighbours(offsets_m=full[..., : self.d], valid=fvalid)
         if self.peers is None:
-            return interaction_term(x, p.repulsion_kind, p.sigma, p.r_v_m)
-        others = self.peers.positions(max(0.3 / self.speed, 0.25), _AIRBORNE)[:, : self.d]
-        if others.shape[0] == 0:
-            return interaction_term(x, p.repulsion_kind, p.sigma, p.r_v_m)
-        return interaction_term(np.vstack([x, others]), p.repulsion_kind, p.sigma, p.r_v_m)[: x.shape[0]]
-
-    def _z_all(self, pT: np.ndarray) -> np.ndarray:
-        z = np.zeros((self.n, self.d))
-        for v in self.vehicles:
-            m = v.measured_enu(max_age_s=math.inf)
-            if m is not None:
-                z[v.index] = m[0][: self.d] - pT
-        return z
+            return None
+        return Neighbours(others_pos_m=self.peers.positions(max(0.3 / self.speed, 0.25), _AIRBORNE)[:, : self.d])
 
     def _send_all(self, vs: list[VehicleMission], vel_enu: np.ndarray, acc_enu: np.ndarray) -> None:
         """One tick's setpoints: mapped to each vehicle's NED frame in one operation, then sent
@@ -903,17 +852,6 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
     if code == 0:
         code = 0 if summary["success"] else 1
     return code, summary
-
-
-def _drop_inward(acc: np.ndarray, z: np.ndarray, P: np.ndarray, guard: np.ndarray) -> np.ndarray:
-    """Where the closing-speed guard acts, remove the inward-normal part of the feed-forward, so the
-    vehicle is never pushed toward the target by an attraction the guard has cancelled."""
-    if not np.any(guard):
-        return acc
-    n = z @ P.T
-    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    inward = np.minimum(np.einsum("ij,ij->i", acc, n), 0.0)
-    return acc - np.where(guard, inward, 0.0)[:, None] * n
 
 
 _AIRBORNE = frozenset({str(Phase.CAPTURE)})
