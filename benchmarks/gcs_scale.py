@@ -379,15 +379,17 @@ class Law:
 
     def velocities_ned(self, pos_enu: np.ndarray, vel_enu: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(velocity NED (n, 3) with a z hold, acceleration NED (n, 3)) from mission-ENU states."""
-        from swarmgcs.capture import capture_control, interaction_term
-        from swarmgcs.capture.reference import feedback_setpoint
+        from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
 
         p = self.params
+        ctl = Controller(ControllerConfig(params=p, feedback_tau_s=0.3, max_speed_m_s=5.0, max_accel_m_s2=4.0))
         x, v = pos_enu[:, :2], vel_enu[:, :2]
         zero = np.zeros(2)
-        h = interaction_term(x, p.repulsion_kind, p.sigma, p.r_v_m)
-        u = capture_control(x, v, self.target[:2], zero, zero, p, h=h)
-        vcmd, acc, _ = feedback_setpoint(v, u, p.mass_kg, 0.3, 5.0, 4.0)
+        sp, _, _ = ctl.step(
+            ctl.initial_state(x.shape, np.random.default_rng(0)), Measured(x, v),
+            TargetEstimate(self.target[:2], zero, zero), None, 0.02,
+        )  # fmt: skip
+        vcmd, acc = sp.vel_m_s, sp.acc_m_s2
         vz_up = np.clip(1.0 * (ALT_M - pos_enu[:, 2]), -1.0, 1.0)
         vel_ned = np.column_stack([vcmd[:, 1], vcmd[:, 0], -vz_up])
         acc_ned = np.column_stack([acc[:, 1], acc[:, 0], np.zeros(len(acc))])

@@ -1,6 +1,7 @@
-"""Agent-steps per second of the vectorised capture law + double-integrator step, n = 10, 100, 1000,
-against a plain per-agent Python loop (same law, one agent and its neighbours at a time) measured
-in the same run.
+"""Agent-steps per second of the offline simulator's step — the ground station's controller
+(swarmgcs.capture.controller) plus the point-mass vehicle tracking its setpoints (swarmgcs.sim) —
+for n = 10, 100, 1000, against a plain per-agent Python loop of the law alone (one agent and its
+neighbours at a time; less work than the controller) measured in the same run.
 
     python benchmarks/sim_speed.py            # prints a table; last line is one JSON object
 """
@@ -12,7 +13,9 @@ import time
 
 import numpy as np
 
-from swarmgcs.capture import CaptureParams, capture_control
+from swarmgcs.capture import CaptureParams
+from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
+from swarmgcs.sim import track_setpoints
 
 P = np.diag([1 / 16, 1 / 9, 1 / 4])
 PARAMS = CaptureParams(P=P, alpha=11.57, beta=1.0, gamma=10.0, r_v_m=2.0)
@@ -28,13 +31,15 @@ def setup(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 def vectorised(n: int, min_time_s: float = 1.0) -> float:
     x, v = setup(n)
-    zero = np.zeros((n, 3))
-    tgt = np.zeros(3)
+    zero = np.zeros(3)
+    tgt = TargetEstimate(zero, zero, zero)
+    ctl = Controller(ControllerConfig(params=PARAMS))
+    state = ctl.initial_state(x.shape, np.random.default_rng(0))
     steps = 0
     t0 = time.perf_counter()
     while time.perf_counter() - t0 < min_time_s:
-        u = capture_control(x, v, tgt, zero, zero, PARAMS)
-        v = v + u * DT
+        sp, _, state = ctl.step(state, Measured(x, v), tgt, None, DT)
+        v = v + track_setpoints(v, sp.vel_m_s, sp.acc_m_s2) * DT
         x = x + v * DT
         steps += 1
     return steps * n / (time.perf_counter() - t0)

@@ -100,8 +100,6 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if mission.sim.model == "quadrotor":
         from swarmgcs.sim import run_mission_quadrotor
 
-        errors = "none"  # the quadrotor batch runner flies on the target's true state
-
         run_one: Callable[[list[int]], list[Any]] = lambda chunk: [  # noqa: E731
             run_mission_quadrotor(mission, seed=s, errors=errors) for s in chunk
         ]

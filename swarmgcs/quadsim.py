@@ -1,10 +1,10 @@
 """Batch runner: the paper's capture law (eq. 4-5) flying N simulated quadrotors directly.
 
 No MAVLink and no sockets: the law is evaluated at the control rate on the vehicles' measured
-(true) state and its output goes straight into ``sitl_stub.fleet.Fleet`` as offboard setpoints;
-the Fleet flies them through the full cascade (eq. 15-21) and rigid-body model (eq. 8-14).
-This is the paper's §IV-A MATLAB experiment (Crazyflie 2.0, static target) with and without the
-PD of eq. 20.
+(true) state by the ground station's controller and its setpoints go straight into
+``sitl_stub.fleet.Fleet`` as offboard setpoints; the Fleet flies them through the full cascade
+(eq. 15-21) and rigid-body model (eq. 8-14). The offline counterpart of a stub flight, and the
+paper's §IV-A MATLAB experiment (Crazyflie 2.0, static target) with and without the PD of eq. 20.
 
 Public API
 ----------
@@ -18,30 +18,23 @@ Phases, in sim time t_s from 0:
    setpoint (x_spawn, y_spawn, z_target). The phase ends when every agent is within
    ``hover_tol_m`` of it and slower than 0.1 m/s (``capture_start_s``); RuntimeError after
    ``hover_timeout_s``.
-2. *Capture* for ``duration_s``: every 1/control_rate_hz the law gives u_i (eq. 4) on the
-   measured positions and velocities, with the target's true velocity and acceleration as the
-   estimates v̂_T, â_T. The reference model of the paper is the double integrator of eq. 1
-   with the law's mass ``params.mass_kg``: a_i = u_i / m is the acceleration feed-forward, and the
-   reference velocity and position are integrated from it, (x_r, v_r) ← (x_r + v_r dt + a dt²/2,
-   v_r + a dt), started at the measured state when the phase begins and kept within
-   ``max_ref_offset_m`` / ``max_ref_vel_offset_m_s`` of the measured state (re-anchoring, so the
-   reference cannot run away when the vehicle saturates). Setpoints sent: position x_r,
-   velocity v_r, acceleration a (all three axes).
+2. *Capture* for ``duration_s``: every 1/control_rate_hz the ground station's controller
+   (swarmgcs.capture.controller: the law of eq. 4-5 in its setpoint mode, the estimate-error
+   process, speed/acceleration limits, the closing-speed guard, the feed-forward trim) is
+   evaluated on the measured positions and velocities with the target's state (``target_fn``);
+   its velocity setpoint and acceleration feed-forward go to the vehicles as PX4 offboard
+   velocity setpoints (all three axes).
 
-   - ``use_pd_eq20=True``: the vehicle tracks (x_r, v_r) with its position P / velocity PID loops
-     plus the feed-forward a, i.e. eq. 20 u_x = k_p (x_r - x) + k_d (v_r - v) + a on the reference
-     (k_p = K_v·K_p, k_d = K_v of the airframe gains);
-   - ``use_pd_eq20=False``: in x and y the acceleration a goes directly to eq. 19 (the paper's
-     u_x = u_x^sw), no position/velocity feedback; the law's own -α P z and -γ (v - v̂_T) terms
-     on the measured state close the loop. The altitude loop (eq. 15) keeps tracking z_r in both
-     cases (eq. 20 has x and y only).
+   - ``use_pd_eq20=True``: the vehicle tracks the velocity with its velocity PID loop plus the
+     feed-forward (PX4's cascade);
+   - ``use_pd_eq20=False``: in x and y the acceleration goes directly to eq. 19 (the paper's
+     u_x = u_x^sw), no velocity feedback; the law's own -α P z and -γ (v - v̂_T) terms on the
+     measured state close the loop.
 
-Metrics (on the true state, at the control rate, over the capture phase): s_i = z_iᵀ P z_i;
-``settle_time_s`` is the time from capture start after which every agent stays in the
-containment region s ≤ c² (last exit + one control period; None when not captured: the fleet
-must end inside and have been inside for ``settle_hold_s``), ``min_s`` the least s over agents and
-time, ``distancing_violations`` the number of entries of an agent into s ≤ 1, ``min_separation_m``
-the least distance between two agents. The time series start at t = 0 (both phases) at the
+Judged by the ground station's monitor (swarmgcs.monitor.BatchMonitor) at the control rate on the
+true state: over the capture phase (``settle_time_s`` from capture start, ``min_s``,
+``distancing_violations``, ``min_separation_m``) and over every airborne sample from take-off
+(``flight_min_s``, ``flight_violations``). The time series start at t = 0 (both phases) at the
 control rate; ``capture_start_s`` marks the switch.
 
 Frames: inputs and outputs are in the mission ENU frame (x east, y north, z up, metres); the
@@ -51,6 +44,7 @@ Fleet flies in NED with the same origin (x_n = y_e, y_n = x_e, z_n = -z_e).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -59,7 +53,11 @@ import numpy.typing as npt
 
 from sitl_stub.airframe import Airframe, load_airframe
 from sitl_stub.fleet import Fleet, FleetEvent, FleetEventKind
-from swarmgcs.capture import CaptureParams, capture_control, ellipsoidal_distance
+from swarmgcs.capture import CaptureParams, ellipsoidal_distance
+from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
+from swarmgcs.monitor import BatchMonitor
+
+TargetFn = Callable[[float], tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]]
 
 __all__ = [
     "QuadCaptureResult",
@@ -104,6 +102,8 @@ class QuadCaptureResult:
     use_pd_eq20: bool
     airframe: str
     hard_landings: int
+    flight_min_s: float = math.inf  # over every airborne sample, take-off included
+    flight_violations: int = 0
     events: list[FleetEvent] = field(default_factory=list, repr=False)
 
     @property
@@ -124,6 +124,8 @@ class QuadCaptureResult:
             "containment_c": self.containment_c,
             "min_separation_m": self.min_separation_m,
             "hard_landings": self.hard_landings,
+            "flight_min_ellipsoidal_distance": self.flight_min_s,
+            "flight_distancing_violations": self.flight_violations,
         }
 
 
@@ -142,8 +144,9 @@ def run_quadrotor_capture(
     hover_tol_m: float = 0.1,
     hover_timeout_s: float = 30.0,
     settle_hold_s: float = 5.0,
-    max_ref_offset_m: float = 1.0,
-    max_ref_vel_offset_m_s: float = 2.0,
+    controller: ControllerConfig | None = None,
+    target_fn: TargetFn | None = None,
+    error_rng: np.random.Generator | None = None,
 ) -> QuadCaptureResult:
     """Fly the capture law on N quadrotors (see the module docstring).
 
@@ -164,8 +167,10 @@ def run_quadrotor_capture(
         hover_timeout_s: RuntimeError if the hover phase takes longer [s].
         settle_hold_s: how long the fleet must have been contained at the end to count as
             captured [s].
-        max_ref_offset_m: bound on |x_r - x| per agent (reference re-anchoring) [m].
-        max_ref_vel_offset_m_s: bound on |v_r - v| per agent [m/s].
+        controller: the controller's configuration (None: :func:`default_controller` of ``params``).
+        target_fn: the target's (pos, vel, acc) ENU at capture time t (None: from
+            ``target_pos_enu_m`` and ``target_vel_enu_m_s``).
+        error_rng: the generator of the controller's error process (None: seed 0).
     """
     af = load_airframe(airframe) if isinstance(airframe, str) else airframe
     spawn = np.atleast_2d(np.asarray(spawn_enu_m, dtype=float))
@@ -177,11 +182,15 @@ def run_quadrotor_capture(
         raise ValueError("control_rate_hz and duration_s must be > 0")
     n = spawn.shape[0]
     xT0 = np.asarray(target_pos_enu_m, dtype=float).reshape(3)
-    vT = np.zeros(3) if target_vel_enu_m_s is None else np.asarray(target_vel_enu_m_s, dtype=float).reshape(3)
-    aT = np.zeros(3)
+    vT0 = np.zeros(3) if target_vel_enu_m_s is None else np.asarray(target_vel_enu_m_s, dtype=float).reshape(3)
+
+    def line(t: float) -> tuple[Array, Array, Array]:
+        return xT0 + vT0 * t, vT0, np.zeros(3)
+
+    tfn = target_fn if target_fn is not None else line
+    ctl = Controller(controller if controller is not None else default_controller(params))
+    state = ctl.initial_state((n, 3), error_rng if error_rng is not None else np.random.default_rng(0))
     P = params.P
-    c2 = params.c**2
-    m_ref = params.mass_kg
     dt = 1.0 / control_rate_hz
 
     start = spawn.copy()
@@ -198,18 +207,23 @@ def run_quadrotor_capture(
     vs: list[Array] = []
     tg: list[Array] = []
     events: list[FleetEvent] = []
+    flight = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=3)  # take-off and capture
+    judge = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=3)  # the capture phase
 
     def record(target: Array) -> None:
         ts.append(fleet.t_s)
-        ps.append(ned_to_enu(fleet.pos_ned_m))
+        pos = ned_to_enu(fleet.pos_ned_m)
+        ps.append(pos)
         vs.append(ned_to_enu(fleet.vel_ned_m_s))
         tg.append(target.copy())
+        airborne = ~fleet.on_ground[None, :]
+        flight.update(fleet.t_s, pos[None], target, airborne)
 
-    # Phase 1: hover to the target's altitude
-    record(xT0)
+    # Phase 1: hover to the target's altitude (the target waits at its capture start position)
+    record(tfn(0.0)[0])
     while True:
         events += fleet.step(dt)
-        record(xT0)
+        record(tfn(0.0)[0])
         err = np.linalg.norm(fleet.pos_ned_m - hover_ned, axis=1)
         speed = np.linalg.norm(fleet.vel_ned_m_s, axis=1)
         if np.all(err <= hover_tol_m) and np.all(speed <= 0.1) and not fleet.on_ground.any():
@@ -217,52 +231,32 @@ def run_quadrotor_capture(
         if fleet.t_s > hover_timeout_s:
             raise RuntimeError(f"hover phase did not converge in {hover_timeout_s} s (max error {err.max():.3f} m)")
     t0 = fleet.t_s
-    k0 = len(ts) - 1
+    judge.update(0.0, ps[-1][None], tg[-1])
 
-    # Phase 2: capture
-    x_r = ned_to_enu(fleet.pos_ned_m)
-    v_r = ned_to_enu(fleet.vel_ned_m_s)
+    # Phase 2: capture, the ground station's controller on the measured state; the vehicles track
+    # its velocity setpoints with its acceleration feed-forward (PX4 offboard velocity control)
     steps = round(duration_s * control_rate_hz)
     for _ in range(steps):
         tc = fleet.t_s - t0
-        xT = xT0 + vT * tc
+        pT, vT, aT = tfn(tc)
         x = ned_to_enu(fleet.pos_ned_m)
         v = ned_to_enu(fleet.vel_ned_m_s)
-        u = capture_control(x, v, xT, np.broadcast_to(vT, (n, 3)), np.broadcast_to(aT, (n, 3)), params)
-        a = u / m_ref
-        # reference model (double integrator), re-anchored to the measured state
-        x_r = x_r + v_r * dt + 0.5 * a * dt * dt
-        v_r = v_r + a * dt
-        x_r = x + _clip_norm(x_r - x, max_ref_offset_m)
-        v_r = v + _clip_norm(v_r - v, max_ref_vel_offset_m_s)
+        sp, _, state = ctl.step(state, Measured(x, v), TargetEstimate(pT, vT, aT), None, dt)
         fleet.set_setpoints(
-            pos_ned_m=enu_to_ned(x_r), vel_ned_m_s=enu_to_ned(v_r), acc_ned_m_s2=enu_to_ned(a), yaw_rad=np.zeros(n)
+            vel_ned_m_s=enu_to_ned(sp.vel_m_s), acc_ned_m_s2=enu_to_ned(sp.acc_m_s2), yaw_rad=np.zeros(n)
         )
         events += fleet.step(dt)
-        record(xT0 + vT * (fleet.t_s - t0))
+        tgt = tfn(fleet.t_s - t0)[0]
+        record(tgt)
+        judge.update(fleet.t_s - t0, ps[-1][None], tgt)
 
     t = np.asarray(ts)
     pos = np.asarray(ps)
     vel = np.asarray(vs)
     targ = np.asarray(tg)
     s = ellipsoidal_distance(pos - targ[:, None, :], P)
-    cap_s = s[k0:]
-    cap_t = t[k0:] - t0
-    inside = cap_s <= 1.0
-    entries = int(inside[0].sum() + (inside[1:] & ~inside[:-1]).sum())
-    outside_any = (cap_s > c2).any(axis=1)
-    if outside_any.any():
-        last_out = int(np.flatnonzero(outside_any)[-1])
-        settle: float | None = float(cap_t[last_out] + dt) if last_out + 1 < len(cap_t) else None
-    else:
-        settle = 0.0
-    captured = settle is not None and settle <= duration_s - settle_hold_s + 1e-9
-    if n > 1:
-        iu = np.triu_indices(n, 1)
-        sep = np.linalg.norm(pos[k0:, iu[0], :] - pos[k0:, iu[1], :], axis=-1)
-        min_sep = float(sep.min())
-    else:
-        min_sep = math.inf
+    settle = float(judge.settle_time_s[0])
+    captured = bool(judge.captured[0])
     return QuadCaptureResult(
         t_s=t,
         pos_enu_m=pos,
@@ -270,23 +264,25 @@ def run_quadrotor_capture(
         s=s,
         target_enu_m=targ,
         capture_start_s=t0,
-        captured=bool(captured),
+        captured=captured,
         settle_time_s=settle if captured else None,
-        min_s=float(cap_s.min()),
-        distancing_violations=entries,
-        min_separation_m=min_sep,
-        final_s=[float(q) for q in cap_s[-1]],
+        min_s=float(judge.min_s[0]),
+        distancing_violations=int(judge.violations[0]),
+        min_separation_m=float(judge.min_separation_m[0]),
+        final_s=[float(q) for q in s[-1]],
         containment_c=params.c,
         use_pd_eq20=use_pd_eq20,
         airframe=af.name,
         hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in events),
+        flight_min_s=float(flight.min_s[0]),
+        flight_violations=int(flight.violations[0]),
         events=events,
     )
 
 
-def _clip_norm(d: Array, limit: float) -> Array:
-    nrm = np.linalg.norm(d, axis=-1, keepdims=True)
-    return d * np.minimum(1.0, limit / np.maximum(nrm, 1e-12))
+def default_controller(params: CaptureParams) -> ControllerConfig:
+    """The ground station's defaults (swarmgcs.config.Control, Capture) around ``params``."""
+    return ControllerConfig(params=params)
 
 
 # --------------------------------------------------------------------------------------------
@@ -312,19 +308,27 @@ def double_integrator_settle_s(
     start_enu_m: Array, target_pos_enu_m: Array, params: CaptureParams, duration_s: float, dt_s: float = 0.005
 ) -> float | None:
     """Settle time of the paper's reference model alone (eq. 1 + eq. 4, semi-implicit Euler) from
-    rest at ``start_enu_m``: the baseline the quadrotor runs are compared with."""
+    rest at ``start_enu_m``: the baseline the quadrotor runs are compared with. It is the
+    controller's reference mode with a vehicle that is exactly where its reference is (no limits,
+    no guard, no re-anchoring), judged by the same monitor."""
+    cfg = ControllerConfig(
+        params=params, setpoint_mode="reference", max_speed_m_s=1e6, max_accel_m_s2=1e9, reanchor_gain=0.0,
+        closing_rate_s=0.0,
+    )  # fmt: skip
+    ctl = Controller(cfg)
     x = np.asarray(start_enu_m, dtype=float).copy()
     v = np.zeros_like(x)
-    zero = np.zeros_like(x)
-    last_out = -1.0
+    state = ctl.initial_state(x.shape, np.random.default_rng(0))
+    zero = np.zeros(x.shape[-1])
+    mon = BatchMonitor(params.P, params.c, 0.0, runs=1, agents=x.shape[0], dim=x.shape[-1])
+    tgt = np.asarray(target_pos_enu_m, dtype=float)
     steps = round(duration_s / dt_s)
     for k in range(steps):
-        if (ellipsoidal_distance(x - target_pos_enu_m, params.P) > params.c**2).any():
-            last_out = k * dt_s
-        u = capture_control(x, v, target_pos_enu_m, zero, zero, params)
-        v = v + u / params.mass_kg * dt_s
-        x = x + v * dt_s
-    return None if last_out >= duration_s - dt_s else last_out + dt_s
+        mon.update(k * dt_s, x[None], tgt)
+        _, _, state = ctl.step(state, Measured(x, v), TargetEstimate(tgt, zero, zero), None, dt_s)
+        x, v = state.ref_pos_m, state.ref_vel_m_s
+    st = float(mon.settle_time_s[0])
+    return None if not np.isfinite(st) or st >= duration_s - 2 * dt_s else st
 
 
 def _plot(res: QuadCaptureResult, path: str, title: str) -> None:

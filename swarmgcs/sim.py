@@ -1,7 +1,10 @@
-"""Offline batch simulation of the double-integrator swarm (the paper's reference model, ref. [1]).
+"""Offline batch simulation: the ground station's controller flying point-mass vehicles.
 
 No MAVLink, no sockets: R independent runs (seeds) × N agents × d dimensions integrated together
-with numpy (semi-implicit Euler at ``sim.dt_s``). Every agent gets its own estimate of the target
+with numpy (semi-implicit Euler at ``sim.dt_s``). The controller is the live one
+(swarmgcs.capture.controller: setpoint mode, limits, closing-speed guard, feed-forward trim) at
+``control.rate_hz``; the vehicles are double integrators that track its velocity setpoints with
+its acceleration feed-forward the way PX4's velocity loop does. Every agent gets its own estimate of the target
 velocity and acceleration with errors bounded by capture.b_v and b_a:
 
 - ``none``: exact estimates;
@@ -11,7 +14,7 @@ velocity and acceleration with errors bounded by capture.b_v and b_a:
   step along the ellipsoid's normal so that the resulting force γ·e_v + m·e_a pushes each agent
   toward the target (against distancing) or away from it (against containment).
 
-The summary keys follow DESIGN §10 and are computed from the simulated (true) states.
+The summary keys are the ground station's (swarmgcs.monitor) and are computed from the simulated (true) states.
 """
 
 from __future__ import annotations
@@ -21,15 +24,11 @@ from typing import Any
 
 import numpy as np
 
-from swarmgcs.capture import (
-    CaptureParams,
-    capture_control,
-    closing_speed_guard,
-    ellipsoidal_distance,
-    target_state,
-)
-from swarmgcs.capture.errors import BoundedErrors
+from swarmgcs.capture import target_state
+from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
+from swarmgcs.capture.reference import limit_norm
 from swarmgcs.config import Mission, spawn_positions_enu_m
+from swarmgcs.monitor import BatchMonitor
 
 __all__ = ["SimResult", "run_batch", "run_mission_quadrotor", "summarize_runs"]
 
@@ -38,7 +37,7 @@ ErrorMode = str
 
 @dataclass
 class SimResult:
-    """One run's outcome (DESIGN §10 keys) and, optionally, decimated time series."""
+    """One run's outcome (the ground station's summary keys) and, optionally, decimated time series."""
 
     seed: int
     captured: bool
@@ -71,6 +70,21 @@ class SimResult:
         }
 
 
+VEL_P_ACC_PER_S = 1.8
+"""PX4's horizontal velocity gain (MPC_XY_VEL_P_ACC): how the point-mass vehicle tracks the
+velocity setpoint, a = a_ff + K_v (v_sp − v)."""
+ACC_MAX_M_S2 = 9.81
+"""The acceleration a PX4 multicopter can produce horizontally at its 45° tilt limit (g·tan 45°)."""
+
+
+def track_setpoints(
+    vel_m_s: np.ndarray, vel_sp_m_s: np.ndarray, acc_ff_m_s2: np.ndarray, acc_max_m_s2: float = ACC_MAX_M_S2
+) -> np.ndarray:
+    """The point-mass vehicle's acceleration: PX4's velocity loop on the setpoint plus its feed-forward."""
+    acc, _ = limit_norm(acc_ff_m_s2 + VEL_P_ACC_PER_S * (vel_sp_m_s - vel_m_s), acc_max_m_s2)
+    return acc
+
+
 def run_batch(
     mission: Mission,
     seeds: list[int],
@@ -81,107 +95,77 @@ def run_batch(
     """Simulate len(seeds) runs of the mission together; one SimResult per seed.
 
     Each seed draws its own initial positions (when the fleet box is random) and its own
-    estimation errors.
+    estimation errors. The controller (swarmgcs.capture.controller, the ground station's) runs at
+    ``control.rate_hz`` on the true state; between its steps the point-mass vehicles track its
+    setpoints as PX4 does (:func:`track_setpoints`), integrated at ``sim.dt_s``. Judged by the
+    ground station's monitor (swarmgcs.monitor.BatchMonitor) every control period.
     """
     cap = mission.capture
-    params = CaptureParams.from_config(cap)
-    d = cap.dim
-    P = params.P
-    m = params.mass_kg
     err_mode = errors or mission.estimation.errors
+    ctl = Controller(ControllerConfig.from_mission(mission, errors=err_mode))
+    P = ctl.config.params.P
+    d = cap.dim
     R = len(seeds)
     N = mission.fleet.count
     dt = mission.sim.dt_s
-    steps = round(mission.sim.duration_s / dt)
+    period = 1.0 / mission.control.rate_hz
+    sub = max(1, round(period / dt))
+    h = period / sub
+    n_ctl = round(mission.sim.duration_s / period)
     rngs = [np.random.default_rng(s) for s in seeds]
 
     x = np.empty((R, N, d))
     for r, rng in enumerate(rngs):
         x[r] = spawn_positions_enu_m(mission, rng)[:, :d]
     v = np.zeros((R, N, d))
-    errs = BoundedErrors(
-        (R, N, d), cap.b_v, cap.b_a, err_mode, mission.estimation.error_tau_s, np.random.default_rng([*seeds, 7919])
-    )
-
-    c2 = params.c**2
-    min_s = np.full(R, np.inf)
-    violations = np.zeros(R, dtype=int)
-    inside_prev = np.zeros((R, N), dtype=bool)
-    last_out_t = np.full(R, 0.0)  # last time any agent was outside containment
-    ever_out = np.zeros(R, dtype=bool)
-    min_sep = np.full(R, np.inf)
-    iu = np.triu_indices(N, 1)
-    dec = max(1, round(1.0 / (series_rate_hz * dt)))
+    state = ctl.initial_state((R, N, d), np.random.default_rng([*seeds, 7919]))
+    hold = mission.sim.settle_hold_s
+    mon = BatchMonitor(P, cap.c, hold, runs=R, agents=N, dim=d)
+    dec = max(1, round(1.0 / (series_rate_hz * period)))
     ts: list[float] = []
     ss: list[np.ndarray] = []
     ps: list[np.ndarray] = []
     tgs: list[np.ndarray] = []
-    s_hist_after: list[np.ndarray] = []
-    hold = mission.sim.settle_hold_s
-    t_end = steps * dt
-
-    def metrics(t: float, xT: np.ndarray) -> np.ndarray:
-        nonlocal inside_prev
-        z = x - xT
-        s = ellipsoidal_distance(z, P)
-        np.minimum(min_s, s.min(axis=1), out=min_s)
-        inside = s <= 1.0
-        violations[:] += (inside & ~inside_prev).sum(axis=1)
-        inside_prev = inside
-        out = (s > c2).any(axis=1)
-        last_out_t[out] = t
-        ever_out[out] = True
-        if N > 1:
-            diff = x[:, iu[0], :] - x[:, iu[1], :]
-            np.minimum(min_sep, np.linalg.norm(diff, axis=-1).min(axis=1), out=min_sep)
-        return s
-
-    guard_steps = np.zeros(R, dtype=int)
-    for k in range(steps + 1):
-        t = k * dt
+    t_end = n_ctl * period
+    settled_max = np.full(R, -np.inf)
+    guard_ticks = np.zeros(R, dtype=int)
+    s = np.zeros((R, N))
+    for k in range(n_ctl + 1):
+        t = k * period
         pT, vT, aT = (arr[:d] for arr in target_state(mission.target, t))
-        s = metrics(t, pT)
-        if t >= t_end - hold:
-            s_hist_after.append(s.max(axis=1))
+        s = mon.update(t, x, pT).s
+        if t >= t_end - hold - 1e-9:
+            settled_max = np.maximum(settled_max, s.max(axis=1))
         if keep_series and k % dec == 0:
             ts.append(t)
             ss.append(s.copy())
             ps.append(x.copy())
             tgs.append(pT.copy())
-        if k == steps:
+        if k == n_ctl:
             break
-        ev, ea = errs.step(dt, x - pT, P)
-        u = capture_control(x, v, pT, vT + ev, aT + ea, params)
-        v = v + (u / m) * dt
-        sp = np.linalg.norm(v, axis=-1, keepdims=True)
-        vmax = mission.sim.speed_max_m_s
-        v = np.where(sp > vmax, v * (vmax / np.maximum(sp, 1e-300)), v)
-        v_hat_T = vT + ev
-        w_lim, active = closing_speed_guard(x - pT, v - v_hat_T, P, cap.closing_rate_s, cap.closing_margin_m, cap.b_v)
-        v = v_hat_T + w_lim
-        guard_steps += active.sum(axis=1)
-        x = x + v * dt
+        sp, flags, state = ctl.step(state, Measured(x, v), TargetEstimate(pT, vT, aT), None, period)
+        guard_ticks += flags.guard.sum(axis=1)
+        for _ in range(sub):
+            v = v + track_setpoints(v, sp.vel_m_s, sp.acc_m_s2) * h
+            x = x + v * h
 
-    final_s = s
-    settled_max = np.max(np.vstack(s_hist_after), axis=0) if s_hist_after else np.full(R, np.nan)
+    settle = mon.settle_time_s
+    captured = mon.captured
     results = []
     for r, seed in enumerate(seeds):
-        contained_end = bool((final_s[r] <= c2).all())
-        settle = float(last_out_t[r] + dt) if ever_out[r] else 0.0
-        captured = contained_end and settle <= t_end - hold
         results.append(
             SimResult(
                 seed=seed,
-                captured=captured,
-                settle_time_s=round(settle, 3) if captured else None,
-                min_ellipsoidal_distance=float(min_s[r]),
-                final_ellipsoidal_distance=[float(v_) for v_ in final_s[r]],
-                max_final_ellipsoidal_distance=float(final_s[r].max()),
-                distancing_violations=int(violations[r]),
-                containment_c=params.c,
-                min_separation_m=float(min_sep[r]) if N > 1 else float("inf"),
+                captured=bool(captured[r]),
+                settle_time_s=round(float(settle[r]), 3) if captured[r] else None,
+                min_ellipsoidal_distance=float(mon.min_s[r]),
+                final_ellipsoidal_distance=[float(v_) for v_ in s[r]],
+                max_final_ellipsoidal_distance=float(s[r].max()),
+                distancing_violations=int(mon.violations[r]),
+                containment_c=cap.c,
+                min_separation_m=float(mon.min_separation_m[r]),
                 max_settled_s=float(settled_max[r]),
-                guard_active_s=float(guard_steps[r] * dt),
+                guard_active_s=float(guard_ticks[r] * period),
                 t_s=np.asarray(ts),
                 s=np.asarray([q[r] for q in ss]) if ss else np.zeros((0, N)),
                 pos_enu_m=np.asarray([q[r] for q in ps]) if ps else np.zeros((0, N, d)),
@@ -219,28 +203,34 @@ def summarize_runs(mission: Mission, results: list[SimResult], errors: str) -> d
 
 
 def run_mission_quadrotor(mission: Mission, seed: int, errors: str | None = None) -> SimResult:
-    """``[sim] model = "quadrotor"``: the law flies sitl_stub's quadrotor model (swarmgcs.quadsim).
-
-    The batch runner uses the target's true velocity and acceleration (static or constant-velocity
-    targets); estimate errors are not injected there, so ``errors`` is recorded only.
-    """
+    """``[sim] model = "quadrotor"``: the ground station's controller flies sitl_stub's quadrotor
+    model (swarmgcs.quadsim) at ``control.rate_hz``, any target kind, with the estimate errors of
+    ``errors`` (default ``estimation.errors``)."""
     from swarmgcs.quadsim import run_quadrotor_capture
 
-    if mission.target.kind not in ("static", "line"):
-        raise ValueError(f"the quadrotor batch runner supports static and line targets, not {mission.target.kind!r}")
-    params = CaptureParams.from_config(mission.capture)
+    cfg = ControllerConfig.from_mission(mission, errors=errors or mission.estimation.errors)
+    if cfg.params.dim != 3:
+        raise ValueError("the quadrotor runner needs the 3-D law (capture.P 3x3)")
     spawn = spawn_positions_enu_m(mission, np.random.default_rng(seed))
-    tgt0, vT, _ = target_state(mission.target, 0.0)
+
+    def target(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return target_state(mission.target, t)
+
     res = run_quadrotor_capture(
         spawn,
-        tgt0,
-        params,
+        target(0.0)[0],
+        cfg.params,
         airframe=mission.sim.airframe,
         use_pd_eq20=mission.sim.pd_eq20,
         duration_s=mission.sim.duration_s,
-        target_vel_enu_m_s=vT,
+        control_rate_hz=mission.control.rate_hz,
         settle_hold_s=mission.sim.settle_hold_s,
+        controller=cfg,
+        target_fn=target,
+        error_rng=np.random.default_rng([seed, 7919]),
     )
+    k0 = int(np.searchsorted(res.t_s, res.capture_start_s))
+    tail = res.s[k0:][-max(1, round(mission.sim.settle_hold_s * mission.control.rate_hz)) :]
     return SimResult(
         seed=seed,
         captured=res.captured,
@@ -249,7 +239,7 @@ def run_mission_quadrotor(mission: Mission, seed: int, errors: str | None = None
         final_ellipsoidal_distance=list(res.final_s),
         max_final_ellipsoidal_distance=max(res.final_s),
         distancing_violations=res.distancing_violations,
-        containment_c=params.c,
+        containment_c=cfg.params.c,
         min_separation_m=res.min_separation_m,
-        max_settled_s=float(np.max(res.s[-max(1, len(res.s) // 4) :])) if len(res.s) else None,
+        max_settled_s=float(np.max(tail)) if len(tail) else None,
     )

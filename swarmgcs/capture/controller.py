@@ -88,12 +88,11 @@ class ControllerConfig:
 
     @classmethod
     def from_mission(cls, mission: Mission, errors: str | None = None) -> ControllerConfig:
-        """The mission's controller. ``errors`` overrides ``estimation.errors``; with
-        ``estimation.source = "sensing"`` no errors are injected (the estimate has its own)."""
+        """The mission's controller. ``errors`` (the offline simulator's) overrides
+        ``estimation.errors``; otherwise with ``estimation.source = "sensing"`` no errors are
+        injected (the estimate has its own)."""
         cap, ctl, est = mission.capture, mission.control, mission.estimation
-        mode = errors if errors is not None else est.errors
-        if est.source == "sensing":
-            mode = "none"
+        mode = errors if errors is not None else ("none" if est.source == "sensing" else est.errors)
         return cls(
             params=CaptureParams.from_config(cap),
             setpoint_mode=ctl.setpoint_mode,
