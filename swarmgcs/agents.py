@@ -69,8 +69,16 @@ def merge_summaries(name: str, parts: dict[int, dict[str, Any] | None], codes: d
         "estimation": {f"uav{i}": p.get("estimation") for i, p in sorted(parts.items()) if p is not None},
         "agent_run_dirs": {f"uav{i}": p.get("run_dir") for i, p in sorted(parts.items()) if p is not None},
     }
+    flights = [p["flight"] for p in ok if isinstance(p.get("flight"), dict)]
+    fmin = [f["min_ellipsoidal_distance"] for f in flights if f.get("min_ellipsoidal_distance") is not None]
+    out["flight"] = {  # each agent judged its own vehicle from take-off to disarm
+        "judged_on": sorted({str(f.get("judged_on")) for f in flights}),
+        "min_ellipsoidal_distance": min(fmin) if fmin else None,
+        "distancing_violations": int(sum(int(f.get("distancing_violations") or 0) for f in flights)),
+    }
     out["success"] = bool(
-        out["captured"] and out["distancing_violations"] == 0 and not missing and all(c == 0 for c in codes.values())
+        out["captured"] and out["distancing_violations"] == 0 and out["flight"]["distancing_violations"] == 0
+        and len(flights) == len(ok) and not missing and all(c == 0 for c in codes.values())
     )
     return out
 

@@ -255,8 +255,9 @@ class Control(_Strict):
     reanchor_gain: NonNegF = 0.5
     altitude_m: Fin | None = None
     takeoff_alt_m: PosF = 2.5
-    duration_s: PosF = 60.0
+    duration_s: PosF = 60.0  # the capture phase lasts this long (sim s)
     settle_hold_s: NonNegF = 5.0
+    end_on_capture: bool = False  # end the capture phase early, once captured and held for settle_hold_s
     end_action: Literal["hold", "land"] = "land"
     ready_timeout_s: PosF = 60.0
     # PX4 sends HEARTBEAT at 1 Hz: 3 s (MAVSDK's heartbeat timeout, PX4_FACTS §4) lets one heartbeat

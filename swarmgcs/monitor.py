@@ -196,6 +196,14 @@ class CaptureMonitor:
         return self.batch.c
 
     @property
+    def settle_hold_s(self) -> float:
+        return self.batch.settle_hold_s
+
+    @property
+    def separation_limit_m(self) -> float:
+        return self.batch.separation_limit_m
+
+    @property
     def min_s(self) -> float:
         return float(self.batch.min_s[0])
 

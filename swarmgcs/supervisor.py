@@ -126,6 +126,9 @@ class Supervisor:
         hold = self.settle_hold_s
         self.mon_est = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
         self.mon_truth = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
+        # distancing from take-off to disarm: every sample of every armed vehicle, whatever its phase
+        self.mon_flight = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
+        self._flight_on_truth = False
         self.flightlog: FlightLog | None = None
         self.telemetry: Telemetry | None = None
         self.missions_done = asyncio.Event()
@@ -412,6 +415,7 @@ class Supervisor:
                         ):
                             if ev.kind in ("distancing_violation", "separation"):
                                 self._event(ev.kind, ev.vehicle, dict(ev.detail))
+            self._judge_flight()
             ids_capturing = {v.index for v in capturing}
             for v in self.vehicles:
                 if v.index not in ids_capturing and not frozen:
@@ -423,12 +427,49 @@ class Supervisor:
                 judge = self.mon_truth if self.truth is not None and self.mon_truth.last_s else self.mon_est
                 in_phase = any(v.phase is Phase.CAPTURE for v in self.vehicles)
                 self._own_captured = bool(judge.captured and elapsed >= hold)
-                if elapsed >= duration or (self._own_captured and self._peers_captured()) or not in_phase:
+                early = self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
+                if elapsed >= duration or early or not in_phase:
                     self._event("capture_over", -1, {"elapsed_s": round(elapsed, 2), "captured": judge.captured})
                     self.ctx.capture_over.set()
             if all(v.phase in TERMINAL for v in self.vehicles):
                 self.ctx.capture_over.set()
                 return
+
+    def _judge_flight(self) -> None:
+        """The whole-flight judge: distancing (and separation) of every armed vehicle, from
+        take-off to disarm, on truth when the simulator publishes it, else on telemetry."""
+        now = self.sim_now()
+        ids: list[int] = []
+        pos: list[np.ndarray] = []
+        truth = self.truth
+        if truth is not None and truth.target.value is not None:
+            for v in self.vehicles:
+                tv = truth.vehicles[v.index].value
+                if tv is not None and tv.armed:
+                    ids.append(v.index)
+                    pos.append(np.asarray(tv.pos_enu_m))
+            target = np.asarray(truth.target.value.pos_enu_m)
+            self._flight_on_truth = True
+        else:
+            tgt = self.target_now()
+            if tgt is None:
+                return
+            target = tgt[0]
+            for v in self.vehicles:
+                m = v.measured_enu(max_age_s=max(0.5 / self.speed, 0.25))
+                if m is not None and v.link is not None and v.link.state.armed:
+                    ids.append(v.index)
+                    pos.append(m[0])
+        armed = set(ids)
+        for v in self.vehicles:
+            if v.index not in armed:
+                self.mon_flight.forget(v.index)
+        if not ids:
+            return
+        by_id = {v.index: v for v in self.vehicles}
+        for ev in self.mon_flight.update(now, ids, np.array(pos), target):
+            if ev.kind in ("distancing_violation", "separation"):
+                self._event(f"flight_{ev.kind}", ev.vehicle, {**ev.detail, "phase": str(by_id[ev.vehicle].phase)})
 
     # ---------------------------------------------------------------------------- peers, sensing
     def _peer_silent(self, j: int) -> bool:
@@ -703,7 +744,19 @@ class Supervisor:
             "speed": self.speed,
             "run_dir": str(self.run_dir),
         }
-        out["success"] = bool(out["captured"] and out["distancing_violations"] == 0 and not lost and not failed)
+        fm = self.mon_flight
+        out["capture_phase"] = {k: out[k] for k in ("min_ellipsoidal_distance", "distancing_violations",
+                                                    "min_separation_m", "samples")}  # fmt: skip
+        out["flight"] = {
+            "judged_on": "truth" if self._flight_on_truth else "telemetry",
+            "min_ellipsoidal_distance": fm.min_s if math.isfinite(fm.min_s) else None,
+            "distancing_violations": fm.violations,
+            "min_separation_m": fm.min_separation_m if math.isfinite(fm.min_separation_m) else None,
+            "samples": fm.samples,
+        }
+        out["success"] = bool(
+            out["captured"] and out["distancing_violations"] == 0 and fm.violations == 0 and not lost and not failed
+        )
         return out
 
 

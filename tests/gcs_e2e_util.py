@@ -86,6 +86,9 @@ def write_mission(path: Path, base: dict[str, Any], **tables: Any) -> Path:
             data[name] = table  # a list of inline tables
         else:
             data[name] = {**data.get(name, {}), **table}
+    # the e2e flights end once captured and held (control.duration_s is the whole capture phase
+    # otherwise), unless a test says otherwise
+    data.setdefault("control", {}).setdefault("end_on_capture", True)
     path.write_text(dump_toml(data))
     return path
 

@@ -68,8 +68,11 @@ def test_agents_connected_only_through_a_hub_hear_each_others_state() -> None:
             pb.close()
 
 
-def _part(i: int, *, captured: bool = True, violations: int = 0, settle: float | None = 20.0) -> dict[str, object]:
+def _part(i: int, *, captured: bool = True, violations: int = 0, settle: float | None = 20.0,
+          flight_violations: int = 0) -> dict[str, object]:
     return {
+        "flight": {"judged_on": "truth", "min_ellipsoidal_distance": 1.1 + i,
+                   "distancing_violations": violations + flight_violations},
         "judged_on": "truth", "captured": captured, "settle_time_s": settle, "distancing_violations": violations,
         "min_ellipsoidal_distance": 1.2 + i, "final_ellipsoidal_distance": {f"uav{i}": 1.5},
         "vehicles_lost": 0, "vehicles_failed": 0, "vehicles": {f"uav{i}": {"final_phase": "DONE"}},
@@ -90,3 +93,8 @@ def test_merge_summaries_is_the_fleet_verdict() -> None:
     assert gone["vehicles_lost"] == 1
     failed = merge_summaries("m", {0: _part(0), 1: _part(1)}, {0: 0, 1: 1})
     assert not failed["success"]
+    # distancing is judged over the whole flight too: a violation while landing is no success
+    landing = merge_summaries("m", {0: _part(0), 1: _part(1, flight_violations=1)}, {0: 0, 1: 0})
+    assert not landing["success"] and landing["distancing_violations"] == 0
+    assert landing["flight"]["distancing_violations"] == 1 and landing["flight"]["min_ellipsoidal_distance"] == 1.1
+    assert ok["flight"] == {"judged_on": ["truth"], "min_ellipsoidal_distance": 1.1, "distancing_violations": 0}
