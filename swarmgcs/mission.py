@@ -1,6 +1,6 @@
 """One vehicle's mission: the state machine of DESIGN §9.
 
-WAIT_LINK → PREFLIGHT → ARM → TAKEOFF → PRESTREAM → OFFBOARD → CAPTURE → END → DONE, with LOST
+WAIT_LINK → PREFLIGHT → ARM → TAKEOFF → PRESTREAM → OFFBOARD → CAPTURE → EGRESS → END → DONE, with LOST
 (heartbeat older than control.link_timeout_s), FAILSAFE (PX4 left OFFBOARD by itself) and FAILED
 (a command was refused or a wait ran out). A vehicle that is already armed and in the air when the
 ground station starts is re-attached: it skips ARM and TAKEOFF.
@@ -8,6 +8,12 @@ ground station starts is re-attached: it skips ARM and TAKEOFF.
 Every wait has a deadline in *sim* seconds (scaled by the simulator's speed factor when one is
 known) and races the fleet's stop request, so Ctrl-C/SIGTERM lands every vehicle from wherever it
 is. The landing at the end is bounded and shielded from cancellation.
+
+Distancing from take-off to disarm (docs/capture.md): a vehicle arms only once the fleet says its
+take-off spot is clear of the target for the time it needs to reach CAPTURE
+(``MissionContext.clear_for_takeoff``), and after the capture it stays in OFFBOARD (EGRESS) —
+the fleet's controller flying it away from the target — until the target cannot reach it before
+it has landed and disarmed (``egress_clear``, bounded by ``egress_timeout_s``); only then END.
 """
 
 from __future__ import annotations
@@ -55,6 +61,7 @@ class Phase(enum.StrEnum):
     OFFBOARD = "OFFBOARD"
     CAPTURE = "CAPTURE"
     HOLD = "HOLD"  # operator hold (AUTO.LOITER) during capture; "resume" returns to CAPTURE
+    EGRESS = "EGRESS"  # after capture, still OFFBOARD: away from the target until it cannot reach the landing spot
     END = "END"
     DONE = "DONE"
     LOST = "LOST"
@@ -82,6 +89,9 @@ class MissionContext:
     ready_timeout_s: float
     link_timeout_s: float
     end_action: str
+    # take-off gate: True once the vehicle's spawn point is clear of the target (polled before ARM)
+    clear_for_takeoff: Callable[[VehicleMission], bool] = lambda v: True
+    egress_timeout_s: float = 60.0  # sim s: EGRESS ends in a landing after this, cleared or not
     stop: asyncio.Event = field(default_factory=asyncio.Event)
     capture_over: asyncio.Event = field(default_factory=asyncio.Event)
     land_all: bool = False  # set with stop when the stop means "land" whatever end_action says
@@ -128,6 +138,7 @@ class VehicleMission:
     limit_ticks: int = 0
     setpoints_sent: int = 0
     land_requested: asyncio.Event = field(default_factory=asyncio.Event)
+    egress_clear: asyncio.Event = field(default_factory=asyncio.Event)  # set by the fleet in EGRESS
     first_setpoint_t: float | None = None
     last_setpoint_t: float | None = None
     _enu_cache: tuple[object, LocalFrame, tuple[np.ndarray, np.ndarray]] | None = field(
@@ -248,6 +259,7 @@ class VehicleMission:
             self.reattached = True
             ctx.on_event("reattached", self.index, {"mode": st.heartbeat.mode_name if st.heartbeat else "?"})
         else:
+            await self._wait_clear_for_takeoff()
             self.set_phase(Phase.ARM)
             await self._arm()
             self.set_phase(Phase.TAKEOFF)
@@ -279,7 +291,9 @@ class VehicleMission:
                 await self._watch_capture()
             finally:
                 self.stream = None
-            if self.phase in (Phase.CAPTURE, Phase.HOLD):
+            if self.phase is Phase.CAPTURE:
+                await self._egress(stream)
+            if self.phase in (Phase.CAPTURE, Phase.HOLD, Phase.EGRESS):
                 await self._finish_in_stream()
 
     # ----------------------------------------------------------------------- operator commands
@@ -341,6 +355,48 @@ class VehicleMission:
             if st.mode is not Px4Mode.OFFBOARD or not st.armed:
                 self.set_phase(Phase.FAILSAFE, mode=st.heartbeat.mode_name if st.heartbeat else "?", armed=st.armed)
                 return
+
+    async def _wait_clear_for_takeoff(self) -> None:
+        """Stay disarmed on the ground until the fleet says the target cannot reach this spot
+        before the vehicle is capturing (bounded by ready_timeout_s: then TimeoutError, FAILED)."""
+        ctx = self.ctx
+        if ctx.clear_for_takeoff(self):
+            return
+        self.ctx.on_event("takeoff_wait", self.index, {"reason": "target near the take-off spot"})
+        async with asyncio.timeout(ctx.deadline(ctx.ready_timeout_s)):
+            while not ctx.clear_for_takeoff(self):
+                await self._race(asyncio.sleep(ctx.wall(0.2)))
+
+    async def _egress(self, stream: SetpointStream) -> None:
+        """After the capture, in OFFBOARD: the fleet's controller flies the vehicle away from the
+        target (``self.stream``) until it sets ``egress_clear``. Skipped when the operator or a
+        signal asked to land now; ends early if PX4 leaves OFFBOARD or the link is lost."""
+        ctx = self.ctx
+        if ctx.land_all or ctx.stop.is_set() or self.land_requested.is_set():
+            return
+        assert self.link is not None
+        self.set_phase(Phase.EGRESS)
+        self.stream = stream
+        t_end = asyncio.get_running_loop().time() + ctx.wall(ctx.egress_timeout_s)
+        try:
+            while not self.egress_clear.is_set():
+                if asyncio.get_running_loop().time() > t_end:
+                    ctx.on_event("egress_timeout", self.index, {"timeout_s": ctx.egress_timeout_s})
+                    return
+                if ctx.stop.is_set() or self.land_requested.is_set():
+                    return
+                with contextlib.suppress(TimeoutError):
+                    async with asyncio.timeout(ctx.wall(0.2)):
+                        await self.egress_clear.wait()
+                st = self.link.state
+                if not st.link_ok(ctx.link_timeout_wall_s()):
+                    self.set_phase(Phase.LOST, heartbeat_age_s=round(st.heartbeat_age_s * ctx.speed, 2))
+                    return
+                if st.mode is not Px4Mode.OFFBOARD or not st.armed:
+                    self.set_phase(Phase.FAILSAFE, mode=st.heartbeat.mode_name if st.heartbeat else "?", armed=st.armed)
+                    return
+        finally:
+            self.stream = None
 
     async def _finish_in_stream(self) -> None:
         """End of capture with the stream still alive: switch mode before it stops."""

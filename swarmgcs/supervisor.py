@@ -36,7 +36,15 @@ import numpy as np
 
 from swarmgcs.bus import TruthCache, ZenohBus
 from swarmgcs.capture import CaptureParams, ellipsoidal_distance, target_state
-from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, Neighbours, TargetEstimate
+from swarmgcs.capture.controller import (
+    Controller,
+    ControllerConfig,
+    Measured,
+    Neighbours,
+    TargetEstimate,
+    egress_step,
+    reach_m,
+)
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
 from swarmgcs.console import say, verdict
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
@@ -116,6 +124,7 @@ class Supervisor:
             ready_timeout_s=mission.control.ready_timeout_s,
             link_timeout_s=mission.control.link_timeout_s,
             end_action=mission.control.end_action,
+            clear_for_takeoff=self._clear_for_takeoff,
             on_event=self._event,
         )
         self.vehicles: list[VehicleMission] = []
@@ -207,7 +216,7 @@ class Supervisor:
         nxt = loop.time()
         target_lost_reported = False
         last_sim = self.sim_now()
-        while not self.ctx.capture_over.is_set():
+        while True:  # cancelled once every mission has ended (EGRESS outlives the capture phase)
             self._ticked.set()
             nxt += period
             delay = nxt - loop.time()
@@ -224,8 +233,11 @@ class Supervisor:
             dt_sim = min(max(sim - last_sim, 0.25 / rate), 4.0 / rate)
             last_sim = sim
             self._share_states(sim)
+            leaving = [v for v in self.vehicles if v.phase is Phase.EGRESS and v.stream is not None]
+            if leaving:
+                self._egress_tick(leaving)
             active = [v for v in self.vehicles if v.phase is Phase.CAPTURE and v.stream is not None]
-            if not active:
+            if not active or self.ctx.capture_over.is_set():
                 continue
             self.stats.tick_jitter_s.append(max(late, 0.0))  # a tick that controls vehicles
             if self.target_from_sensing:
@@ -302,6 +314,72 @@ class Supervisor:
         if go:
             gi = np.array([v.index for v in go])
             self._send_all(go, sp.vel_m_s[gi], sp.acc_m_s2[gi])
+
+    def _target_for(self, vs: list[VehicleMission]) -> TargetEstimate | None:
+        """The target for these vehicles: truth (plus nothing) or each one's own sensed estimate."""
+        d = self.d
+        tgt = self.target_now()
+        if tgt is not None:
+            return TargetEstimate(*(a[:d] for a in tgt))
+        if self.sensed is None:
+            return None
+        est = self.sensed.targets([v.index for v in vs], self.sim_now())
+        return TargetEstimate(est.pos_enu_m, est.vel_enu_m_s, est.acc_enu_m_s2, usable=est.usable,
+                              bound_vel_m_s=est.bound_vel_m_s)  # fmt: skip
+
+    def _clear_for_takeoff(self, v: VehicleMission) -> bool:
+        """Take-off gate: the target cannot come within the distancing ellipsoid of this vehicle
+        before it is capturing (climb, pre-stream, OFFBOARD switch), or nothing is known of it."""
+        m = v.measured_enu(max_age_s=math.inf)
+        target = self._target_for([v])
+        if m is None or v.frame is None or target is None:
+            return True
+        usable = target.usable is None or bool(np.asarray(target.usable)[0])
+        if not usable:
+            return True
+        d = self.d
+        climb_m = self._takeoff_alt(v.frame)
+        horizon = climb_m / TAKEOFF_SPEED_M_S + TAKEOFF_OVERHEAD_S
+        cap = self.mission.capture
+        pT, vT, aT = (np.asarray(a, dtype=float).reshape(-1, d)[0] for a in (target.pos_m, target.vel_m_s,
+                                                                              target.acc_m_s2))  # fmt: skip
+        reach = float(reach_m(cap.P_array, vT, aT, cap.b_v, cap.b_a, horizon))
+        return bool(np.linalg.norm(m[0][:d] - pT) >= reach)
+
+    def _egress_tick(self, vs: list[VehicleMission]) -> None:
+        """EGRESS: each vehicle flown away from the target by the controller's egress step until
+        the target cannot reach it before it has landed and disarmed; then it may land."""
+        d = self.d
+        fresh = max(0.3 / self.speed, 0.05)
+        rows = [(v, m) for v in vs if (m := v.measured_enu(max_age_s=fresh)) is not None]
+        target = self._target_for([v for v, _ in rows]) if rows else None
+        if not rows or target is None:
+            for v in vs:
+                assert v.stream is not None
+                v.stream.update(v._hold_setpoint())
+            return
+        x = np.array([m[0][:d] for _, m in rows])
+        vel = np.array([m[1][:d] for _, m in rows])
+        horizon = np.array([
+            max(float(m[0][2]) - (v.frame.t_enu_m[2] if v.frame is not None else 0.0), 0.0) / LAND_SPEED_M_S
+            + LAND_OVERHEAD_S for v, m in rows
+        ])  # fmt: skip
+        speed = min(EGRESS_SPEED_M_S, self.mission.control.max_speed_m_s)
+        sp, ok, clear = egress_step(self.controller.config, Measured(x, vel), target, speed, horizon)
+        dist = np.linalg.norm(x - np.broadcast_to(np.asarray(target.pos_m, dtype=float), x.shape), axis=-1)
+        go = []
+        for k, (v, _) in enumerate(rows):
+            if clear[k] and not v.egress_clear.is_set():
+                v.egress_clear.set()
+                self._event("egress_clear", v.index, {"distance_m": round(float(dist[k]), 2),
+                                                      "landing_s": round(float(horizon[k]), 1)})  # fmt: skip
+            if ok[k] and not clear[k]:
+                go.append(k)
+            else:
+                assert v.stream is not None
+                v.stream.update(v._hold_setpoint())
+        if go:
+            self._send_all([rows[k][0] for k in go], sp.vel_m_s[go], sp.acc_m_s2[go])
 
     def _neighbours(self, idx: np.ndarray, now: float) -> Neighbours | None:
         """Where the neighbour term h_i of eq. 5 comes from: sensed neighbours, or positions (our
@@ -906,6 +984,13 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
         code = 0 if summary["success"] else 1
     return code, summary
 
+
+# PX4 defaults the take-off gate and the egress clearance are sized with (docs/capture.md)
+TAKEOFF_SPEED_M_S = 1.5  # MPC_TKO_SPEED
+TAKEOFF_OVERHEAD_S = 4.0  # arming, pre-stream (1.2 s), OFFBOARD switch, with margin
+LAND_SPEED_M_S = 0.7  # MPC_LAND_SPEED
+LAND_OVERHEAD_S = 5.0  # mode switch, land detection, COM_DISARM_LAND (2 s), with margin
+EGRESS_SPEED_M_S = 2.0  # relative to the target, along the outward normal
 
 _AIRBORNE = frozenset({str(Phase.CAPTURE)})
 """Peers whose shared position enters the neighbour term: those in capture, as in one process."""

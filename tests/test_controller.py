@@ -18,6 +18,8 @@ from swarmgcs.capture.controller import (
     Measured,
     Neighbours,
     TargetEstimate,
+    egress_step,
+    reach_m,
 )
 
 P = np.diag([1 / 16, 1 / 9])
@@ -197,3 +199,58 @@ def test_non_finite_inputs_never_give_a_non_finite_setpoint(
     assert np.all(np.linalg.norm(sp.vel_m_s, axis=-1) <= c.config.max_speed_m_s + 1e-9)
     bad = ~(np.isfinite(x).all(-1) & np.isfinite(v).all(-1) & np.isfinite(tgt).all(-1))
     assert not fl.commanded[bad].any() and fl.hold[bad].all()
+
+
+def test_reach_bounds_where_the_target_can_be() -> None:
+    """A point farther than reach_m stays outside the distancing ellipsoid of a target that keeps
+    within its speed and acceleration bounds for the horizon (sampled worst cases)."""
+    P3 = np.diag([1 / 16, 1 / 9, 1 / 4])
+    vT, aT = np.array([2.0, 0.0, 0.0]), np.array([0.0, 0.1, 0.0])
+    r = float(reach_m(P3, vT, aT, 0.3, 0.3, 6.0))
+    assert r == pytest.approx(4.0 + 2.3 * 6.0 + 0.5 * 0.4 * 36.0)
+    rng = np.random.default_rng(0)
+    for _ in range(200):
+        u = rng.normal(size=3)
+        x = r * u / np.linalg.norm(u)  # a point at the reach, target starting at the origin
+        t = np.linspace(0.0, 6.0, 61)[:, None]
+        d = rng.normal(size=3)
+        d /= np.linalg.norm(d)
+        e = rng.normal(size=3)
+        e /= np.linalg.norm(e)
+        path = (vT + 0.3 * d) * t + 0.5 * (aT + 0.3 * e) * t * t  # within the bounds
+        assert np.all(ellipsoidal_distance(x - path, P3) > 1.0)
+
+
+def test_egress_moves_away_from_the_target_until_it_cannot_reach_the_landing_spot() -> None:
+    cfg = ControllerConfig(params=PARAMS, closing_rate_s=2.0, b_v=0.2, b_a=0.2, max_speed_m_s=5.0)
+    vT = np.array([1.5, 0.0])
+    x = np.array([[6.0, 0.0], [0.0, -4.0], [40.0, 0.0]])
+    tgt = TargetEstimate(ZERO, vT, ZERO)
+    horizon = np.full(3, 8.0)
+    sp, ok, clear = egress_step(cfg, Measured(x, np.zeros((3, 2))), tgt, 2.0, horizon)
+    assert ok.all()
+    w = sp.vel_m_s - vT  # relative to the target: outward along the normal Pz at 2 m/s
+    n = x @ P.T
+    n /= np.linalg.norm(n, axis=-1, keepdims=True)
+    np.testing.assert_allclose(w[:2], 2.0 * n[:2], atol=1e-12)
+    assert clear.tolist() == [False, False, True]  # 40 m > 4 + 1.7·8 + 0.1·64 = 24 m
+    # flown as a point mass that follows its setpoint: s only grows, and it ends clear
+    pos, t_end = x[:2].copy(), 0.0
+    pT = np.zeros(2)
+    s_prev = ellipsoidal_distance(pos - pT, P)
+    for _ in range(1000):
+        sp, ok, clear = egress_step(cfg, Measured(pos, np.zeros((2, 2))), TargetEstimate(pT, vT, ZERO), 2.0,
+                                    horizon[:2])  # fmt: skip
+        if clear.all():
+            break
+        pos = pos + np.where(clear[:, None], 0.0, sp.vel_m_s) * 0.05
+        pT = pT + vT * 0.05
+        t_end += 0.05
+        s_now = ellipsoidal_distance(pos - pT, P)
+        assert np.all((s_now > s_prev) | clear)
+        s_prev = s_now
+    assert clear.all() and t_end < 30.0
+    # a lost estimate: no egress setpoint (the caller holds)
+    lost = TargetEstimate(ZERO, vT, ZERO, usable=np.array([False, True, True]))
+    sp, ok, _ = egress_step(cfg, Measured(x, np.zeros((3, 2))), lost, 2.0, horizon)
+    assert ok.tolist() == [False, True, True] and np.all(sp.vel_m_s[0] == 0.0)

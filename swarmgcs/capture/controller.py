@@ -62,6 +62,8 @@ __all__ = [
     "Neighbours",
     "Setpoints",
     "TargetEstimate",
+    "egress_step",
+    "reach_m",
     "trim_feedforward",
 ]
 
@@ -310,3 +312,63 @@ class Controller:
             return interaction_term(x, kind, sigma, r_v)
         mask = ok[..., :, None] & ok[..., None, :]
         return interaction_term(x, kind, sigma, r_v, neighbor_mask=mask) * ok[..., None]
+
+
+def reach_m(P: np.ndarray, vel_m_s: np.ndarray, acc_m_s2: np.ndarray, b_v: float, b_a: float,
+            horizon_s: float | np.ndarray) -> np.ndarray:  # fmt: skip
+    """How far from its estimated position the target can be within ``horizon_s``, plus the
+    distancing ellipsoid's largest semi-axis: a point farther than this (Euclidean) from the
+    target's estimated position stays outside E(P, x_T) for the whole horizon if the target's
+    speed and acceleration stay within their estimates plus b_v, b_a. Shapes (..., d) -> (...)."""
+    a_max = float(np.sqrt(1.0 / np.linalg.eigvalsh(P).min()))
+    T = np.asarray(horizon_s, dtype=float)
+    v = np.linalg.norm(np.nan_to_num(vel_m_s), axis=-1) + b_v
+    a = np.linalg.norm(np.nan_to_num(acc_m_s2), axis=-1) + b_a
+    return a_max + v * T + 0.5 * a * T * T
+
+
+def egress_step(
+    config: ControllerConfig, measured: Measured, target: TargetEstimate, speed_m_s: float, horizon_s: np.ndarray
+) -> tuple[Setpoints, np.ndarray, np.ndarray]:
+    """The end of a mission: fly each agent away from the target along the outward normal of the
+    distancing ellipsoid at ``speed_m_s`` relative to the estimated target velocity (so s only
+    grows), with the closing-speed guard still acting, the target's acceleration fed forward
+    without its inward part, and the speed limit. Returns (setpoints, commanded (..., N), clear
+    (..., N)): clear where the agent is farther from the target than :func:`reach_m` over
+    ``horizon_s`` (its landing time), i.e. where it can land without the target reaching it."""
+    c = config
+    P = c.params.P
+    x_in = np.asarray(measured.pos_m, dtype=float)
+    shape = x_in.shape
+    lead = shape[:-1]
+    v_in = np.broadcast_to(np.asarray(measured.vel_m_s, dtype=float), shape)
+    pT_in = np.broadcast_to(np.asarray(target.pos_m, dtype=float), shape)
+    vT_in = np.broadcast_to(np.asarray(target.vel_m_s, dtype=float), shape)
+    aT_in = np.broadcast_to(np.asarray(target.acc_m_s2, dtype=float), shape)
+    asked = np.ones(lead, dtype=bool) if measured.active is None else np.broadcast_to(measured.active, lead)
+    usable = np.ones(lead, dtype=bool) if target.usable is None else np.broadcast_to(target.usable, lead)
+    ok = asked & usable & _finite_rows(x_in) & _finite_rows(v_in) & _finite_rows(pT_in) & _finite_rows(vT_in)
+    ok = ok & _finite_rows(aT_in)
+    okv = ok[..., None]
+    x = np.clip(np.where(okv, x_in, 0.0), -_POS_LIMIT_M, _POS_LIMIT_M)
+    pT = np.clip(np.where(okv, pT_in, 0.0), -_POS_LIMIT_M, _POS_LIMIT_M)
+    vT = np.clip(np.where(okv, vT_in, 0.0), -_VEL_LIMIT_M_S, _VEL_LIMIT_M_S)
+    aT = np.clip(np.where(okv, aT_in, 0.0), -_VEL_LIMIT_M_S, _VEL_LIMIT_M_S)
+    z = x - pT
+    Pz = z @ P.T
+    norm = np.linalg.norm(Pz, axis=-1, keepdims=True)
+    fallback = np.zeros_like(Pz)
+    fallback[..., 0] = 1.0
+    n = np.where(norm > 1e-12, Pz / np.maximum(norm, 1e-12), fallback)
+    w = speed_m_s * n
+    guard_b_v: float | np.ndarray = c.b_v
+    if target.bound_vel_m_s is not None:
+        bound = np.broadcast_to(np.asarray(target.bound_vel_m_s, dtype=float), lead)
+        guard_b_v = np.maximum(c.b_v, np.where(np.isfinite(bound), bound, 0.0))
+    w, _ = closing_speed_guard(z, w, P, c.closing_rate_s, c.closing_margin_m, guard_b_v)
+    vcmd, _ = limit_norm(vT + w, c.max_speed_m_s)
+    acc, _ = limit_norm(trim_feedforward(aT, z, P, np.ones(lead, dtype=bool)), c.max_accel_m_s2)
+    vcmd = np.where(okv, vcmd, 0.0)
+    acc = np.where(okv, acc, 0.0)
+    clear = ok & (np.linalg.norm(z, axis=-1) >= reach_m(P, vT, aT, c.b_v, c.b_a, horizon_s))
+    return Setpoints(vel_m_s=vcmd, acc_m_s2=acc), ok, clear
