@@ -69,6 +69,8 @@ def merge_summaries(name: str, parts: dict[int, dict[str, Any] | None], codes: d
         "estimation": {f"uav{i}": p.get("estimation") for i, p in sorted(parts.items()) if p is not None},
         "agent_run_dirs": {f"uav{i}": p.get("run_dir") for i, p in sorted(parts.items()) if p is not None},
     }
+    ends = values("capture_end_s")
+    out["capture_end_s"] = min(ends) if ends else None  # the first agent to leave the ring
     flights = [p["flight"] for p in ok if isinstance(p.get("flight"), dict)]
     fmin = [f["min_ellipsoidal_distance"] for f in flights if f.get("min_ellipsoidal_distance") is not None]
     out["flight"] = {  # each agent judged its own vehicle from take-off to disarm

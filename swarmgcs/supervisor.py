@@ -109,6 +109,7 @@ class Supervisor:
         self._sim_clock: SimClock | None = None
         self.t0 = time.monotonic()
         self.capture_started: float | None = None
+        self.capture_end_s: float | None = None  # sim s: the end of the capture phase
         altitude = None
         if cap.dim == 2:
             ctl_alt = mission.control.altitude_m
@@ -507,6 +508,7 @@ class Supervisor:
                 self._own_captured = bool(judge.captured and elapsed >= hold)
                 early = self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
                 if elapsed >= duration or early or not in_phase:
+                    self.capture_end_s = self.sim_now()
                     self._event("capture_over", -1, {"elapsed_s": round(elapsed, 2), "captured": judge.captured})
                     self.ctx.capture_over.set()
             if all(v.phase in TERMINAL for v in self.vehicles):
@@ -823,6 +825,7 @@ class Supervisor:
             "run_dir": str(self.run_dir),
         }
         fm = self.mon_flight
+        out["capture_end_s"] = self.capture_end_s
         out["capture_phase"] = {k: out[k] for k in ("min_ellipsoidal_distance", "distancing_violations",
                                                     "min_separation_m", "samples")}  # fmt: skip
         out["flight"] = {

@@ -403,15 +403,40 @@ class TruthCapture:
     max_alt_error_m: float  # after settling: max |z_i - z_T| (planar capture holds the target's altitude)
     target_vel_enu_m_s: tuple[float, float, float]  # mean target velocity over the capture phase
     ticks: int
+    flight_min_s: float = math.inf  # min of zᵀPz over every armed vehicle's every tick, take-off to disarm
+    flight_ticks: int = 0  # ticks with at least one vehicle armed
 
 
-def analyse_capture(rec: TruthRecorder, n: int, P: Any, c: float, dim: int) -> TruthCapture:
-    """Recompute the capture figures from the stub's truth alone (independent of the ground station)."""
+def capture_end_s(summary: dict[str, Any]) -> float | None:
+    """The ground station's end of the capture phase (sim s; the first agent's with ``--agents``)."""
+    if summary.get("capture_end_s") is not None:
+        return float(summary["capture_end_s"])
+    for ev in summary.get("events", []):
+        if ev.get("kind") == "capture_over":
+            return float(ev["t_s"])
+    return None
+
+
+def analyse_capture(rec: TruthRecorder, n: int, P: Any, c: float, dim: int,
+                    capture_end_s: float | None = None) -> TruthCapture:
+    """Recompute the capture figures from the stub's truth alone (independent of the ground station).
+
+    The capture phase is the span with every vehicle armed in OFFBOARD, cut at ``capture_end_s``
+    (the ground station's end of capture: its vehicles stay in OFFBOARD to leave the ring after
+    it). The whole-flight figure covers every armed vehicle at every tick."""
     import numpy as np
 
     P = np.asarray(P, dtype=float)
     frames = [f for f in rec.frames(n) if f[2] is not None]
-    in_cap = [all(v.mode == "OFFBOARD" and v.armed for v in vs.values()) for _, vs, _ in frames]
+    flight_min_s, flight_ticks = math.inf, 0
+    for _, vs, tgt in frames:
+        armed = [v for v in vs.values() if v.armed]
+        if armed and tgt is not None:
+            z = np.array([v.pos_enu_m for v in armed])[:, :dim] - np.asarray(tgt.pos_enu_m)[:dim]
+            flight_min_s = min(flight_min_s, float(np.einsum("ij,jk,ik->i", z, P, z).min()))
+            flight_ticks += 1
+    end = math.inf if capture_end_s is None else capture_end_s
+    in_cap = [t <= end and all(v.mode == "OFFBOARD" and v.armed for v in vs.values()) for t, vs, _ in frames]
     assert any(in_cap), "truth never shows every vehicle armed in OFFBOARD"
     k0 = in_cap.index(True)
     k1 = k0
@@ -441,7 +466,7 @@ def analyse_capture(rec: TruthRecorder, n: int, P: Any, c: float, dim: int) -> T
     alt_err = max((float(np.abs(dz).max()) for t, _, dz in s_rows if t >= t_settled), default=math.nan)
     vel = np.mean([np.asarray(tgt.vel_enu_m_s) for _, _, tgt in window if tgt is not None], axis=0)
     return TruthCapture(t_start, t_end, min_s, min_sep, final, settle, alt_err,
-                        (float(vel[0]), float(vel[1]), float(vel[2])), len(window))
+                        (float(vel[0]), float(vel[1]), float(vel[2])), len(window), flight_min_s, flight_ticks)
 
 
 @contextmanager

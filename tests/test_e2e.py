@@ -34,6 +34,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from gcs_e2e_util import (
     F450_BODY_SPAN_M,
@@ -41,6 +42,7 @@ from gcs_e2e_util import (
     TruthCapture,
     analyse_capture,
     bundled,
+    capture_end_s,
     finish_run,
     gcs_with_truth,
     sitl_rtf,
@@ -110,8 +112,16 @@ def _fly(mission_path: Path | None, mission: dict[str, Any], cwd: Path, ports: l
     with gcs_with_truth(mission_path, cwd) as (ch, rec):
         r = finish_run(ch, cwd, FLIGHT_TIMEOUT_S)
         landed = _landed_and_disarmed(rec.latest(), n)
-        truth = analyse_capture(rec, n, cap["P"], float(cap["c"]), int(cap.get("dim", 3)))
+        truth = analyse_capture(rec, n, cap["P"], float(cap["c"]), int(cap.get("dim", 3)), capture_end_s(r.summary))
+        _FRAMES[r.run_dir] = rec.frames(n)
     return r, truth, landed
+
+
+_FRAMES: dict[Path, list[Any]] = {}  # each flight's truth frames (t_s, {id: vehicle}, target), by run folder
+
+
+def _frames(r: RunResult) -> list[Any]:
+    return _FRAMES[r.run_dir]
 
 
 def test_quickstart_no_argument(tmp_path: Path) -> None:
@@ -183,3 +193,47 @@ def test_sitl_vehicle_urls_follow_the_stubs_port_scheme_beyond_ten() -> None:
     ports = [int(u.rsplit(":", 1)[1]) for u in vehicle_urls(m)]
     plan = PortPlan(offset)
     assert ports == [plan.onboard_remote(i) for i in range(n)]
+
+
+LAND_REACH_S = 12.0  # sim s a vehicle landing in place from 5 m would stay there (descent at 0.7 m/s, disarm)
+
+
+def test_distancing_holds_from_take_off_to_disarm_with_a_target_crossing_the_landing_spots(tmp_path: Path) -> None:
+    """A target on a line through the vehicles' spawn row and on through the ring: a vehicle that
+    landed where it was at the end of the capture would be run over (checked below on truth), so
+    the ground station must leave the ring (EGRESS) before landing. 0 violations over every armed
+    sample on truth, in summary.json and recomputed from the stub's truth alone."""
+    offset = 700
+    base = bundled("quickstart")
+    mission = {**base, "name": "crossing",
+               "target": {"kind": "line", "pos_enu_m": [-40.0, -22.0, 5.0], "vel_enu_m_s": [1.5, 0.0, 0.0]},
+               "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset},
+               "control": {**base["control"], "settle_hold_s": 5.0, "end_on_capture": True}}  # fmt: skip
+    path = write_mission(tmp_path / "crossing.toml", mission)
+    n = int(mission["fleet"]["count"])
+    r, truth, landed = _fly(path, mission, tmp_path, stub_ports(offset, n))
+    s, ctx = r.summary, _context(r)
+    tctx = f"{truth}\n{ctx}"
+    assert r.code == 0 and s["success"] is True, ctx
+    # both figures in summary.json, both clean, on truth
+    assert s["capture_phase"]["distancing_violations"] == 0 and s["capture_phase"]["min_ellipsoidal_distance"] > 1.0
+    flight = s["flight"]
+    assert flight["judged_on"] == "truth" and flight["distancing_violations"] == 0, ctx
+    assert flight["min_ellipsoidal_distance"] > 1.0 and flight["samples"] > s["capture_phase"]["samples"], ctx
+    # the stub's truth alone, every armed vehicle at every tick
+    assert truth.flight_ticks > truth.ticks and truth.flight_min_s > 1.0, tctx
+    assert landed, ctx
+    events = s["events"]
+    left = {e["vehicle"] for e in events if e["kind"] == "phase" and e.get("to") == "EGRESS"}
+    cleared = {e["vehicle"] for e in events if e["kind"] == "egress_clear"}
+    assert left == cleared == set(range(n)), ctx
+    # the scenario bites: landing in place at the end of the capture would have let the target in
+    t_end = capture_end_s(s)
+    assert t_end is not None, ctx
+    frames = [f for f in _frames(r) if f[0] >= t_end]
+    assert frames, ctx
+    spots = np.array([frames[0][1][i].pos_enu_m[:2] for i in range(n)])
+    P = np.asarray(mission["capture"]["P"], dtype=float)
+    zs = [spots - np.asarray(tg.pos_enu_m[:2]) for t, _, tg in frames if tg is not None and t <= t_end + LAND_REACH_S]
+    worst = min(float(np.einsum("ij,jk,ik->i", z, P, z).min()) for z in zs)
+    assert worst < 1.0, f"the target would not have reached a vehicle landing in place (min s {worst:.2f})"

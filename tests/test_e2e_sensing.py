@@ -34,6 +34,7 @@ from gcs_e2e_util import (
     TruthCapture,
     analyse_capture,
     bundled,
+    capture_end_s,
     finish_run,
     gcs_with_truth,
     sitl_rtf,
@@ -147,7 +148,7 @@ def _fly(name: str, offset: int, tmp_path: Path, *extra: str, junk_vehicle: int 
             with _junk_publisher(rec.connect, rec.prefix, junk_vehicle, sim_now) as sent:
                 r = finish_run(ch, tmp_path, FLIGHT_TIMEOUT_S)
             mission["_junk_sent"] = sent
-        truth = analyse_capture(rec, n, cap["P"], float(cap["c"]), int(cap.get("dim", 3)))
+        truth = analyse_capture(rec, n, cap["P"], float(cap["c"]), int(cap.get("dim", 3)), capture_end_s(r.summary))
     return r, truth, mission
 
 
@@ -267,7 +268,7 @@ def test_sensing_outage_beyond_coast_holds_then_recaptures(tmp_path: Path) -> No
     assert wait_ports_free(stub_ports(1400, 2), 120.0)
     with gcs_with_truth(path, tmp_path) as (ch, rec):
         r = finish_run(ch, tmp_path, FLIGHT_TIMEOUT_S)
-        truth = analyse_capture(rec, 2, base["capture"]["P"], float(base["capture"]["c"]), 2)
+        truth = analyse_capture(rec, 2, base["capture"]["P"], float(base["capture"]["c"]), 2, capture_end_s(r.summary))
         tracks = {i: rec.of(i) for i in range(2)}
     s = r.summary
     ctx = _context(r)
