@@ -380,7 +380,11 @@ class Supervisor:
                 assert v.stream is not None
                 v.stream.update(v._hold_setpoint())
         if go:
-            self._send_all([rows[k][0] for k in go], sp.vel_m_s[go], sp.acc_m_s2[go])
+            # planar capture: descend to EGRESS_ALT_M above home on the way out (s is planar; the
+            # landing that is left is short, so the clearance it needs is small)
+            low = np.array([(v.frame.t_enu_m[2] if v.frame is not None else 0.0) + EGRESS_ALT_M for v, _ in rows])
+            alt = np.minimum(low, self.altitude_enu_m) if d == 2 and self.altitude_enu_m is not None else None
+            self._send_all([rows[k][0] for k in go], sp.vel_m_s[go], sp.acc_m_s2[go], None if alt is None else alt[go])
 
     def _neighbours(self, idx: np.ndarray, now: float) -> Neighbours | None:
         """Where the neighbour term h_i of eq. 5 comes from: sensed neighbours, or positions (our
@@ -396,7 +400,9 @@ class Supervisor:
             return None
         return Neighbours(others_pos_m=self.peers.positions(max(0.3 / self.speed, 0.25), _AIRBORNE)[:, : self.d])
 
-    def _send_all(self, vs: list[VehicleMission], vel_enu: np.ndarray, acc_enu: np.ndarray) -> None:
+    def _send_all(
+        self, vs: list[VehicleMission], vel_enu: np.ndarray, acc_enu: np.ndarray, alt_enu_m: np.ndarray | None = None
+    ) -> None:
         """One tick's setpoints: mapped to each vehicle's NED frame in one operation, then sent
         (and logged) vehicle by vehicle. Planar capture holds the mission altitude in each frame."""
         d = self.d
@@ -415,11 +421,15 @@ class Supervisor:
         z_ned: list[float] = []
         if d == 2:
             assert self.altitude_enu_m is not None
-            z_ned = frames.points_to_ned(np.tile([0.0, 0.0, self.altitude_enu_m], (k, 1)))[:, 2].tolist()
+            alt = np.full(k, self.altitude_enu_m) if alt_enu_m is None else np.asarray(alt_enu_m, dtype=float)
+            pts = np.zeros((k, 3))
+            pts[:, 2] = alt
+            z_ned = frames.points_to_ned(pts)[:, 2].tolist()
         now = self.sim_now()
         fl = self.flightlog
         mode = self.mission.control.setpoint_mode
         pos_log = None if self.altitude_enu_m is None else [None, None, self.altitude_enu_m]
+        alt_log = None if alt_enu_m is None or d != 2 else np.asarray(alt_enu_m, dtype=float).tolist()
         for row, v in enumerate(vs):
             assert v.stream is not None
             vn, an = va_ned[row]
@@ -440,7 +450,8 @@ class Supervisor:
                 fl.write(
                     f"/vehicle/{v.index}/setpoint",
                     now,
-                    {"vel_enu_m_s": vel_log[row], "acc_enu_m_s2": acc_log[row], "pos_enu_m": pos_log,
+                    {"vel_enu_m_s": vel_log[row], "acc_enu_m_s2": acc_log[row],
+                     "pos_enu_m": pos_log if alt_log is None else [None, None, alt_log[row]],
                      "setpoint_mode": mode},
                 )  # fmt: skip
 
@@ -993,7 +1004,8 @@ TAKEOFF_SPEED_M_S = 1.5  # MPC_TKO_SPEED
 TAKEOFF_OVERHEAD_S = 4.0  # arming, pre-stream (1.2 s), OFFBOARD switch, with margin
 LAND_SPEED_M_S = 0.7  # MPC_LAND_SPEED
 LAND_OVERHEAD_S = 5.0  # mode switch, land detection, COM_DISARM_LAND (2 s), with margin
-EGRESS_SPEED_M_S = 2.0  # relative to the target, along the outward normal
+EGRESS_SPEED_M_S = 3.0  # relative to the target, along the outward normal
+EGRESS_ALT_M = 1.5  # planar capture: the height above home a vehicle descends to while it leaves
 
 _AIRBORNE = frozenset({str(Phase.CAPTURE)})
 """Peers whose shared position enters the neighbour term: those in capture, as in one process."""
