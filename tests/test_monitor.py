@@ -54,3 +54,50 @@ def test_violation_containment_and_settle() -> None:
     assert not m.captured
     m.update(1.0, ids, ring, tgt)
     assert m.captured and m.summary()["distancing_violations"] == 1
+
+
+def test_batch_monitor_judges_each_run_as_the_fleet_monitor_does() -> None:
+    """R runs in one BatchMonitor give, run by run, what a CaptureMonitor fed the same samples gives
+    (violations, min s, settle time, captured, separation): the offline and live judges are one."""
+    from swarmgcs.monitor import BatchMonitor
+
+    rng = np.random.default_rng(3)
+    R, N, T = 4, 5, 300
+    P = np.diag([1 / 16, 1 / 9])
+    batch = BatchMonitor(P, 1.5, 2.0, runs=R, agents=N, dim=2, separation_limit_m=0.5)
+    lives = [CaptureMonitor(P, 1.5, 2.0, separation_limit_m=0.5, dim=2) for _ in range(R)]
+    ang = rng.uniform(0, 2 * np.pi, (R, N))
+    for k in range(T):
+        t = 0.05 * k
+        r = 1.02 + 2.0 * np.exp(-t / 3.0) + 0.2 * rng.normal(size=(R, N))  # some dips inside, then settle
+        pos = np.stack([4.0 * r * np.cos(ang), 3.0 * r * np.sin(ang), np.zeros((R, N))], axis=-1)
+        tgt = np.array([0.5, -0.5, 2.0])
+        pos[..., :2] += tgt[:2]
+        batch.update(t, pos, tgt)
+        for j, mon in enumerate(lives):
+            mon.update(t, list(range(N)), pos[j], tgt)
+    for j, mon in enumerate(lives):
+        assert batch.violations[j] == mon.violations and batch.min_s[j] == mon.min_s
+        assert batch.min_separation_m[j] == mon.min_separation_m
+        st = batch.settle_time_s[j]
+        assert (mon.settle_time_s is None and np.isnan(st)) or st == mon.settle_time_s
+        assert bool(batch.captured[j]) == mon.captured
+    assert batch.violations.sum() > 0  # the samples did dip inside
+
+
+def test_absent_and_forgotten_vehicles() -> None:
+    """A vehicle missing from one sample keeps its state; one that is forgotten no longer counts
+    for containment, and entering s <= 1 after it is back is a new violation."""
+    m = _mon(hold=0.0)
+    tgt = np.zeros(3)
+    ring = np.array([[1.5, 0, 0], [0, 1.5, 0]])
+    m.update(0.0, [0, 1], ring, tgt)
+    m.update(0.1, [0], ring[:1] * 3.0, tgt)  # vehicle 0 out (s = 20.25), vehicle 1 not sampled
+    assert m.settle_time_s is None and m.last_s[1] == 2.25
+    m.forget(0)
+    assert m.settle_time_s == 0.1 and m.captured  # only vehicle 1 counts now, contained
+    m.update(0.2, [0], np.array([[0.5, 0, 0]]), tgt)
+    m.update(0.3, [0], np.array([[0.5, 0, 0]]), tgt)
+    m.forget(0)
+    m.update(0.4, [0], np.array([[0.4, 0, 0]]), tgt)
+    assert m.violations == 2
