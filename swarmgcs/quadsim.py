@@ -147,6 +147,7 @@ def run_quadrotor_capture(
     controller: ControllerConfig | None = None,
     target_fn: TargetFn | None = None,
     error_rng: np.random.Generator | None = None,
+    altitude_enu_m: float | None = None,
 ) -> QuadCaptureResult:
     """Fly the capture law on N quadrotors (see the module docstring).
 
@@ -171,13 +172,16 @@ def run_quadrotor_capture(
         target_fn: the target's (pos, vel, acc) ENU at capture time t (None: from
             ``target_pos_enu_m`` and ``target_vel_enu_m_s``).
         error_rng: the generator of the controller's error process (None: seed 0).
+        altitude_enu_m: the capture altitude (required with a planar law, P 2x2, whose vehicles
+            hold it with a z position setpoint as the ground station does; default: the target's).
     """
     af = load_airframe(airframe) if isinstance(airframe, str) else airframe
     spawn = np.atleast_2d(np.asarray(spawn_enu_m, dtype=float))
     if spawn.ndim != 2 or spawn.shape[1] != 3:
         raise ValueError(f"spawn_enu_m must be (N, 3), got {spawn.shape}")
-    if params.dim != 3:
-        raise ValueError("run_quadrotor_capture needs the 3-D law (P 3x3)")
+    d = params.dim
+    if d == 2 and altitude_enu_m is None:
+        raise ValueError("a planar law (P 2x2) needs altitude_enu_m (the capture altitude)")
     if not (control_rate_hz > 0 and duration_s > 0):
         raise ValueError("control_rate_hz and duration_s must be > 0")
     n = spawn.shape[0]
@@ -189,7 +193,7 @@ def run_quadrotor_capture(
 
     tfn = target_fn if target_fn is not None else line
     ctl = Controller(controller if controller is not None else default_controller(params))
-    state = ctl.initial_state((n, 3), error_rng if error_rng is not None else np.random.default_rng(0))
+    state = ctl.initial_state((n, params.dim), error_rng if error_rng is not None else np.random.default_rng(0))
     P = params.P
     dt = 1.0 / control_rate_hz
 
@@ -197,7 +201,8 @@ def run_quadrotor_capture(
     if start_on_ground:
         start[:, 2] = 0.0
     fleet = Fleet(af, enu_to_ned(start), physics_rate_hz=physics_rate_hz, use_pd_eq20=use_pd_eq20)
-    hover_ned = enu_to_ned(np.column_stack([spawn[:, 0], spawn[:, 1], np.full(n, xT0[2])]))
+    alt = xT0[2] if altitude_enu_m is None else float(altitude_enu_m)
+    hover_ned = enu_to_ned(np.column_stack([spawn[:, 0], spawn[:, 1], np.full(n, alt)]))
     for i in range(n):
         fleet.set_armed(i, True)
     fleet.set_setpoints(pos_ned_m=hover_ned, yaw_rad=np.zeros(n))
@@ -207,8 +212,8 @@ def run_quadrotor_capture(
     vs: list[Array] = []
     tg: list[Array] = []
     events: list[FleetEvent] = []
-    flight = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=3)  # take-off and capture
-    judge = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=3)  # the capture phase
+    flight = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=d)  # take-off and capture
+    judge = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=d)  # the capture phase
 
     def record(target: Array) -> None:
         ts.append(fleet.t_s)
@@ -241,10 +246,21 @@ def run_quadrotor_capture(
         pT, vT, aT = tfn(tc)
         x = ned_to_enu(fleet.pos_ned_m)
         v = ned_to_enu(fleet.vel_ned_m_s)
-        sp, _, state = ctl.step(state, Measured(x, v), TargetEstimate(pT, vT, aT), None, dt)
-        fleet.set_setpoints(
-            vel_ned_m_s=enu_to_ned(sp.vel_m_s), acc_ned_m_s2=enu_to_ned(sp.acc_m_s2), yaw_rad=np.zeros(n)
+        sp, _, state = ctl.step(
+            state, Measured(x[:, :d], v[:, :d]), TargetEstimate(pT[:d], vT[:d], aT[:d]), None, dt
         )
+        if d == 3:
+            fleet.set_setpoints(
+                vel_ned_m_s=enu_to_ned(sp.vel_m_s), acc_ned_m_s2=enu_to_ned(sp.acc_m_s2), yaw_rad=np.zeros(n)
+            )
+        else:  # planar: x-y velocity and feed-forward, altitude held by a z position setpoint (as live)
+            vel3 = np.column_stack([sp.vel_m_s, np.full(n, np.nan)])
+            acc3 = np.column_stack([sp.acc_m_s2, np.full(n, np.nan)])
+            pos3 = np.column_stack([np.full((n, 2), np.nan), np.full(n, alt)])
+            fleet.set_setpoints(
+                pos_ned_m=enu_to_ned(pos3), vel_ned_m_s=enu_to_ned(vel3), acc_ned_m_s2=enu_to_ned(acc3),
+                yaw_rad=np.zeros(n),
+            )
         events += fleet.step(dt)
         tgt = tfn(fleet.t_s - t0)[0]
         record(tgt)
@@ -254,7 +270,7 @@ def run_quadrotor_capture(
     pos = np.asarray(ps)
     vel = np.asarray(vs)
     targ = np.asarray(tg)
-    s = ellipsoidal_distance(pos - targ[:, None, :], P)
+    s = ellipsoidal_distance(pos[..., :d] - targ[:, None, :d], P)
     settle = float(judge.settle_time_s[0])
     captured = bool(judge.captured[0])
     return QuadCaptureResult(

@@ -202,19 +202,25 @@ def summarize_runs(mission: Mission, results: list[SimResult], errors: str) -> d
     }
 
 
-def run_mission_quadrotor(mission: Mission, seed: int, errors: str | None = None) -> SimResult:
+def run_mission_quadrotor(
+    mission: Mission, seed: int, errors: str | None = None, target_t0_s: float = 0.0
+) -> SimResult:
     """``[sim] model = "quadrotor"``: the ground station's controller flies sitl_stub's quadrotor
-    model (swarmgcs.quadsim) at ``control.rate_hz``, any target kind, with the estimate errors of
-    ``errors`` (default ``estimation.errors``)."""
+    model (swarmgcs.quadsim) at ``control.rate_hz``, any target kind, planar or 3-D, with the
+    estimate errors of ``errors`` (default ``estimation.errors``). The capture starts with the
+    target where it is at mission time ``target_t0_s`` (a live flight's capture start)."""
     from swarmgcs.quadsim import run_quadrotor_capture
 
     cfg = ControllerConfig.from_mission(mission, errors=errors or mission.estimation.errors)
-    if cfg.params.dim != 3:
-        raise ValueError("the quadrotor runner needs the 3-D law (capture.P 3x3)")
     spawn = spawn_positions_enu_m(mission, np.random.default_rng(seed))
 
     def target(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return target_state(mission.target, t)
+        return target_state(mission.target, target_t0_s + t)
+
+    altitude = None
+    if cfg.params.dim == 2:
+        ctl_alt = mission.control.altitude_m
+        altitude = ctl_alt if ctl_alt is not None else float(target(0.0)[0][2])
 
     res = run_quadrotor_capture(
         spawn,
@@ -228,6 +234,7 @@ def run_mission_quadrotor(mission: Mission, seed: int, errors: str | None = None
         controller=cfg,
         target_fn=target,
         error_rng=np.random.default_rng([seed, 7919]),
+        altitude_enu_m=altitude,
     )
     k0 = int(np.searchsorted(res.t_s, res.capture_start_s))
     tail = res.s[k0:][-max(1, round(mission.sim.settle_hold_s * mission.control.rate_hz)) :]

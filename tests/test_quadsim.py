@@ -74,5 +74,5 @@ def test_frames_and_input_checks() -> None:
     np.testing.assert_array_equal(enu_to_ned(v), [[2.0, 1.0, -3.0]])
     np.testing.assert_array_equal(ned_to_enu(enu_to_ned(v)), v)
     planar = CaptureParams(P=np.diag([1 / 16, 1 / 9]))
-    with pytest.raises(ValueError, match="3-D law"):
+    with pytest.raises(ValueError, match="altitude_enu_m"):
         run_quadrotor_capture(np.zeros((2, 3)), TARGET, planar)
