@@ -110,6 +110,7 @@ class Supervisor:
         self.t0 = time.monotonic()
         self.capture_started: float | None = None
         self.capture_end_s: float | None = None  # sim s: the end of the capture phase
+        self._takeoff_released = False  # the fleet's take-off gate, latched
         altitude = None
         if cap.dim == 2:
             ctl_alt = mission.control.altitude_m
@@ -329,8 +330,21 @@ class Supervisor:
                               bound_vel_m_s=est.bound_vel_m_s)  # fmt: skip
 
     def _clear_for_takeoff(self, v: VehicleMission) -> bool:
-        """Take-off gate: the target cannot come within the distancing ellipsoid of this vehicle
-        before it is capturing (climb, pre-stream, OFFBOARD switch), or nothing is known of it."""
+        """Take-off gate, for the fleet at once (a vehicle taking off among capturing ones would
+        not be avoided by them): released, and latched, once every vehicle that reports a position
+        is clear of the target (:meth:`_spot_clear`) and every vehicle reports one (or half the
+        ready timeout has passed)."""
+        if self._takeoff_released:
+            return True
+        seen = [w for w in self.vehicles if w.frame is not None and w.measured_enu(max_age_s=math.inf) is not None]
+        waited = time.monotonic() - self.t0 > 0.5 * self.ctx.deadline(self.ctx.ready_timeout_s)
+        if v in seen and (len(seen) == len(self.vehicles) or waited) and all(self._spot_clear(w) for w in seen):
+            self._takeoff_released = True
+        return self._takeoff_released
+
+    def _spot_clear(self, v: VehicleMission) -> bool:
+        """The target cannot come within the distancing ellipsoid of this vehicle's spot before it
+        is capturing (climb, pre-stream, OFFBOARD switch), or nothing is known of the target."""
         m = v.measured_enu(max_age_s=math.inf)
         target = self._target_for([v])
         if m is None or v.frame is None or target is None:

@@ -199,14 +199,15 @@ LAND_REACH_S = 12.0  # sim s a vehicle landing in place from 5 m would stay ther
 
 
 def test_distancing_holds_from_take_off_to_disarm_with_a_target_crossing_the_landing_spots(tmp_path: Path) -> None:
-    """A target on a line through the vehicles' spawn row and on through the ring: a vehicle that
-    landed where it was at the end of the capture would be run over (checked below on truth), so
-    the ground station must leave the ring (EGRESS) before landing. 0 violations over every armed
-    sample on truth, in summary.json and recomputed from the stub's truth alone."""
+    """A target on a line along the vehicles' spawn row (the take-off gate lets the fleet go while
+    it is still far) and on through the ring: a vehicle that landed where it was at the end of the
+    capture would be run over (checked below on truth), so the ground station must leave the ring
+    (EGRESS) before landing. 0 violations over every armed sample on truth, in summary.json and
+    recomputed from the stub's truth alone."""
     offset = 700
     base = bundled("quickstart")
     mission = {**base, "name": "crossing",
-               "target": {"kind": "line", "pos_enu_m": [-40.0, -22.0, 5.0], "vel_enu_m_s": [1.5, 0.0, 0.0]},
+               "target": {"kind": "line", "pos_enu_m": [-60.0, -22.0, 5.0], "vel_enu_m_s": [1.5, 0.0, 0.0]},
                "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset},
                "control": {**base["control"], "settle_hold_s": 5.0, "end_on_capture": True}}  # fmt: skip
     path = write_mission(tmp_path / "crossing.toml", mission)
