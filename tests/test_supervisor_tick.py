@@ -1,0 +1,71 @@
+"""Supervisor._tick (no flight): the fleet's telemetry goes to the one controller and its setpoints,
+mapped to each vehicle's NED frame, to each vehicle's setpoint stream; a vehicle without a fresh
+finite measurement gets nothing, a vehicle whose estimate is lost gets the hold setpoint."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
+from swarmgcs.config import load_mission
+from swarmgcs.frames import Geodetic, LocalFrame
+from swarmgcs.mavlink import LocalNedSetpoint
+from swarmgcs.mission import Phase, VehicleMission
+from swarmgcs.supervisor import RunOptions, Supervisor
+
+
+class _Stream:
+    def __init__(self) -> None:
+        self.sent: list[LocalNedSetpoint] = []
+
+    def update(self, sp: LocalNedSetpoint) -> None:
+        self.sent.append(sp)
+
+
+def _vehicle(sup: Supervisor, i: int, pos: list[float], vel: list[float]) -> VehicleMission:
+    o = sup.mission.origin
+    v = VehicleMission(index=i, sysid=i + 1, conn=None, ctx=sup.ctx)  # type: ignore[arg-type]
+    v.phase = Phase.CAPTURE
+    v.frame = LocalFrame.from_origins(Geodetic(o.lat_deg, o.lon_deg, o.alt_m), sup.ctx.mission_origin)
+    v.stream = _Stream()  # type: ignore[assignment]
+    m = (np.asarray(pos, dtype=float), np.asarray(vel, dtype=float))
+    v.measured_enu = lambda max_age_s: m  # type: ignore[method-assign]
+    return v
+
+
+def _sent(v: VehicleMission) -> list[LocalNedSetpoint]:
+    s: Any = v.stream
+    return s.sent
+
+
+def test_tick_sends_the_controllers_setpoints_in_each_vehicles_frame(tmp_path: Path) -> None:
+    mission = load_mission("quickstart")  # planar, altitude 5 m, random estimate errors
+    sup = Supervisor(mission, RunOptions(mission_path=Path("x")), tmp_path)
+    pos = [[12.0, -3.0, 5.0], [-9.0, 4.0, 5.2], [0.0, -14.0, 4.9], [np.nan, 0.0, 5.0]]
+    vel = [[0.5, 0.0, 0.0], [0.0, -1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]
+    sup.vehicles = [_vehicle(sup, i, p, v) for i, (p, v) in enumerate(zip(pos, vel, strict=True))]
+    tgt = (np.array([1.0, 2.0, 5.0]), np.array([0.3, -0.2, 0.0]), np.array([0.0, 0.05, 0.0]))
+    # the same controller, from the same seeded state, called directly
+    ref = Controller(ControllerConfig.from_mission(mission))
+    state = ref.initial_state((4, 2), np.random.default_rng(mission.fleet.seed + 101))
+    x = np.asarray(pos)[:, :2]
+    v = np.asarray(vel)[:, :2]
+    sp, flags, _ = ref.step(state, Measured(x, v),
+                            TargetEstimate(*(a[:2] for a in tgt)), None, 0.02)  # fmt: skip
+    sup._tick(sup.vehicles, tgt, 0.02)
+    for i in range(3):
+        (got,) = _sent(sup.vehicles[i])
+        assert got.vel_ned_m_s is not None and got.acc_ned_m_s2 is not None and got.pos_ned_m is not None
+        # mission ENU -> NED with the same origin: north = y, east = x; altitude held (z down)
+        np.testing.assert_allclose(got.vel_ned_m_s[:2], sp.vel_m_s[i, ::-1], atol=1e-9)
+        np.testing.assert_allclose(got.acc_ned_m_s2[:2], sp.acc_m_s2[i, ::-1], atol=1e-9)
+        assert got.vel_ned_m_s[2] is None and abs(got.pos_ned_m[2] + 5.0) < 1e-6
+    assert flags.hold[3] and _sent(sup.vehicles[3]) == [LocalNedSetpoint(
+        pos_ned_m=(None, None, -5.0), vel_ned_m_s=(0.0, 0.0, None), acc_ned_m_s2=(0.0, 0.0, None))]
+    assert all(v.setpoints_sent == 1 for v in sup.vehicles[:3]) and sup.vehicles[3].setpoints_sent == 0
+    # the controller's state lives on the supervisor, not on the vehicles
+    assert sup.ctl_state.err_vel_m_s.shape == (4, 2)
+    assert not hasattr(sup.vehicles[0], "ref_x")
