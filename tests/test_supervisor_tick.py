@@ -60,9 +60,10 @@ def test_tick_sends_the_controllers_setpoints_in_each_vehicles_frame(tmp_path: P
         (got,) = _sent(sup.vehicles[i])
         assert got.vel_ned_m_s is not None and got.acc_ned_m_s2 is not None and got.pos_ned_m is not None
         # mission ENU -> NED with the same origin: north = y, east = x; altitude held (z down)
-        np.testing.assert_allclose(got.vel_ned_m_s[:2], sp.vel_m_s[i, ::-1], atol=1e-9)
-        np.testing.assert_allclose(got.acc_ned_m_s2[:2], sp.acc_m_s2[i, ::-1], atol=1e-9)
-        assert got.vel_ned_m_s[2] is None and abs(got.pos_ned_m[2] + 5.0) < 1e-6
+        np.testing.assert_allclose(np.array(got.vel_ned_m_s[:2], dtype=float), sp.vel_m_s[i, ::-1], atol=1e-9)
+        np.testing.assert_allclose(np.array(got.acc_ned_m_s2[:2], dtype=float), sp.acc_m_s2[i, ::-1], atol=1e-9)
+        z_ned = got.pos_ned_m[2]
+        assert got.vel_ned_m_s[2] is None and z_ned is not None and abs(z_ned + 5.0) < 1e-6
     assert flags.hold[3] and _sent(sup.vehicles[3]) == [LocalNedSetpoint(
         pos_ned_m=(None, None, -5.0), vel_ned_m_s=(0.0, 0.0, None), acc_ned_m_s2=(0.0, 0.0, None))]
     assert all(v.setpoints_sent == 1 for v in sup.vehicles[:3]) and sup.vehicles[3].setpoints_sent == 0
