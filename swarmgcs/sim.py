@@ -30,7 +30,7 @@ from swarmgcs.capture.reference import limit_norm
 from swarmgcs.config import Mission, spawn_positions_enu_m
 from swarmgcs.monitor import BatchMonitor
 
-__all__ = ["SimResult", "run_batch", "run_mission_quadrotor", "summarize_runs"]
+__all__ = ["SimResult", "predict_flight", "run_batch", "run_mission_quadrotor", "summarize_runs"]
 
 ErrorMode = str
 
@@ -250,3 +250,21 @@ def run_mission_quadrotor(
         min_separation_m=res.min_separation_m,
         max_settled_s=float(np.max(tail)) if len(tail) else None,
     )
+
+
+def predict_flight(mission: Mission, summary: dict[str, Any], airframe: str | None = None) -> SimResult:
+    """The offline quadrotor run that predicts a live flight's capture phase: the live capture's
+    start (``capture_started`` event) sets where the target is when the offline capture starts,
+    and the offline capture lasts as long as the live one (``capture_started`` to ``capture_over``)."""
+    times = {e["kind"]: float(e["t_s"]) for e in reversed(summary.get("events", []))
+             if e.get("kind") in ("capture_started", "capture_over")}  # fmt: skip
+    if "capture_started" not in times or "capture_over" not in times:
+        raise ValueError("the summary has no capture_started / capture_over events")
+    t0, t1 = times["capture_started"], times["capture_over"]
+    data = mission.model_dump()
+    af = airframe or (mission.sitl.airframe if mission.sitl is not None else mission.sim.airframe)
+    data["sim"].update(model="quadrotor", airframe=af, duration_s=max(t1 - t0, 1.0),
+                       settle_hold_s=min(mission.control.settle_hold_s, max(t1 - t0, 1.0)))  # fmt: skip
+    from swarmgcs.config import mission_from_dict
+
+    return run_mission_quadrotor(mission_from_dict(data), seed=mission.fleet.seed, target_t0_s=t0)

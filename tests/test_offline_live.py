@@ -16,8 +16,8 @@ from typing import Any
 
 import pytest
 
-from swarmgcs.config import load_mission, mission_from_dict
-from swarmgcs.sim import run_mission_quadrotor
+from swarmgcs.config import load_mission
+from swarmgcs.sim import predict_flight
 
 pytestmark = [pytest.mark.e2e, pytest.mark.network]
 
@@ -26,22 +26,10 @@ SETTLE_TOL_S = 5.0
 SEPARATION_TOL_M = 1.5
 
 
-def _event_t(summary: dict[str, Any], kind: str) -> float:
-    ts = [float(e["t_s"]) for e in summary["events"] if e["kind"] == kind]
-    assert ts, f"no {kind} event"
-    return ts[0]
-
-
 def test_offline_quadrotor_run_predicts_the_stub_flight(quickstart_flight: Any) -> None:
     live = quickstart_flight.summary
     assert live is not None and live["success"], live
-    t0 = _event_t(live, "capture_started")
-    t1 = _event_t(live, "capture_over")
-    m = load_mission(str(quickstart_flight.mission_path))
-    data = m.model_dump()
-    data["sim"].update(model="quadrotor", airframe=m.sitl.airframe if m.sitl else "f450", duration_s=t1 - t0,
-                       settle_hold_s=m.control.settle_hold_s)  # fmt: skip
-    off = run_mission_quadrotor(mission_from_dict(data), seed=m.fleet.seed, target_t0_s=t0)
+    off = predict_flight(load_mission(str(quickstart_flight.mission_path)), live)
     report = (f"live: min s {live['min_ellipsoidal_distance']:.3f}, settle {live['settle_time_s']}, "
               f"sep {live['min_separation_m']:.2f} | offline: min s {off.min_ellipsoidal_distance:.3f}, "
               f"settle {off.settle_time_s}, sep {off.min_separation_m:.2f}")  # fmt: skip
