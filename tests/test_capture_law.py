@@ -11,8 +11,6 @@ from swarmgcs.capture import (
     CaptureParams,
     balance_level,
     barrier_term,
-    capture_control,
-    closing_speed_guard,
     containment_margin,
     ellipsoidal_distance,
     interaction_from_offsets,
@@ -21,6 +19,7 @@ from swarmgcs.capture import (
     repulsion_magnitude,
     semi_axes_m,
 )
+from swarmgcs.capture.law import capture_control, closing_speed_guard  # the law itself, under test
 
 P3 = np.diag([1 / 16, 1 / 9, 1 / 4])
 P2 = np.diag([1 / 36, 1 / 36])

@@ -12,6 +12,11 @@ Each flight is checked twice:
   the end every s_i is in (1, c²], the ring holds the target's altitude (planar capture) and every
   vehicle is on the ground and disarmed.
 
+The capture phase ends at the ground station's ``capture_end_s``: after it the vehicles stay in
+OFFBOARD to leave the ring (EGRESS) and land. Distancing is also checked over the whole flight
+(every armed vehicle, take-off to disarm), in ``summary.json`` (``flight``) and on truth, by the
+flight with a target crossing the vehicles' landing spots.
+
 Body size: the stub's F450 with 10-inch props spans 2 × 0.225 m × 1.55 = 0.70 m tip to tip
 (sitl_stub/app.py); it is stricter than the DJI F450's 0.45 m motor-to-motor diagonal.
 

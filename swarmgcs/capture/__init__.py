@@ -1,11 +1,13 @@
-"""Pure numpy capture law (paper eq. 4-7), ellipsoid metrics and target trajectories."""
+"""Pure numpy capture law (paper eq. 4-7), ellipsoid metrics and target trajectories.
+
+The law's pieces that make setpoints (``law.capture_control``, ``law.closing_speed_guard``) are
+composed in one place only, ``swarmgcs.capture.controller``; they are not re-exported here.
+"""
 
 from swarmgcs.capture.ellipsoid import ContainmentMargin, balance_level, containment_margin, semi_axes_m
 from swarmgcs.capture.law import (
     CaptureParams,
     barrier_term,
-    capture_control,
-    closing_speed_guard,
     ellipsoidal_distance,
     interaction_from_offsets,
     interaction_term,
@@ -19,8 +21,6 @@ __all__ = [
     "RepulsionKind",
     "balance_level",
     "barrier_term",
-    "capture_control",
-    "closing_speed_guard",
     "containment_margin",
     "ellipsoidal_distance",
     "interaction_from_offsets",
