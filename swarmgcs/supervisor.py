@@ -358,7 +358,7 @@ class Supervisor:
         cap = self.mission.capture
         pT, vT, aT = (np.asarray(a, dtype=float).reshape(-1, d)[0] for a in (target.pos_m, target.vel_m_s,
                                                                               target.acc_m_s2))  # fmt: skip
-        reach = float(reach_m(cap.P_array, vT, aT, cap.b_v, cap.b_a, horizon))
+        reach = float(reach_m(cap.P_array, vT, aT, cap.b_v, horizon))
         return bool(np.linalg.norm(m[0][:d] - pT) >= reach)
 
     def _egress_tick(self, vs: list[VehicleMission]) -> None:

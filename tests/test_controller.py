@@ -203,21 +203,20 @@ def test_non_finite_inputs_never_give_a_non_finite_setpoint(
 
 def test_reach_bounds_where_the_target_can_be() -> None:
     """A point farther than reach_m stays outside the distancing ellipsoid of a target that keeps
-    within its speed and acceleration bounds for the horizon (sampled worst cases)."""
+    its estimated acceleration with its speed within b_v of the estimate (sampled worst cases);
+    a target estimated at rest is predicted to stay."""
     P3 = np.diag([1 / 16, 1 / 9, 1 / 4])
     vT, aT = np.array([2.0, 0.0, 0.0]), np.array([0.0, 0.1, 0.0])
-    r = float(reach_m(P3, vT, aT, 0.3, 0.3, 6.0))
-    assert r == pytest.approx(4.0 + 2.3 * 6.0 + 0.5 * 0.4 * 36.0)
+    r = float(reach_m(P3, vT, aT, 0.3, 6.0))
+    assert r == pytest.approx(4.0 + 2.3 * 6.0 + 0.5 * 0.1 * 36.0)
+    assert float(reach_m(P3, np.array([0.2, 0.0, 0.0]), np.zeros(3), 0.3, 6.0)) == pytest.approx(4.0 + 1.2)
     rng = np.random.default_rng(0)
+    t = np.linspace(0.0, 6.0, 61)[:, None]
     for _ in range(200):
         u = rng.normal(size=3)
         x = r * u / np.linalg.norm(u)  # a point at the reach, target starting at the origin
-        t = np.linspace(0.0, 6.0, 61)[:, None]
         d = rng.normal(size=3)
-        d /= np.linalg.norm(d)
-        e = rng.normal(size=3)
-        e /= np.linalg.norm(e)
-        path = (vT + 0.3 * d) * t + 0.5 * (aT + 0.3 * e) * t * t  # within the bounds
+        path = (vT + 0.3 * d / np.linalg.norm(d)) * t + 0.5 * aT * t * t
         assert np.all(ellipsoidal_distance(x - path, P3) > 1.0)
 
 
@@ -233,7 +232,7 @@ def test_egress_moves_away_from_the_target_until_it_cannot_reach_the_landing_spo
     n = x @ P.T
     n /= np.linalg.norm(n, axis=-1, keepdims=True)
     np.testing.assert_allclose(w[:2], 2.0 * n[:2], atol=1e-12)
-    assert clear.tolist() == [False, False, True]  # 40 m > 4 + 1.7·8 + 0.1·64 = 24 m
+    assert clear.tolist() == [False, False, True]  # 40 m > 4 + 1.7·8 = 17.6 m
     # flown as a point mass that follows its setpoint: s only grows, and it ends clear
     pos, t_end = x[:2].copy(), 0.0
     pT = np.zeros(2)

@@ -314,17 +314,21 @@ class Controller:
         return interaction_term(x, kind, sigma, r_v, neighbor_mask=mask) * ok[..., None]
 
 
-def reach_m(P: np.ndarray, vel_m_s: np.ndarray, acc_m_s2: np.ndarray, b_v: float, b_a: float,
+def reach_m(P: np.ndarray, vel_m_s: np.ndarray, acc_m_s2: np.ndarray, b_v: float | np.ndarray,
             horizon_s: float | np.ndarray) -> np.ndarray:  # fmt: skip
-    """How far from its estimated position the target can be within ``horizon_s``, plus the
-    distancing ellipsoid's largest semi-axis: a point farther than this (Euclidean) from the
-    target's estimated position stays outside E(P, x_T) for the whole horizon if the target's
-    speed and acceleration stay within their estimates plus b_v, b_a. Shapes (..., d) -> (...)."""
+    """How far the target can get from its estimated position within ``horizon_s``, plus the
+    distancing ellipsoid's largest semi-axis a_max: a point farther than this (Euclidean) from the
+    target stays outside E(P, x_T) over the horizon if the target keeps its estimated
+    acceleration and its speed stays within b_v of the estimate. A target estimated at rest
+    (‖v̂‖ ≤ b_v) is predicted to stay there (no b_v allowance: the paper's precondition, every
+    agent starts outside E, is what protects it), or every spot within a_max + b_v·T of a static
+    target would wait for ever. Shapes (..., d) -> (...); see docs/capture.md."""
     a_max = float(np.sqrt(1.0 / np.linalg.eigvalsh(P).min()))
     T = np.asarray(horizon_s, dtype=float)
-    v = np.linalg.norm(np.nan_to_num(vel_m_s), axis=-1) + b_v
-    a = np.linalg.norm(np.nan_to_num(acc_m_s2), axis=-1) + b_a
-    return a_max + v * T + 0.5 * a * T * T
+    speed = np.linalg.norm(np.nan_to_num(vel_m_s), axis=-1)
+    acc = np.linalg.norm(np.nan_to_num(acc_m_s2), axis=-1)
+    allowance = np.where(speed > b_v, b_v, 0.0)
+    return a_max + (speed + allowance) * T + 0.5 * acc * T * T
 
 
 def egress_step(
@@ -370,5 +374,5 @@ def egress_step(
     acc, _ = limit_norm(trim_feedforward(aT, z, P, np.ones(lead, dtype=bool)), c.max_accel_m_s2)
     vcmd = np.where(okv, vcmd, 0.0)
     acc = np.where(okv, acc, 0.0)
-    clear = ok & (np.linalg.norm(z, axis=-1) >= reach_m(P, vT, aT, c.b_v, c.b_a, horizon_s))
+    clear = ok & (np.linalg.norm(z, axis=-1) >= reach_m(P, vT, aT, guard_b_v, horizon_s))
     return Setpoints(vel_m_s=vcmd, acc_m_s2=acc), ok, clear
