@@ -590,7 +590,7 @@ class Supervisor:
         """Agent: every peer has reached capture (or ended, or is silent): capture time starts for all."""
         if self.peers is None:
             return True
-        started = {str(Phase.CAPTURE), str(Phase.HOLD), *(str(p) for p in TERMINAL), str(Phase.END)}
+        started = {str(Phase.CAPTURE), str(Phase.HOLD), *(str(p) for p in TERMINAL), str(Phase.EGRESS), str(Phase.END)}
         return all(
             self._peer_silent(j) or self.peers.last_phase(j) in started for j in self.peers.peers
         )
