@@ -497,6 +497,10 @@ class Supervisor:
             self._log_sample(tgt)
             self._audit_estimates()
             frozen = self.ctx.capture_over.is_set()  # the run is judged on the capture phase only
+            # one truth sample for both judges (the Zenoh callbacks replace it from their own thread)
+            snap = None
+            if self.truth is not None and (tt := self.truth.target.value) is not None:
+                snap = (tt, [box.value for box in self.truth.vehicles])
             if tgt is not None and capturing and not frozen:
                 ids, pos = [], []
                 for v in capturing:
@@ -506,20 +510,20 @@ class Supervisor:
                         pos.append(m[0])
                 if ids:
                     self.mon_est.update(self.sim_now(), ids, np.array(pos), tgt[0])
-                if self.truth is not None and self.truth.target.value is not None:
+                if snap is not None:
                     tids, tpos = [], []
                     for v in capturing:
-                        tv = self.truth.vehicles[v.index].value
+                        tv = snap[1][v.index]
                         if tv is not None:
                             tids.append(v.index)
                             tpos.append(tv.pos_enu_m)
                     if tids:
                         for ev in self.mon_truth.update(
-                            self.sim_now(), tids, np.array(tpos), np.asarray(self.truth.target.value.pos_enu_m)
+                            self.sim_now(), tids, np.array(tpos), np.asarray(snap[0].pos_enu_m)
                         ):
                             if ev.kind in ("distancing_violation", "separation"):
                                 self._event(ev.kind, ev.vehicle, dict(ev.detail))
-            self._judge_flight()
+            self._judge_flight(snap)
             ids_capturing = {v.index for v in capturing}
             for v in self.vehicles:
                 if v.index not in ids_capturing and not frozen:
@@ -540,20 +544,20 @@ class Supervisor:
                 self.ctx.capture_over.set()
                 return
 
-    def _judge_flight(self) -> None:
+    def _judge_flight(self, snap: tuple[Any, list[Any]] | None) -> None:
         """The whole-flight judge: distancing (and separation) of every armed vehicle, from
-        take-off to disarm, on truth when the simulator publishes it, else on telemetry."""
+        take-off to disarm, on truth (``snap``: this iteration's target and vehicles) when the
+        simulator publishes it, else on telemetry."""
         now = self.sim_now()
         ids: list[int] = []
         pos: list[np.ndarray] = []
-        truth = self.truth
-        if truth is not None and truth.target.value is not None:
+        if snap is not None:
             for v in self.vehicles:
-                tv = truth.vehicles[v.index].value
+                tv = snap[1][v.index]
                 if tv is not None and tv.armed:
                     ids.append(v.index)
                     pos.append(np.asarray(tv.pos_enu_m))
-            target = np.asarray(truth.target.value.pos_enu_m)
+            target = np.asarray(snap[0].pos_enu_m)
             self._flight_on_truth = True
         else:
             tgt = self.target_now()
