@@ -255,7 +255,8 @@ def run_mission_quadrotor(
 def predict_flight(mission: Mission, summary: dict[str, Any], airframe: str | None = None) -> SimResult:
     """The offline quadrotor run that predicts a live flight's capture phase: the live capture's
     start (``capture_started`` event) sets where the target is when the offline capture starts,
-    and the offline capture lasts as long as the live one (``capture_started`` to ``capture_over``)."""
+    and the offline capture lasts as long as the live one (``capture_started`` to ``capture_over``)
+    plus the settle hold."""
     times = {e["kind"]: float(e["t_s"]) for e in reversed(summary.get("events", []))
              if e.get("kind") in ("capture_started", "capture_over")}  # fmt: skip
     if "capture_started" not in times or "capture_over" not in times:
@@ -263,8 +264,11 @@ def predict_flight(mission: Mission, summary: dict[str, Any], airframe: str | No
     t0, t1 = times["capture_started"], times["capture_over"]
     data = mission.model_dump()
     af = airframe or (mission.sitl.airframe if mission.sitl is not None else mission.sim.airframe)
-    data["sim"].update(model="quadrotor", airframe=af, duration_s=max(t1 - t0, 1.0),
-                       settle_hold_s=min(mission.control.settle_hold_s, max(t1 - t0, 1.0)))  # fmt: skip
+    # as long as the live capture, plus one hold: an offline capture that settles a little later
+    # than the live one is still seen to settle (and hold)
+    hold = min(mission.control.settle_hold_s, max(t1 - t0, 1.0))
+    data["sim"].update(model="quadrotor", airframe=af, duration_s=max(t1 - t0, 1.0) + hold,
+                       settle_hold_s=hold)  # fmt: skip
     from swarmgcs.config import mission_from_dict
 
     return run_mission_quadrotor(mission_from_dict(data), seed=mission.fleet.seed, target_t0_s=t0)

@@ -3,7 +3,8 @@ PX4-like cascade, flown by the ground station's own controller and judged by its
 against a flight of the same mission on the stub.
 
 The offline run starts its capture with the vehicles hovering above their spawn points and the
-target where it was when the live capture started, and lasts as long as the live capture phase.
+target where it was when the live capture started, and lasts as long as the live capture phase
+plus the settle hold (swarmgcs.sim.predict_flight).
 Tolerances (capture phase): min s within 0.15, settle time within 5 s, min separation within
 1.5 m. They are the room left by what differs between the two: the estimate-error realisation
 (random, b_v = b_a = 0.2), the live vehicles' take-off and OFFBOARD switch at slightly different
