@@ -76,3 +76,19 @@ def test_frames_and_input_checks() -> None:
     planar = CaptureParams(P=np.diag([1 / 16, 1 / 9]))
     with pytest.raises(ValueError, match="altitude_enu_m"):
         run_quadrotor_capture(np.zeros((2, 3)), TARGET, planar)
+
+
+def test_a_planar_f450_mission_flies_through_the_ground_stations_controller() -> None:
+    """`[sim] model = "quadrotor"` on the bundled quickstart (planar ring, F450, circling target,
+    random estimate errors): captured with no violation, every vehicle in the ring at the end."""
+    from swarmgcs.config import load_mission, mission_from_dict
+    from swarmgcs.sim import run_mission_quadrotor
+
+    m = load_mission("quickstart")
+    data = m.model_dump()
+    data["sim"].update(model="quadrotor", airframe="f450", duration_s=30.0, settle_hold_s=5.0)
+    r = run_mission_quadrotor(mission_from_dict(data), seed=0, target_t0_s=20.0)
+    c2 = m.capture.c**2
+    assert r.captured and r.distancing_violations == 0 and r.min_ellipsoidal_distance > 1.0
+    assert all(1.0 < s <= c2 for s in r.final_ellipsoidal_distance)
+    assert r.min_separation_m > 0.7  # the stub's F450 span
