@@ -1,4 +1,4 @@
-"""One vehicle's mission: the state machine of DESIGN §9.
+"""One vehicle's mission: its state machine, from link-up to disarm.
 
 WAIT_LINK → PREFLIGHT → ARM → TAKEOFF → PRESTREAM → OFFBOARD → CAPTURE → EGRESS → END → DONE, with LOST
 (heartbeat older than control.link_timeout_s), FAILSAFE (PX4 left OFFBOARD by itself) and FAILED
