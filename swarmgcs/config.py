@@ -333,8 +333,9 @@ class Control(_Strict):
     # mission ENU z of a planar capture, in (takeoff_alt_m, geofence_ceiling_m] (checked at load)
     altitude_m: Fin | None = None
     takeoff_alt_m: Annotated[float, Field(gt=0.0, le=1e3, allow_inf_nan=False)] = 2.5
-    duration_s: Dur = 60.0
+    duration_s: Dur = 60.0  # the capture phase lasts this long (sim s)
     settle_hold_s: DurNN = 5.0  # shorter than duration_s (checked at load)
+    end_on_capture: bool = False  # end the capture phase early, once captured and held for settle_hold_s
     end_action: Literal["hold", "land"] = "land"
     ready_timeout_s: Annotated[float, Field(gt=0.0, le=3600.0, allow_inf_nan=False)] = 60.0
     # PX4 sends HEARTBEAT at 1 Hz: 3 s (MAVSDK's heartbeat timeout) lets one heartbeat

@@ -35,17 +35,16 @@ from typing import Any
 import numpy as np
 
 from swarmgcs.bus import TruthCache, ZenohBus
-from swarmgcs.capture import (
-    CaptureParams,
-    capture_control,
-    closing_speed_guard,
-    ellipsoidal_distance,
-    interaction_from_offsets,
-    interaction_term,
-    target_state,
+from swarmgcs.capture import CaptureParams, ellipsoidal_distance, target_state
+from swarmgcs.capture.controller import (
+    Controller,
+    ControllerConfig,
+    Measured,
+    Neighbours,
+    TargetEstimate,
+    egress_step,
+    reach_m,
 )
-from swarmgcs.capture.errors import BoundedErrors
-from swarmgcs.capture.reference import feedback_setpoint, limit_norm, reference_step
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
 from swarmgcs.console import SafeFileHandler, say, verdict
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
@@ -119,6 +118,8 @@ class Supervisor:
         self._sim_clock: SimClock | None = None
         self.t0 = time.monotonic()
         self.capture_started: float | None = None
+        self.capture_end_s: float | None = None  # sim s: the end of the capture phase
+        self._takeoff_released = False  # the fleet's take-off gate, latched
         altitude = None
         if cap.dim == 2:
             ctl_alt = mission.control.altitude_m
@@ -134,21 +135,20 @@ class Supervisor:
             ready_timeout_s=mission.control.ready_timeout_s,
             link_timeout_s=mission.control.link_timeout_s,
             end_action=mission.control.end_action,
+            clear_for_takeoff=self._clear_for_takeoff,
             on_event=self._event,
         )
         self.vehicles: list[VehicleMission] = []
-        self.errors = BoundedErrors(
-            (self.n, self.d),
-            cap.b_v,
-            cap.b_a,
-            mission.estimation.errors,
-            mission.estimation.error_tau_s,
-            np.random.default_rng(mission.fleet.seed + 101),
-        )
+        self.controller = Controller(ControllerConfig.from_mission(mission))
+        rng = np.random.default_rng(mission.fleet.seed + 101)
+        self.ctl_state = self.controller.initial_state((self.n, self.d), rng)
         c = cap.c
         hold = self.settle_hold_s
         self.mon_est = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
         self.mon_truth = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
+        # distancing from take-off to disarm: every sample of every armed vehicle, whatever its phase
+        self.mon_flight = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
+        self._flight_on_truth = False
         self.flightlog: FlightLog | None = None
         self.telemetry: Telemetry | None = None
         self.missions_done = asyncio.Event()
@@ -378,7 +378,7 @@ class Supervisor:
         nxt = loop.time()
         target_lost_reported = False
         last_sim = self.sim_now()
-        while not self.ctx.capture_over.is_set():
+        while True:  # cancelled once every mission has ended (EGRESS outlives the capture phase)
             self._ticked.set()
             nxt += period
             delay = nxt - loop.time()
@@ -395,8 +395,11 @@ class Supervisor:
             dt_sim = min(max(sim - last_sim, 0.25 / rate), 4.0 / rate)
             last_sim = sim
             self._share_states(sim)
+            leaving = [v for v in self.vehicles if v.phase is Phase.EGRESS and v.stream is not None]
+            if leaving:
+                self._egress_tick(leaving)
             active = [v for v in self.vehicles if v.phase is Phase.CAPTURE and v.stream is not None]
-            if not active:
+            if not active or self.ctx.capture_over.is_set():
                 continue
             self.stats.tick_jitter_s.append(max(late, 0.0))  # a tick that controls vehicles
             if self.target_from_sensing:
@@ -430,102 +433,150 @@ class Supervisor:
                 self.peers.publish(v.index, sim_t, m[0], m[1], str(v.phase), captured=self._own_captured)
 
     def _tick(self, active: list[VehicleMission], tgt: tuple[np.ndarray, ...] | None, dt_sim: float) -> None:
-        d = self.d
-        ctl = self.mission.control
-        p = self.params
-        meas = []
-        vs = []
+        """One control tick: the fleet's arrays to the controller (swarmgcs.capture.controller),
+        its setpoints to the vehicles; a vehicle without a usable estimate holds."""
+        d, n = self.d, self.n
+        fresh = max(0.3 / self.speed, 0.05)
+        pos = np.full((n, d), np.nan)
+        vel = np.full((n, d), np.nan)
+        asked = np.zeros(n, dtype=bool)
         for v in active:
-            m = v.measured_enu(max_age_s=max(0.3 / self.speed, 0.05))
+            m = v.measured_enu(max_age_s=fresh)
             if m is not None:
-                meas.append(m)
-                vs.append(v)
-        if not vs:
+                pos[v.index], vel[v.index] = m[0][:d], m[1][:d]
+                asked[v.index] = True
+        if not asked.any():
             return
+        vs = [v for v in active if asked[v.index]]
+        idx = np.array([v.index for v in vs])
         now = self.sim_now()
         if tgt is None:  # the target from each vehicle's own relative sensing
             assert self.sensed is not None
-            est = self.sensed.targets([v.index for v in vs], now)
-            for row in np.flatnonzero(~est.usable).tolist():
-                v = vs[row]
-                assert v.stream is not None
-                v.stream.update(v._hold_setpoint())  # estimate lost beyond coast_s: hold (event raised)
-                self.stats.lost_target_ticks[v.index] = self.stats.lost_target_ticks.get(v.index, 0) + 1
-            keep = np.flatnonzero(est.usable)
-            if keep.size == 0:
-                return
-            vs = [vs[row] for row in keep.tolist()]
-            meas = [meas[row] for row in keep.tolist()]
-            pT, vhat, ahat = est.pos_enu_m[keep], est.vel_enu_m_s[keep], est.acc_enu_m_s2[keep]
-            # The closing-speed guard must hold for the true target velocity: tighten it by the
-            # larger of the mission's b_v and the filter's own online bound on its velocity error.
-            guard_b_v: float | np.ndarray = np.maximum(self.mission.capture.b_v, est.bound_vel_m_s[keep])
-        x = np.array([m[0][:d] for m in meas])
-        vel = np.array([m[1][:d] for m in meas])
-        if tgt is not None:
-            guard_b_v = self.mission.capture.b_v
-            idx = np.array([v.index for v in vs])
-            pT, vT, aT = (a[:d] for a in tgt)
-            ev_all, ea_all = self.errors.step(
-                dt_sim, np.zeros((self.n, d)) if self.errors.mode == "random" else self._z_all(pT), p.P
-            )
-            vhat = vT + ev_all[idx]
-            ahat = aT + ea_all[idx]
-        h = self._interaction(vs, x, now)
-        cap_cfg = self.mission.capture
-        if ctl.setpoint_mode == "reference":
-            xr = np.array([v.ref_x if v.ref_x is not None else x[k] for k, v in enumerate(vs)])
-            vr0 = np.array([v.ref_v if v.ref_v is not None else vel[k] for k, v in enumerate(vs)])
-            u = capture_control(xr, vr0, pT, vhat, ahat, p, h=h)
-            xr, vr, acc, limited = reference_step(
-                xr, vr0, u, p.mass_kg, dt_sim, x, vel, ctl.reanchor_gain, ctl.max_speed_m_s, ctl.max_accel_m_s2
-            )
-            w, guard = closing_speed_guard(
-                x - pT, vr - vhat, p.P, cap_cfg.closing_rate_s, cap_cfg.closing_margin_m, guard_b_v
-            )
-            vr = vhat + w
-            vcmd = vr
-            acc = _drop_inward(acc, x - pT, p.P, guard)
-            for k, v in enumerate(vs):
-                v.ref_x, v.ref_v = xr[k], vr[k]
+            est = self.sensed.targets(idx.tolist(), now)
+            pT, vT, aT = (np.full((n, d), np.nan) for _ in range(3))
+            usable = np.zeros(n, dtype=bool)
+            bound = np.zeros(n)
+            pT[idx], vT[idx], aT[idx] = est.pos_enu_m[:, :d], est.vel_enu_m_s[:, :d], est.acc_enu_m_s2[:, :d]
+            usable[idx], bound[idx] = est.usable, est.bound_vel_m_s
+            target = TargetEstimate(pT, vT, aT, usable=usable, bound_vel_m_s=bound)
+            for vid in idx[~est.usable].tolist():  # estimate lost beyond coast_s: hold (event raised)
+                self.stats.lost_target_ticks[vid] = self.stats.lost_target_ticks.get(vid, 0) + 1
         else:
-            u = capture_control(x, vel, pT, vhat, ahat, p, h=h)
-            vcmd, acc, limited = feedback_setpoint(
-                vel, u, p.mass_kg, ctl.feedback_tau_s, ctl.max_speed_m_s, ctl.max_accel_m_s2
-            )
-            w, guard = closing_speed_guard(
-                x - pT, vcmd - vhat, p.P, cap_cfg.closing_rate_s, cap_cfg.closing_margin_m, guard_b_v
-            )
-            vcmd, _ = limit_norm(vhat + w, ctl.max_speed_m_s)
-            acc = _drop_inward(acc, x - pT, p.P, guard)
-        for k in np.flatnonzero(limited).tolist():
-            vs[k].limit_ticks += 1
-        self._send_all(vs, vcmd, acc)
+            target = TargetEstimate(*(a[:d] for a in tgt))
+        sp, flags, self.ctl_state = self.controller.step(
+            self.ctl_state, Measured(pos, vel, active=asked), target, self._neighbours(idx, now), dt_sim
+        )
+        for v in vs:
+            if flags.hold[v.index]:
+                assert v.stream is not None
+                v.stream.update(v._hold_setpoint())
+            elif flags.limited[v.index]:
+                v.limit_ticks += 1
+        go = [v for v in vs if flags.commanded[v.index]]
+        if go:
+            gi = np.array([v.index for v in go])
+            self._send_all(go, sp.vel_m_s[gi], sp.acc_m_s2[gi])
 
-    def _interaction(self, vs: list[VehicleMission], x: np.ndarray, now: float) -> np.ndarray:
-        """The neighbour term h_i of eq. 5: from sensed neighbours, or from positions (our own
-        vehicles' telemetry, plus the peers' shared states when other processes fly them)."""
-        p = self.params
+    def _target_for(self, vs: list[VehicleMission]) -> TargetEstimate | None:
+        """The target for these vehicles: truth (plus nothing) or each one's own sensed estimate."""
+        d = self.d
+        tgt = self.target_now()
+        if tgt is not None:
+            return TargetEstimate(*(a[:d] for a in tgt))
+        if self.sensed is None:
+            return None
+        est = self.sensed.targets([v.index for v in vs], self.sim_now())
+        return TargetEstimate(est.pos_enu_m, est.vel_enu_m_s, est.acc_enu_m_s2, usable=est.usable,
+                              bound_vel_m_s=est.bound_vel_m_s)  # fmt: skip
+
+    def _clear_for_takeoff(self, v: VehicleMission) -> bool:
+        """Take-off gate, for the fleet at once (a vehicle taking off among capturing ones would
+        not be avoided by them): released, and latched, once every vehicle that reports a position
+        is clear of the target (:meth:`_spot_clear`) and every vehicle reports one (or half the
+        ready timeout has passed)."""
+        if self._takeoff_released:
+            return True
+        seen = [w for w in self.vehicles if w.frame is not None and w.measured_enu(max_age_s=math.inf) is not None]
+        waited = time.monotonic() - self.t0 > 0.5 * self.ctx.deadline(self.ctx.ready_timeout_s)
+        if v in seen and (len(seen) == len(self.vehicles) or waited) and all(self._spot_clear(w) for w in seen):
+            self._takeoff_released = True
+        return self._takeoff_released
+
+    def _spot_clear(self, v: VehicleMission) -> bool:
+        """The target cannot come within the distancing ellipsoid of this vehicle's spot before it
+        is capturing (climb, pre-stream, OFFBOARD switch), or nothing is known of the target."""
+        m = v.measured_enu(max_age_s=math.inf)
+        target = self._target_for([v])
+        if m is None or v.frame is None or target is None:
+            return True
+        usable = target.usable is None or bool(np.asarray(target.usable)[0])
+        if not usable:
+            return True
+        d = self.d
+        climb_m = self._takeoff_alt(v.frame)
+        horizon = climb_m / TAKEOFF_SPEED_M_S + TAKEOFF_OVERHEAD_S
+        cap = self.mission.capture
+        pT, vT, aT = (np.asarray(a, dtype=float).reshape(-1, d)[0] for a in (target.pos_m, target.vel_m_s,
+                                                                              target.acc_m_s2))  # fmt: skip
+        reach = float(reach_m(cap.P_array, vT, aT, cap.b_v, horizon))
+        return bool(np.linalg.norm(m[0][:d] - pT) >= reach)
+
+    def _egress_tick(self, vs: list[VehicleMission]) -> None:
+        """EGRESS: each vehicle flown away from the target by the controller's egress step until
+        the target cannot reach it before it has landed and disarmed; then it may land."""
+        d = self.d
+        fresh = max(0.3 / self.speed, 0.05)
+        rows = [(v, m) for v in vs if (m := v.measured_enu(max_age_s=fresh)) is not None]
+        target = self._target_for([v for v, _ in rows]) if rows else None
+        if not rows or target is None:
+            for v in vs:
+                assert v.stream is not None
+                v.stream.update(v._hold_setpoint())
+            return
+        x = np.array([m[0][:d] for _, m in rows])
+        vel = np.array([m[1][:d] for _, m in rows])
+        horizon = np.array([
+            max(float(m[0][2]) - (v.frame.t_enu_m[2] if v.frame is not None else 0.0), 0.0) / LAND_SPEED_M_S
+            + LAND_OVERHEAD_S for v, m in rows
+        ])  # fmt: skip
+        speed = min(EGRESS_SPEED_M_S, self.mission.control.max_speed_m_s)
+        sp, ok, clear = egress_step(self.controller.config, Measured(x, vel), target, speed, horizon)
+        dist = np.linalg.norm(x - np.broadcast_to(np.asarray(target.pos_m, dtype=float), x.shape), axis=-1)
+        go = []
+        for k, (v, _) in enumerate(rows):
+            if clear[k] and not v.egress_clear.is_set():
+                v.egress_clear.set()
+                self._event("egress_clear", v.index, {"distance_m": round(float(dist[k]), 2),
+                                                      "landing_s": round(float(horizon[k]), 1)})  # fmt: skip
+            if ok[k] and not clear[k]:
+                go.append(k)
+            else:
+                assert v.stream is not None
+                v.stream.update(v._hold_setpoint())
+        if go:
+            # planar capture: descend to EGRESS_ALT_M above home on the way out (s is planar; the
+            # landing that is left is short, so the clearance it needs is small)
+            low = np.array([(v.frame.t_enu_m[2] if v.frame is not None else 0.0) + EGRESS_ALT_M for v, _ in rows])
+            alt = np.minimum(low, self.altitude_enu_m) if d == 2 and self.altitude_enu_m is not None else None
+            self._send_all([rows[k][0] for k in go], sp.vel_m_s[go], sp.acc_m_s2[go], None if alt is None else alt[go])
+
+    def _neighbours(self, idx: np.ndarray, now: float) -> Neighbours | None:
+        """Where the neighbour term h_i of eq. 5 comes from: sensed neighbours, or positions (our
+        own vehicles' telemetry, plus the peers' shared states when other processes fly them)."""
         if self.neighbors_from_sensing:
             assert self.sensed is not None
-            off, valid = self.sensed.neighbor_offsets([v.index for v in vs], now)
-            return interaction_from_offsets(off, valid, p.repulsion_kind, p.sigma, p.r_v_m)
+            off, valid = self.sensed.neighbor_offsets(idx.tolist(), now)
+            full = np.zeros((self.n, *off.shape[1:]))
+            fvalid = np.zeros((self.n, *valid.shape[1:]), dtype=bool)
+            full[idx], fvalid[idx] = off, valid
+            return Neighbours(offsets_m=full[..., : self.d], valid=fvalid)
         if self.peers is None:
-            return interaction_term(x, p.repulsion_kind, p.sigma, p.r_v_m)
-        others = self.peers.positions(max(0.3 / self.speed, 0.25), _AIRBORNE)[:, : self.d]
-        if others.shape[0] == 0:
-            return interaction_term(x, p.repulsion_kind, p.sigma, p.r_v_m)
-        return interaction_term(np.vstack([x, others]), p.repulsion_kind, p.sigma, p.r_v_m)[: x.shape[0]]
+            return None
+        return Neighbours(others_pos_m=self.peers.positions(max(0.3 / self.speed, 0.25), _AIRBORNE)[:, : self.d])
 
-    def _z_all(self, pT: np.ndarray) -> np.ndarray:
-        z = np.zeros((self.n, self.d))
-        for v in self.vehicles:
-            m = v.measured_enu(max_age_s=math.inf)
-            if m is not None:
-                z[v.index] = m[0][: self.d] - pT
-        return z
-
-    def _send_all(self, vs: list[VehicleMission], vel_enu: np.ndarray, acc_enu: np.ndarray) -> None:
+    def _send_all(
+        self, vs: list[VehicleMission], vel_enu: np.ndarray, acc_enu: np.ndarray, alt_enu_m: np.ndarray | None = None
+    ) -> None:
         """One tick's setpoints: mapped to each vehicle's NED frame in one operation, then sent
         (and logged) vehicle by vehicle. Planar capture holds the mission altitude in each frame."""
         d = self.d
@@ -544,11 +595,15 @@ class Supervisor:
         z_ned: list[float] = []
         if d == 2:
             assert self.altitude_enu_m is not None
-            z_ned = frames.points_to_ned(np.tile([0.0, 0.0, self.altitude_enu_m], (k, 1)))[:, 2].tolist()
+            alt = np.full(k, self.altitude_enu_m) if alt_enu_m is None else np.asarray(alt_enu_m, dtype=float)
+            pts = np.zeros((k, 3))
+            pts[:, 2] = alt
+            z_ned = frames.points_to_ned(pts)[:, 2].tolist()
         now = self.sim_now()
         fl = self.flightlog
         mode = self.mission.control.setpoint_mode
         pos_log = None if self.altitude_enu_m is None else [None, None, self.altitude_enu_m]
+        alt_log = None if alt_enu_m is None or d != 2 else np.asarray(alt_enu_m, dtype=float).tolist()
         for row, v in enumerate(vs):
             assert v.stream is not None
             vn, an = va_ned[row]
@@ -569,7 +624,8 @@ class Supervisor:
                 fl.write(
                     f"/vehicle/{v.index}/setpoint",
                     now,
-                    {"vel_enu_m_s": vel_log[row], "acc_enu_m_s2": acc_log[row], "pos_enu_m": pos_log,
+                    {"vel_enu_m_s": vel_log[row], "acc_enu_m_s2": acc_log[row],
+                     "pos_enu_m": pos_log if alt_log is None else [None, None, alt_log[row]],
                      "setpoint_mode": mode},
                 )  # fmt: skip
 
@@ -601,6 +657,10 @@ class Supervisor:
             self._log_sample(tgt)
             self._audit_estimates()
             frozen = self.ctx.capture_over.is_set()  # the run is judged on the capture phase only
+            # one truth sample for both judges (the Zenoh callbacks replace it from their own thread)
+            snap = None
+            if self.truth is not None and (tt := self.truth.target.value) is not None:
+                snap = (tt, [box.value for box in self.truth.vehicles])
             if tgt is not None and capturing and not frozen:
                 ids, pos = [], []
                 for v in capturing:
@@ -610,19 +670,20 @@ class Supervisor:
                         pos.append(m[0])
                 if ids:
                     self.mon_est.update(self.sim_now(), ids, np.array(pos), tgt[0])
-                if self.truth is not None and self.truth.target.value is not None:
+                if snap is not None:
                     tids, tpos = [], []
                     for v in capturing:
-                        tv = self.truth.vehicles[v.index].value
+                        tv = snap[1][v.index]
                         if tv is not None:
                             tids.append(v.index)
                             tpos.append(tv.pos_enu_m)
                     if tids:
                         for ev in self.mon_truth.update(
-                            self.sim_now(), tids, np.array(tpos), np.asarray(self.truth.target.value.pos_enu_m)
+                            self.sim_now(), tids, np.array(tpos), np.asarray(snap[0].pos_enu_m)
                         ):
                             if ev.kind in ("distancing_violation", "separation"):
                                 self._event(ev.kind, ev.vehicle, dict(ev.detail))
+            self._judge_flight(snap)
             ids_capturing = {v.index for v in capturing}
             for v in self.vehicles:
                 if v.index not in ids_capturing and not frozen:
@@ -634,12 +695,50 @@ class Supervisor:
                 judge = self.mon_truth if self.truth is not None and self.mon_truth.last_s else self.mon_est
                 in_phase = any(v.phase is Phase.CAPTURE for v in self.vehicles)
                 self._own_captured = bool(judge.captured and elapsed >= hold)
-                if elapsed >= duration or (self._own_captured and self._peers_captured()) or not in_phase:
+                early = self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
+                if elapsed >= duration or early or not in_phase:
+                    self.capture_end_s = self.sim_now()
                     self._event("capture_over", -1, {"elapsed_s": round(elapsed, 2), "captured": judge.captured})
                     self.ctx.capture_over.set()
             if all(v.phase in TERMINAL for v in self.vehicles):
                 self.ctx.capture_over.set()
                 return
+
+    def _judge_flight(self, snap: tuple[Any, list[Any]] | None) -> None:
+        """The whole-flight judge: distancing (and separation) of every armed vehicle, from
+        take-off to disarm, on truth (``snap``: this iteration's target and vehicles) when the
+        simulator publishes it, else on telemetry."""
+        now = self.sim_now()
+        ids: list[int] = []
+        pos: list[np.ndarray] = []
+        if snap is not None:
+            for v in self.vehicles:
+                tv = snap[1][v.index]
+                if tv is not None and tv.armed:
+                    ids.append(v.index)
+                    pos.append(np.asarray(tv.pos_enu_m))
+            target = np.asarray(snap[0].pos_enu_m)
+            self._flight_on_truth = True
+        else:
+            tgt = self.target_now()
+            if tgt is None:
+                return
+            target = tgt[0]
+            for v in self.vehicles:
+                m = v.measured_enu(max_age_s=max(0.5 / self.speed, 0.25))
+                if m is not None and v.link is not None and v.link.state.armed:
+                    ids.append(v.index)
+                    pos.append(m[0])
+        armed = set(ids)
+        for v in self.vehicles:
+            if v.index not in armed:
+                self.mon_flight.forget(v.index)
+        if not ids:
+            return
+        by_id = {v.index: v for v in self.vehicles}
+        for ev in self.mon_flight.update(now, ids, np.array(pos), target):
+            if ev.kind in ("distancing_violation", "separation"):
+                self._event(f"flight_{ev.kind}", ev.vehicle, {**ev.detail, "phase": str(by_id[ev.vehicle].phase)})
 
     # ---------------------------------------------------------------------------- peers, sensing
     def _peer_silent(self, j: int) -> bool:
@@ -655,7 +754,7 @@ class Supervisor:
         """Agent: every peer has reached capture (or ended, or is silent): capture time starts for all."""
         if self.peers is None:
             return True
-        started = {str(Phase.CAPTURE), str(Phase.HOLD), *(str(p) for p in TERMINAL), str(Phase.END)}
+        started = {str(Phase.CAPTURE), str(Phase.HOLD), *(str(p) for p in TERMINAL), str(Phase.EGRESS), str(Phase.END)}
         return all(
             self._peer_silent(j) or self.peers.last_phase(j) in started for j in self.peers.peers
         )
@@ -921,7 +1020,20 @@ class Supervisor:
             "speed": self.speed,
             "run_dir": str(self.run_dir),
         }
-        out["success"] = bool(out["captured"] and out["distancing_violations"] == 0 and not lost and not failed)
+        fm = self.mon_flight
+        out["capture_end_s"] = self.capture_end_s
+        out["capture_phase"] = {k: out[k] for k in ("min_ellipsoidal_distance", "distancing_violations",
+                                                    "min_separation_m", "samples")}  # fmt: skip
+        out["flight"] = {
+            "judged_on": "truth" if self._flight_on_truth else "telemetry",
+            "min_ellipsoidal_distance": fm.min_s if math.isfinite(fm.min_s) else None,
+            "distancing_violations": fm.violations,
+            "min_separation_m": fm.min_separation_m if math.isfinite(fm.min_separation_m) else None,
+            "samples": fm.samples,
+        }
+        out["success"] = bool(
+            out["captured"] and out["distancing_violations"] == 0 and fm.violations == 0 and not lost and not failed
+        )
         return out
 
     def _security_summary(self) -> dict[str, Any]:
@@ -1207,16 +1319,13 @@ def _exit_at_once(sup: Supervisor, now: float) -> bool:
     return any(v.phase is Phase.END or v.phase in TERMINAL for v in sup.vehicles) or not sup.vehicles
 
 
-def _drop_inward(acc: np.ndarray, z: np.ndarray, P: np.ndarray, guard: np.ndarray) -> np.ndarray:
-    """Where the closing-speed guard acts, remove the inward-normal part of the feed-forward, so the
-    vehicle is never pushed toward the target by an attraction the guard has cancelled."""
-    if not np.any(guard):
-        return acc
-    n = z @ P.T
-    n = n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
-    inward = np.minimum(np.einsum("ij,ij->i", acc, n), 0.0)
-    return acc - np.where(guard, inward, 0.0)[:, None] * n
-
+# PX4 defaults the take-off gate and the egress clearance are sized with (docs/capture.md)
+TAKEOFF_SPEED_M_S = 1.5  # MPC_TKO_SPEED
+TAKEOFF_OVERHEAD_S = 4.0  # arming, pre-stream (1.2 s), OFFBOARD switch, with margin
+LAND_SPEED_M_S = 0.7  # MPC_LAND_SPEED
+LAND_OVERHEAD_S = 5.0  # mode switch, land detection, COM_DISARM_LAND (2 s), with margin
+EGRESS_SPEED_M_S = 3.0  # relative to the target, along the outward normal
+EGRESS_ALT_M = 1.5  # planar capture: the height above home a vehicle descends to while it leaves
 
 _AIRBORNE = frozenset({str(Phase.CAPTURE)})
 """Peers whose shared position enters the neighbour term: those in capture, as in one process."""
