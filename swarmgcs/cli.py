@@ -153,8 +153,25 @@ def _run_options(args: argparse.Namespace, path: Any, **extra: Any) -> Any:
         json_out=args.json,
         runs_dir=Path(args.runs_dir),
         live=False if args.no_live else None,
+        view=_view_address(args),
+        foxglove_port=getattr(args, "foxglove", None),
         **extra,
     )
+
+
+def _view_address(args: argparse.Namespace) -> tuple[str, int] | None:
+    """``--view [HOST:PORT]`` / ``--no-view``; by default on for interactive runs (stdout a terminal)."""
+    from swarmgcs.liveview import parse_hostport
+
+    given = getattr(args, "view", None)
+    if getattr(args, "no_view", True):
+        return None
+    if given is None and not (sys.stdout.isatty() and not args.json):
+        return None
+    try:
+        return parse_hostport(given)
+    except ValueError as err:
+        raise ConfigError(f"--view {err}") from None
 
 
 def cmd_start(args: argparse.Namespace) -> int:
@@ -254,6 +271,11 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument(
         "--no-log", action="store_true", help="write no flight.mcap (for measurements; `report` needs the log)"
     )
+    st.add_argument("--view", nargs="?", const="", default=None, metavar="HOST:PORT",
+                    help="live page in a browser (default 127.0.0.1:8765; on by default when stdout is a terminal)")
+    st.add_argument("--no-view", action="store_true", help="no live page")
+    st.add_argument("--foxglove", nargs="?", const=8766, default=None, type=int, metavar="PORT",
+                    help="stream the flight log's channels to Foxglove (WebSocket on 127.0.0.1, default port 8766)")
     st.set_defaults(func=cmd_start)
 
     ag = sub.add_parser("agent", help="one vehicle's capture task alone (decentralised: one per companion computer)")

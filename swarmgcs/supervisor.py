@@ -30,7 +30,7 @@ import time
 from collections.abc import AsyncIterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -59,6 +59,9 @@ from swarmgcs.sensing import SimClock
 from swarmgcs.sitlproc import SitlError, SitlProcess
 from swarmgcs.telemetry import OperatorCommand, Telemetry
 
+if TYPE_CHECKING:
+    from swarmgcs.liveview.foxglove_live import FoxgloveTee
+
 __all__ = ["RunOptions", "run_mission"]
 
 log = logging.getLogger("swarmgcs.supervisor")
@@ -77,6 +80,9 @@ class RunOptions:
     others are peers heard on Zenoh (``uav/<id>/state``)."""
     vehicle_urls: dict[int, str] = field(default_factory=dict)  # per-vehicle URL overrides (agent --vehicle)
     zenoh_connect: tuple[str, ...] = ()  # extra Zenoh endpoints to connect to (agent --zenoh-connect)
+    view: tuple[str, int] | None = None  # live page (host, port): swarmgcs/liveview; None: off
+    view_token: str | None = None  # the page's command token (None: a random one, printed at start)
+    foxglove_port: int | None = None  # Foxglove live WebSocket server on 127.0.0.1 (None: off)
 
 
 @dataclass
@@ -140,12 +146,14 @@ class Supervisor:
         hold = self.settle_hold_s
         self.mon_est = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
         self.mon_truth = CaptureMonitor(cap.P_array, c, hold, dim=self.d)
-        self.flightlog: FlightLog | None = None
+        self.flightlog: FlightLog | FoxgloveTee | None = None
         self.telemetry: Telemetry | None = None
+        self.liveview: Any = None  # the live page (swarmgcs/liveview), when it is on
         self.missions_done = asyncio.Event()
         self._frames: FrameStack | None = None  # the last tick's vehicles' frames, stacked
         self._ticked = asyncio.Event()  # set by the capture loop after each tick (the monitor follows it)
         self._own_captured = False  # agent: our vehicle contained and held (shared with the peers)
+        self._operator_lock = asyncio.Lock()  # operator commands (MQTT, live page) run one at a time
 
     @property
     def settle_hold_s(self) -> float:
@@ -626,13 +634,18 @@ class Supervisor:
         """Operator commands from MQTT (already authenticated and validated by Telemetry)."""
         while True:
             cmd = await tm.commands.get()
-            ok, reason = await self._apply(cmd)
+            ok, reason = await self.operator_command(cmd)
             tm.ack(cmd.id, ok, reason)
-            self._event(
-                "operator",
-                -1,
-                {"id": cmd.id, "action": cmd.action, "vehicles": list(cmd.vehicles), "ok": ok, "reason": reason},
-            )
+
+    async def operator_command(self, cmd: OperatorCommand, source: str = "mqtt") -> tuple[bool, str]:
+        """Apply one validated operator command (MQTT or the live page) and record its event."""
+        async with self._operator_lock:
+            ok, reason = await self._apply(cmd)
+        detail = {"id": cmd.id, "action": cmd.action, "vehicles": list(cmd.vehicles), "ok": ok, "reason": reason}
+        if source != "mqtt":
+            detail["source"] = source
+        self._event("operator", -1, detail)
+        return ok, reason
 
     async def _apply(self, cmd: OperatorCommand) -> tuple[bool, str]:
         by_id = {v.index: v for v in self.vehicles}
@@ -845,13 +858,18 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
                 cap = tg.create_task(sup.capture_loop(), name="fleet.capture")
                 mon = tg.create_task(sup.monitor_loop(), name="fleet.monitor")
                 ui = tg.create_task(sup.ui_loop(live), name="fleet.ui")
+                view = None
+                if sup.opts.view is not None:
+                    from swarmgcs.liveview import start_view
+
+                    view = start_view(sup, tg)
                 async with asyncio.TaskGroup() as missions:
                     for v in sup.vehicles:
                         missions.create_task(v.run(), name=f"{v.name}.mission")
                 # every mission has ended (landed, held, lost or failed): stop the fleet loops
                 sup.missions_done.set()
                 sup.ctx.capture_over.set()
-                for t in (cap, mon, op):
+                for t in (cap, mon, op, view):
                     if t is not None:
                         t.cancel()
                 await ui
@@ -866,8 +884,13 @@ async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]
     live = opts.live if opts.live is not None else (sys.stdout.isatty() and not opts.json_out)
     code = 0
     cap = mission.capture
-    if opts.flight_log:
-        sup.flightlog = FlightLog(run_dir / "flight.mcap").open()
+    fl0 = FlightLog(run_dir / "flight.mcap").open() if opts.flight_log else None
+    sup.flightlog = fl0
+    if opts.foxglove_port is not None:  # the flight log's channels, live (swarmgcs/liveview/foxglove_live.py)
+        from swarmgcs.liveview.foxglove_live import start_foxglove
+
+        sup.flightlog = start_foxglove(fl0, opts.foxglove_port, quiet=opts.json_out)
+    if sup.flightlog is not None:
         sup.flightlog.write_meta(
             0.0,
             mission=mission.name,
