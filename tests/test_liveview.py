@@ -6,8 +6,9 @@ the duration) for every test here to watch it. In file order:
 
 1. the WebSocket protocol (aiohttp client): hello + snapshot schema; a command without the token
    (or with a wrong one) is refused with the reason; malformed / unknown-vehicle commands refused;
-2. Foxglove: a client of the SDK's WebSocket server (protocol ``foxglove.websocket.v1``) gets the
-   flight log's channels advertised with their JSON Schemas and receives messages that satisfy them;
+2. Foxglove: a client of the SDK's WebSocket server (subprotocol ``foxglove.sdk.v1``; the protocol of
+   ``foxglove.websocket.v1``) gets the flight log's channels advertised with their JSON Schemas,
+   and messages that satisfy them, and the live ``/scene`` (foxglove.SceneUpdate);
 3. the page in a real browser (Playwright driving Debian's chromium): N markers that move, the
    three ellipses around the target, N table rows, events; a screenshot saved in the run folder and
    checked for content; "land uav1" refused without the token, done with it (ack shown, uav1 lands);
@@ -169,17 +170,18 @@ def _check_schema(schema: dict[str, Any], msg: dict[str, Any]) -> None:
 @pytest.mark.timeout(120)
 def test_foxglove_channels_and_messages(view_flight: ViewFlight) -> None:
     wanted = {f"/vehicle/{i}/telemetry" for i in range(N_VEHICLES)} | {"/target/truth", "/vehicle/0/setpoint"}
+    scene = "/scene"
 
     async def main() -> tuple[dict[str, Any], dict[str, list[dict[str, Any]]]]:
         channels: dict[int, dict[str, Any]] = {}
         got: dict[str, list[dict[str, Any]]] = {}
         async with aiohttp.ClientSession() as http, http.ws_connect(
-            f"ws://127.0.0.1:{view_flight.foxglove_port}", protocols=("foxglove.websocket.v1",)
+            f"ws://127.0.0.1:{view_flight.foxglove_port}", protocols=("foxglove.sdk.v1", "foxglove.websocket.v1")
         ) as ws:
-            assert ws.protocol == "foxglove.websocket.v1"
+            assert ws.protocol in ("foxglove.sdk.v1", "foxglove.websocket.v1")
             subscribed: set[int] = set()
             async with asyncio.timeout(30.0):
-                while not (wanted <= {t for t, ms in got.items() if len(ms) >= 3}):
+                while not ({*wanted, scene} <= {t for t, ms in got.items() if len(ms) >= 3}):
                     msg = await ws.receive()
                     if msg.type == aiohttp.WSMsgType.TEXT:
                         body = json.loads(msg.data)
@@ -194,7 +196,11 @@ def test_foxglove_channels_and_messages(view_flight: ViewFlight) -> None:
                         data = msg.data
                         assert data[0] == 0x01  # messageData
                         sub_id, _log_time_ns = struct.unpack_from("<IQ", data, 1)
-                        got.setdefault(channels[sub_id]["topic"], []).append(json.loads(data[13:]))
+                        ch = channels[sub_id]
+                        if ch["encoding"] == "json":
+                            got.setdefault(ch["topic"], []).append(json.loads(data[13:]))
+                        else:  # /scene: foxglove.SceneUpdate (protobuf), live only
+                            got.setdefault(ch["topic"], []).append({"bytes": len(data) - 13})
                     else:
                         raise AssertionError(f"foxglove socket: {msg.type} {msg.data}")
         return {ch["topic"]: ch for ch in channels.values()}, got
@@ -207,6 +213,7 @@ def test_foxglove_channels_and_messages(view_flight: ViewFlight) -> None:
         assert json.loads(ch["schema"]) == schema  # the flight log's own schema (swarmgcs/flightlog.py)
         for m in got[topic]:
             _check_schema(schema, m)
+    assert channels[scene]["schemaName"] == "foxglove.SceneUpdate" and all(m["bytes"] > 100 for m in got[scene])
     states = {m["mission_state"] for i in range(N_VEHICLES) for m in got[f"/vehicle/{i}/telemetry"]}
     assert "CAPTURE" in states
     print(f"foxglove: {len(channels)} channels advertised, messages per wanted topic: "
