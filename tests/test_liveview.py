@@ -336,3 +336,33 @@ def test_run_records_the_page_command(view_flight: ViewFlight) -> None:
     assert summary["vehicles"]["uav1"]["final_phase"] == "DONE"
     assert (view_flight.flight.run_dir() / "liveview.png").is_file()
     print(f"exit {code}, finished {time.monotonic() - t0:.0f} s after the tests; min_s={summary.get('min_s')}")
+
+
+# ------------------------------------------------------------------------------ pure helpers
+def test_ellipse_axes_lie_on_the_level_set() -> None:
+    import numpy as np
+
+    from swarmgcs.liveview.snapshot import ellipse_axes, levels
+
+    P = np.array([[0.3, 0.1, 0.0], [0.1, 0.15, 0.02], [0.0, 0.02, 0.5]])  # 3-D: the x–y section is used
+    for s in levels(alpha=0.8, c=1.6).values():
+        e = ellipse_axes(P, s)
+        for axis, rot in ((e["a_m"], e["rot_rad"]), (e["b_m"], e["rot_rad"] + np.pi / 2)):
+            z = axis * np.array([np.cos(rot), np.sin(rot)])
+            assert z @ P[:2, :2] @ z == pytest.approx(s, rel=1e-9)
+        assert e["a_m"] >= e["b_m"]
+
+
+def test_parse_hostport() -> None:
+    from swarmgcs.liveview import parse_hostport
+
+    assert parse_hostport(None) == ("127.0.0.1", 8765)
+    assert parse_hostport("") == ("127.0.0.1", 8765)
+    assert parse_hostport("0.0.0.0:9000") == ("0.0.0.0", 9000)
+    assert parse_hostport(":9001") == ("127.0.0.1", 9001)
+    assert parse_hostport("9002") == ("127.0.0.1", 9002)
+    assert parse_hostport("localhost") == ("localhost", 8765)
+    assert parse_hostport("[::1]:8000") == ("::1", 8000)
+    for bad in ("host:port", "1.2.3.4:70000"):
+        with pytest.raises(ValueError):
+            parse_hostport(bad)

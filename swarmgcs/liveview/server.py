@@ -211,6 +211,7 @@ class LiveView:
                 nxt = loop.time()
             if not self.pages:
                 continue
+            await self._after_tick()
             t0 = time.perf_counter()
             text = _dumps(build_snapshot(self.sup, seq))
             self.build_s += time.perf_counter() - t0
@@ -218,6 +219,18 @@ class LiveView:
             seq += 1
             for p in self.pages:
                 p.offer(text)
+
+    async def _after_tick(self) -> None:
+        """Until the next control tick has run (bounded by one control period): the snapshot is
+        then built in the gap after a tick, as the supervisor's monitor is, not in front of one."""
+        ticked = getattr(self.sup, "_ticked", None)
+        if not isinstance(ticked, asyncio.Event):
+            return
+        period = 1.0 / (self.sup.mission.control.rate_hz * self.sup.speed)
+        ticked.clear()
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(period):
+                await ticked.wait()
 
     async def _command_loop(self) -> None:
         while True:
