@@ -22,6 +22,10 @@ Sides (each a process of its own, so its CPU is measured alone; a fresh stub for
 - ``start-nolog`` / ``start-nolog-mqtt``: ``swarmgcs start --no-log`` (no ``flight.mcap``; rates
   from ``summary.json`` ``setpoint_rate_hz``, each vehicle's first to last capture setpoint),
   without / with MQTT: with ``start`` and ``start-mqtt`` the 2×2 of flight log and MQTT on/off;
+- ``start-view``: ``start`` with ``--view`` and the live page open in a real browser (Debian's
+  chromium driven by Playwright, on the same machine) for the whole capture window; against
+  ``start`` in the same invocation (``--sides start,start-view --repeat K``): the live page's cost
+  on the control loop (jitter p99) and on CPU (the browser's own CPU is not counted);
 - ``direct`` / ``direct-log``: ``swarmgcs.mavlink`` (MavlinkConnection, VehicleLink,
   SetpointStream) plus one vectorised capture tick, without / with an MCAP ``FlightLog`` writing
   each vehicle's telemetry and setpoint every tick (what the supervisor logs);
@@ -688,18 +692,39 @@ async def run_mavsdk(n: int, offset: int, duration_s: float, sync_setpoints: boo
 
 # ------------------------------------------------------------------------------ start side
 def run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool = True,
-              mqtt: bool = False) -> dict[str, Any]:
+              mqtt: bool = False, view: bool = False) -> dict[str, Any]:
     with contextlib.ExitStack() as stack:
         cfg = None
         if mqtt:
             port = stack.enter_context(mqtt_broker(workdir))
             cfg = {"host": "127.0.0.1", "port": port, "username": MQTT_USER, "password": MQTT_PASS,
                    "state_rate_hz": MQTT_STATE_HZ, "queue_size": 1000}
-        return _run_start(n, offset, duration_s, workdir, log, cfg)
+        return _run_start(n, offset, duration_s, workdir, log, cfg, view)
+
+
+@contextlib.contextmanager
+def browser_on(url: str) -> Iterator[dict[str, Any]]:
+    """The live page open in Debian's chromium (Playwright), for the ``start-view`` side."""
+    from playwright.sync_api import sync_playwright
+
+    info: dict[str, Any] = {}
+    with sync_playwright() as pw:
+        b = pw.chromium.launch(executable_path="/usr/bin/chromium", args=[
+            "--no-sandbox", "--headless", "--disable-gpu", "--disable-background-networking",
+            "--disable-component-update", "--disable-sync", "--no-first-run"])
+        try:
+            page = b.new_page(viewport={"width": 1400, "height": 800})
+            page.goto(url, timeout=30_000)
+            page.wait_for_function("Number(document.body.dataset.seq) > 0", timeout=30_000)
+            info["seq0"] = int(page.get_attribute("body", "data-seq") or 0)
+            yield info
+            info["snapshots_rendered"] = int(page.get_attribute("body", "data-seq") or 0) - info["seq0"]
+        finally:
+            b.close()
 
 
 def _run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool,
-               mqtt: dict[str, Any] | None) -> dict[str, Any]:
+               mqtt: dict[str, Any] | None, view: bool = False) -> dict[str, Any]:
     from swarmgcs.flightlog import read_flightlog
 
     if not log and not start_supports_no_log():
@@ -713,16 +738,22 @@ def _run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool,
         trimmed = trim_streams(n, offset)
         argv = [sys.executable, "-c", "from swarmgcs.cli import main; main()", "start", str(gcs_m), "--no-live",
                 "--duration", str(duration_s), "--runs-dir", str(workdir / "runs")]
-        g = Proc(argv + ([] if log else ["--no-log"]), cwd=workdir)
+        view_args = ["--view", f"127.0.0.1:{free_tcp()}"] if view else []
+        g = Proc(argv + ([] if log else ["--no-log"]) + view_args, cwd=workdir)
+        page: dict[str, Any] = {}
         try:
+            url = g.wait_line(r"live view: (\S+)", 120.0) if view else None
+            if view and url is None:
+                raise RuntimeError(f"no live view URL: {g.err[-3:]}")
             # every vehicle in CAPTURE, or out of the mission (LOST/FAILED/FAILSAFE): the capture phase runs
             all_cap = r"^\[\s*[\d.]+ s\] " + " ".join(
                 f"uav{i}:(CAPTURE|LOST|FAILED|FAILSAFE)" for i in range(n)) + r"\s*$"
             if g.wait_line(all_cap, 240.0) is None:
                 raise RuntimeError(f"not every vehicle reached CAPTURE: {g.err[-3:]}")
-            c0, w0, s0 = cpu_s(g.p.pid), time.monotonic(), sub.count if sub else 0
-            g.wait_line(r"uav\d+:END", duration_s + 60.0)
-            c1, w1, s1 = cpu_s(g.p.pid), time.monotonic(), sub.count if sub else 0
+            with browser_on(url.group(1)) if url is not None else contextlib.nullcontext({}) as page:
+                c0, w0, s0 = cpu_s(g.p.pid), time.monotonic(), sub.count if sub else 0
+                g.wait_line(r"uav\d+:END", duration_s + 60.0)
+                c1, w1, s1 = cpu_s(g.p.pid), time.monotonic(), sub.count if sub else 0
             states = s1 - s0
             g.p.wait(240.0)
         finally:
@@ -749,6 +780,8 @@ def _run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool,
            "jitter_ms_p99": summary["loop_jitter_ms_p99"], "cpu_cores": (c1 - c0) / (w1 - w0), "window_s": t1 - t0,
            "trimmed_vehicles": trimmed, "lost": summary["vehicles_lost"], "failed": summary["vehicles_failed"],
            "stub": stub_rtf(sp), "flight_log": log}
+    if view:
+        res["view_snapshots_rendered_hz"] = page.get("snapshots_rendered", 0) / (w1 - w0)
     if mqtt is not None:
         res["mqtt"] = summary.get("mqtt")
         res["mqtt_states_received_hz_per_vehicle"] = states / (w1 - w0) / n
@@ -756,7 +789,7 @@ def _run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool,
 
 
 # ------------------------------------------------------------------------------ driver
-START_SIDES = ("start", "start-mqtt", "start-nolog", "start-nolog-mqtt")
+START_SIDES = ("start", "start-mqtt", "start-nolog", "start-nolog-mqtt", "start-view")
 
 
 def worker(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> None:
@@ -771,7 +804,8 @@ def worker(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> 
 
 def run_side(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> dict[str, Any]:
     if side in START_SIDES:
-        res = run_start(n, offset, duration_s, workdir, log="nolog" not in side, mqtt="mqtt" in side)
+        res = run_start(n, offset, duration_s, workdir, log="nolog" not in side, mqtt="mqtt" in side,
+                        view=side == "start-view")
     else:
         stub_m = write_toml(workdir / f"stub_{n}.toml", mission_dict(n, offset, duration_s, None, True))
         with stub(n, offset, stub_m, None) as sp:
