@@ -335,7 +335,10 @@ def test_run_records_the_page_command(view_flight: ViewFlight) -> None:
     assert [(e["action"], e["vehicles"], e["ok"]) for e in ops] == [("land", [1], True)], ops
     assert summary["vehicles"]["uav1"]["final_phase"] == "DONE"
     assert (view_flight.flight.run_dir() / "liveview.png").is_file()
-    print(f"exit {code}, finished {time.monotonic() - t0:.0f} s after the tests; min_s={summary.get('min_s')}")
+    # watching and commanding from the page disturbed nothing else: no distancing violation
+    assert summary["distancing_violations"] == 0, summary
+    print(f"exit {code}, finished {time.monotonic() - t0:.0f} s after the tests; "
+          f"min s {summary['min_ellipsoidal_distance']}, captured {summary['captured']}")
 
 
 # ------------------------------------------------------------------------------ pure helpers
