@@ -168,10 +168,23 @@ def _view_address(args: argparse.Namespace) -> tuple[str, int] | None:
         return None
     if given is None and not (sys.stdout.isatty() and not args.json):
         return None
+    if given and ":" not in given and not given.isdigit() and not _is_host(given):
+        # `start --view compare_circle6` would otherwise take the mission's name for a host name
+        raise ConfigError(f"--view {given!r}: expected HOST:PORT, :PORT or PORT (give the mission before --view)")
     try:
         return parse_hostport(given)
     except ValueError as err:
         raise ConfigError(f"--view {err}") from None
+
+
+def _is_host(text: str) -> bool:
+    import ipaddress
+
+    try:
+        ipaddress.ip_address(text)
+    except ValueError:
+        return text == "localhost"
+    return True
 
 
 def cmd_start(args: argparse.Namespace) -> int:
