@@ -152,6 +152,7 @@ class LiveView:
         self._seen: deque[str] = deque(maxlen=1024)
         self.snapshots = 0
         self.build_s = 0.0  # total time spent building and encoding snapshots
+        self.skipped = 0  # snapshots a page skipped (still sending the previous one), pages gone included
 
     # ------------------------------------------------------------------------- urls
     def url(self, with_token: bool = True) -> str:
@@ -187,6 +188,9 @@ class LiveView:
                 say(f"swarmgcs: live view off: {type(err).__name__}: {err}")
             self.started.set()
         finally:
+            if self.snapshots:
+                log.info("live view: %d snapshots, %.2f ms each to build and encode (mean), %d skipped by pages",
+                         self.snapshots, 1000.0 * self.build_s / self.snapshots, self.skipped)  # fmt: skip
             if runner is not None:
                 with contextlib.suppress(Exception):
                     async with asyncio.timeout(3.0):
@@ -265,6 +269,7 @@ class LiveView:
             log.info("live view: page dropped: %s: %s", type(err).__name__, err)
         finally:
             self.pages.discard(page)
+            self.skipped += page.skipped
         return ws
 
     async def _send_loop(self, page: _Page) -> None:
