@@ -61,6 +61,8 @@ def _mission(tmp_path: Path, name: str, n: int = N, **control: Any) -> Path:
     q = bundled("quickstart")
     fleet = {**q["fleet"], "count": n, "positions_enu_m": q["fleet"]["positions_enu_m"][:n]}
     ctl = {**q["control"], "altitude_m": ALTITUDE_M, "settle_hold_s": 30.0, "duration_s": 60.0, **control}
+    if "settle_hold_s" not in control:  # the hold must be shorter than the capture phase (checked at load)
+        ctl["settle_hold_s"] = min(30.0, ctl["duration_s"] / 2)
     m = {**q, "name": name, "fleet": fleet, "control": ctl,
          "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": free_port_offset(n)}}
     return write_mission(tmp_path / f"{name}.toml", m)
