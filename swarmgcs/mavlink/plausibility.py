@@ -12,7 +12,8 @@ when
   ``max_time_rate``·(receive Δt) + ``time_slack_s``; a future-stamped sample would otherwise
   make every genuine one after it look old);
 - it is farther from the last accepted sample than the airframe can fly in the time between them
-  (``jump``: ``|Δp| > v_max·Δt + pos_slack_m``; ``velocity_jump``: ``|Δv| > a_max·Δt + vel_slack_m_s``);
+  (``jump``: ``|Δp| > v_max·Δt + pos_slack_m``; ``velocity_jump``: ``|Δv| > a_max·Δt + vel_slack_m_s``
+  while the speed grew by more than ``vel_slack_m_s``: an abrupt stop, as at touchdown, is physics);
 - a HEARTBEAT changes the vehicle's MAV_TYPE or autopilot (``identity``).
 
 Times are the vehicle's own (``time_boot_ms``), so the bounds hold whatever the simulator's speed
@@ -127,7 +128,10 @@ def kinematic_reason(prev: _Sample, new: _Sample, lim: PlausibilityLimits) -> st
     if _norm(new.pos_m, prev.pos_m) > lim.max_speed_m_s * dt + lim.pos_slack_m:
         return "jump"
     if (new.vel_m_s is not None and prev.vel_m_s is not None
-            and _norm(new.vel_m_s, prev.vel_m_s) > lim.max_accel_m_s2 * dt + lim.vel_slack_m_s):
+            and _norm(new.vel_m_s, prev.vel_m_s) > lim.max_accel_m_s2 * dt + lim.vel_slack_m_s
+            and _speed(new.vel_m_s) > _speed(prev.vel_m_s) + lim.vel_slack_m_s):
+        # an abrupt *stop* is physics (touchdown, a contact), not a forgery: only a speed the
+        # airframe could not have gained in dt counts
         return "velocity_jump"
     return None
 
