@@ -8,6 +8,7 @@ clock under a TaskGroup until cancelled; on the way out every socket and the Zen
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import math
 from collections.abc import Callable
@@ -30,6 +31,9 @@ if TYPE_CHECKING:
     from swarmgcs.config import Target
 
 __all__ = ["Stub", "StubConfig", "default_spawn_enu_m"]
+
+_LIMIT_PARAMS = frozenset({"MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_ACC_HOR_MAX",
+                           "MPC_TILTMAX_AIR"})
 
 log = logging.getLogger("sitl_stub")
 
@@ -94,9 +98,12 @@ class Stub:
         self.params: list[ParamStore] = []
         self.commanders: list[Commander] = []
         for i in range(n):
-            ps = ParamStore({**cfg.param_overrides, "MAV_SYS_ID": i + 1})
+            # SIH's home follows PX4_HOME_* (px4-rc.sihsim): the stub's origin
+            home = {"SIH_LOC_LAT0": cfg.origin.lat_deg, "SIH_LOC_LON0": cfg.origin.lon_deg,
+                    "SIH_LOC_H0": cfg.origin.alt_m}
+            ps = ParamStore({**home, **cfg.param_overrides, "MAV_SYS_ID": i + 1})
             self.params.append(ps)
-            ps.on_change(self._on_param_change)
+            ps.on_change(functools.partial(self._on_param_change, i))
         self.endpoints: EndpointHub | None = None
         self.world = World(self.fleet, rate_hz=cfg.rate_hz, speed=cfg.speed,
                            body_radius_m=self._body_radius_m(),
@@ -107,7 +114,8 @@ class Stub:
         self._clock_every = max(1, round(cfg.rate_hz / cfg.clock_rate_hz))
         self.truth: TruthPublisher | None = None
         self.sensing: SensingPublisher | None = None
-        self._apply_limits(self.params[0])
+        for i, ps in enumerate(self.params):
+            self._apply_limits(i, ps)
 
     def _body_radius_m(self) -> float:
         # arm + a propeller of about 0.55 arm lengths (F450: 0.225 m arm, 10-inch props)
@@ -120,21 +128,20 @@ class Stub:
         pos_enu, _, _ = target_state(self.cfg.target, t_s)
         return enu_to_ned(np.asarray(pos_enu))
 
-    # MPC_* limits are fleet-wide in the physics (Fleet.limits); the last PARAM_SET wins for all vehicles.
-    def _on_param_change(self, name: str, value: float) -> None:
-        if name.startswith("MPC_"):
-            for ps in self.params:  # keep every vehicle's view consistent with the shared limits
-                if ps[name] != value:
-                    ps.set(name, value)
-            self._apply_limits(self.params[0])
+    # MPC_* limits of the physics are per vehicle: a PARAM_SET changes only that vehicle's.
+    def _on_param_change(self, i: int, name: str, value: float) -> None:
+        if name in _LIMIT_PARAMS:
+            self._apply_limits(i, self.params[i])
 
-    def _apply_limits(self, ps: ParamStore) -> None:
-        lim = self.fleet.limits
-        lim.xy_vel_max_m_s = ps["MPC_XY_VEL_MAX"]
-        lim.z_vel_max_up_m_s = ps["MPC_Z_VEL_MAX_UP"]
-        lim.z_vel_max_dn_m_s = ps["MPC_Z_VEL_MAX_DN"]
-        lim.acc_hor_max_m_s2 = ps["MPC_ACC_HOR_MAX"]
-        lim.tilt_max_rad = math.radians(ps["MPC_TILTMAX_AIR"])
+    def _apply_limits(self, i: int, ps: ParamStore) -> None:
+        self.fleet.set_vehicle_limits(
+            i,
+            xy_vel_max_m_s=ps["MPC_XY_VEL_MAX"],
+            z_vel_max_up_m_s=ps["MPC_Z_VEL_MAX_UP"],
+            z_vel_max_dn_m_s=ps["MPC_Z_VEL_MAX_DN"],
+            acc_hor_max_m_s2=ps["MPC_ACC_HOR_MAX"],
+            tilt_max_rad=math.radians(ps["MPC_TILTMAX_AIR"]),
+        )
 
     def ready_line(self) -> str:
         cfg = self.cfg

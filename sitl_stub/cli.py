@@ -21,12 +21,10 @@ from collections.abc import Sequence
 import numpy as np
 
 from sitl_stub.endpoint import LinkFaultSpec
-from sitl_stub.params import PX4_PARAMS
+from sitl_stub.params import param_table
 from sitl_stub.world import GeoOrigin
 
 __all__ = ["build_config", "main", "parse_link_fault"]
-
-_PARAM_NAMES = {p.name for p in PX4_PARAMS}
 
 
 class _ArgError(Exception):
@@ -203,7 +201,7 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
     overrides: dict[str, float] = {}
     for item in args.param:
         pname, _, val = item.partition("=")
-        if pname not in _PARAM_NAMES or pname == "MAV_SYS_ID":
+        if pname not in param_table()[1] or pname == "MAV_SYS_ID":
             raise _ArgError(f"--param {item!r}: unknown or not settable parameter {pname!r}")
         try:
             v = float(val)

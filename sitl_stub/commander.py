@@ -26,8 +26,9 @@ What is modelled (PX4_FACTS §1-3, §7; PX4 Commander.cpp, UserModeIntention.cpp
   Hold keeps a position (or flies to a DO_REPOSITION target at MPC_XY_CRUISE); Land descends with
   PX4's MPC_LAND_ALT1/ALT2 profile; RTL climbs to the cone-limited RTL_RETURN_ALT, flies home and
   lands.
-- **Battery**: current ∝ thrust (8 A per kg of airframe at hover), capacity BAT1_CAPACITY, never
-  below SIM_BAT_MIN_PCT (PX4 SITL's simulated battery stops there too).
+- **Battery**: current ∝ thrust (8 A per kg of airframe at hover), capacity BAT1_CAPACITY (5000 mAh
+  when it is unset, -1 as in PX4 SITL), never below SIM_BAT_MIN_PCT (PX4 SITL's simulated battery
+  stops there too).
 
 All times are sim seconds. The commander is pure logic over the ``FleetLike`` interface: no I/O.
 """
@@ -72,6 +73,8 @@ IDLE_CURRENT_A = 0.3
 
 # MAV_MODE_FLAG bits
 _CUSTOM = 1
+_DEFAULT_CAPACITY_MAH = 5000.0
+_PREFLIGHT_PASS_S = 2.0  # PX4 v1.16 SITL: heartbeat STANDBY from the 3rd heartbeat after start
 _AUTO = 4
 _GUIDED = 8
 _STABILIZE = 16
@@ -330,13 +333,27 @@ class Commander:
         return self.nav_state.custom_mode
 
     @property
+    def preflight_checks_pass(self) -> bool:
+        """PX4's vehicle_status.pre_flight_checks_pass as PX4 v1.16 SITL showed it: true from ~2 s
+        after boot, long before GPS and the estimate are ready (the pre-arm bit waits for those),
+        false while the selected mode cannot run for lack of RC or of an offboard signal."""
+        if self.t_s < min(_PREFLIGHT_PASS_S, self.ready_delay_s):
+            return False
+        nav = self.nav_state
+        if nav in _NEEDS_RC or nav in _NEVER_RUNS:
+            return False
+        if nav is NavState.OFFBOARD:
+            return (self.t_s - self.last_setpoint_t) <= self.params["COM_OF_LOSS_T"]
+        return True
+
+    @property
     def system_status(self) -> int:
-        """MAV_STATE as PX4's HEARTBEAT stream computes it (PX4_FACTS §1, §7)."""
+        """MAV_STATE as PX4's HEARTBEAT stream computes it (``streams/HEARTBEAT.hpp``)."""
         if self.nav_state is NavState.TERMINATION:
             return 7  # FLIGHT_TERMINATION
         if self.armed:
             return 5 if self.in_failsafe else 4  # CRITICAL / ACTIVE
-        return 3 if self.prearm_ok else 0  # STANDBY / UNINIT
+        return 3 if self.preflight_checks_pass else 0  # STANDBY / UNINIT
 
     @property
     def landed_state(self) -> LandedState:
@@ -350,7 +367,9 @@ class Commander:
 
     @property
     def battery_remaining_frac(self) -> float:
-        cap = max(self.params["BAT1_CAPACITY"], 1.0)
+        cap = self.params["BAT1_CAPACITY"]
+        if cap <= 0.0:  # PX4's -1 (unknown): the stub simulates a 5000 mAh pack
+            cap = _DEFAULT_CAPACITY_MAH
         floor = self.params["SIM_BAT_MIN_PCT"] / 100.0
         return max(floor, 1.0 - self.drained_mAh / cap)
 

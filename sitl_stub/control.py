@@ -34,7 +34,6 @@ Where this departs from the paper as printed, and why:
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -68,13 +67,15 @@ _WRENCH_LIMIT = 1e9  # [N, N m] input clamp of the mixer
 
 @dataclass
 class TrackingLimits:
-    """PX4 MPC_* limits of the offboard tracking; mutable at runtime (PARAM_SET)."""
+    """PX4 MPC_* limits of the offboard tracking; mutable at runtime (PARAM_SET).
 
-    xy_vel_max_m_s: float = 12.0  # MPC_XY_VEL_MAX
-    z_vel_max_up_m_s: float = 3.0  # MPC_Z_VEL_MAX_UP
-    z_vel_max_dn_m_s: float = 1.5  # MPC_Z_VEL_MAX_DN
-    acc_hor_max_m_s2: float = 5.0  # MPC_ACC_HOR_MAX
-    tilt_max_rad: float = math.radians(45.0)  # MPC_TILTMAX_AIR
+    Each field is one value for every vehicle or an (N,) array of per-vehicle values."""
+
+    xy_vel_max_m_s: float | Array = 12.0  # MPC_XY_VEL_MAX
+    z_vel_max_up_m_s: float | Array = 3.0  # MPC_Z_VEL_MAX_UP
+    z_vel_max_dn_m_s: float | Array = 1.5  # MPC_Z_VEL_MAX_DN
+    acc_hor_max_m_s2: float | Array = 5.0  # MPC_ACC_HOR_MAX
+    tilt_max_rad: float | Array = 0.7853981633974483  # MPC_TILTMAX_AIR (45 deg)
 
 
 @dataclass(frozen=True)
@@ -205,7 +206,7 @@ def limit_thrust_vector(
     tx = -acc_des_ned_m_s2[:, 0]
     ty = -acc_des_ned_m_s2[:, 1]
     th = np.hypot(tx, ty)
-    th_max = np.minimum(tz * math.tan(limits.tilt_max_rad), np.sqrt(np.maximum(t_max * t_max - tz * tz, 0.0)))
+    th_max = np.minimum(tz * np.tan(limits.tilt_max_rad), np.sqrt(np.maximum(t_max * t_max - tz * tz, 0.0)))
     scale = np.minimum(1.0, th_max / np.maximum(th, 1e-12))
     t = np.stack([tx * scale, ty * scale, tz], axis=1)
     return t, scale < 1.0, tz != tz_raw

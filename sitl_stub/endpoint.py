@@ -48,6 +48,7 @@ from sitl_stub.commander import (
     MAV_RESULT_FAILED,
     Setpoint,
 )
+from sitl_stub.ftp import FtpServer, VirtualFs
 
 if TYPE_CHECKING:
     from sitl_stub.commander import Commander
@@ -86,7 +87,10 @@ _USED_BITS = (_M_X, _M_Y, _M_Z, _M_VX, _M_VY, _M_VZ, _M_AX, _M_AY, _M_AZ, _M_YAW
 _DO_SET_MODE_SECOND_ACK_S = 0.005  # wall seconds between PX4 v1.16's two DO_SET_MODE ACKs
 _STATUSTEXT_INTERVAL_S = 0.05  # 20 Hz
 _STATUSTEXT_QUEUE = 8
-_PARAMS_PER_TICK = 2
+_PARAMS_PER_TICK = 4
+_HASH_PARAM = "_HASH_CHECK"
+_MAV_PARAM_TYPE_UINT32 = 5
+_FTP_BURST_PER_TICK = 8  # burst-read packets per world tick and link (2000/s at 250 Hz)
 
 
 try:  # pymavlink's own CRC uses fastcrc when it is installed; so do we
@@ -236,6 +240,7 @@ class _Link:
             maxlen=_STATUSTEXT_QUEUE)
         self._text_next_t = 0.0
         self.param_cursor: int | None = None
+        self.ftp: FtpServer | None = None  # PX4's MavlinkFTP of this link, made on the first request
 
     # -- input
     def read_ready(self) -> None:
@@ -466,6 +471,7 @@ class VehicleEndpoint:
             mavlink2.MAVLINK_MSG_ID_SET_MODE: self._on_set_mode,
             mavlink2.MAVLINK_MSG_ID_SETUP_SIGNING: self._on_setup_signing,
             mavlink2.MAVLINK_MSG_ID_MISSION_REQUEST_LIST: self._on_mission_request_list,
+            mavlink2.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: self._on_ftp,
         }
         self._attitude_target_warned = False
 
@@ -717,9 +723,17 @@ class VehicleEndpoint:
         return mavlink2.MAVLink_param_value_message(name.encode(), value, ptype, self.params.count,
                                                     self.params.index(name))
 
+    def _hash_value(self) -> mavlink2.MAVLink_message:
+        """PX4's ``_HASH_CHECK`` PARAM_VALUE: UINT32 hash, index -1 (65535 on the wire)."""
+        h = self.params.hash_check()
+        value = struct.unpack("<f", struct.pack("<I", h))[0]
+        return mavlink2.MAVLink_param_value_message(_HASH_PARAM.encode(), value, _MAV_PARAM_TYPE_UINT32,
+                                                    self.params.count, 65535)
+
     def _on_param_request_list(self, msg: mavlink2.MAVLink_message, link: _Link) -> None:
         if self._param_target_ok(msg):
-            link.param_cursor = 0
+            # PX4: the hash first, so that a ground station can use its cache; a restart skips it
+            link.param_cursor = -1 if link.param_cursor is None else 0
             self.hub.param_senders.add((self.index, link.kind))
 
     def _on_param_request_read(self, msg: mavlink2.MAVLink_message, link: _Link) -> None:
@@ -731,6 +745,9 @@ class VehicleEndpoint:
         else:
             raw = msg.param_id
             name = (raw.decode("ascii", "replace") if isinstance(raw, bytes) else str(raw)).rstrip("\x00")
+            if name == _HASH_PARAM:
+                link.send(self._hash_value())
+                return
             if self.params.spec(name) is None:
                 name = None
         if name is not None:
@@ -741,6 +758,10 @@ class VehicleEndpoint:
             return
         raw = msg.param_id
         name = (raw.decode("ascii", "replace") if isinstance(raw, bytes) else str(raw)).rstrip("\x00")
+        if name == _HASH_PARAM:  # the ground station's cache matches: stop the list (MAV_HASH_CHK_EN)
+            if self.params.get_int("MAV_HASH_CHK_EN") == 1:
+                link.param_cursor = None
+            return
         err = self.params.handle_set(name, float(msg.param_value), int(msg.param_type))
         if err is not None:
             self.statustext(3, err)
@@ -756,6 +777,9 @@ class VehicleEndpoint:
         cur = link.param_cursor
         if cur is None:
             return False
+        if cur == -1:
+            link.send(self._hash_value())
+            cur = 0
         for _ in range(_PARAMS_PER_TICK):
             name = self.params.name_at(cur)
             if name is None:
@@ -765,6 +789,30 @@ class VehicleEndpoint:
             cur += 1
         link.param_cursor = cur
         return True
+
+    # -- MAVLink FTP (sitl_stub.ftp)
+    def _on_ftp(self, msg: mavlink2.MAVLink_message, link: _Link) -> None:
+        if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, COMPID):
+            return
+        if link.ftp is None:
+            link.ftp = FtpServer(self.hub.ftp_fs)
+        replies = link.ftp.handle(msg.payload, (msg.get_srcSystem(), msg.get_srcComponent()), self.hub.t_s)
+        self._send_ftp(link, replies)
+        if link.ftp.streaming or link.ftp.session_open:
+            self.hub.ftp_links.add(link)
+
+    @staticmethod
+    def _send_ftp(link: _Link, replies: list[tuple[bytes, int, int]]) -> None:
+        for payload, ts, tc in replies:
+            link.send(mavlink2.MAVLink_file_transfer_protocol_message(0, ts, tc, list(payload)))
+
+    def ftp_step(self, link: _Link) -> bool:
+        """Send the burst packets due on ``link``; False once it has no stream and no open session."""
+        srv = link.ftp
+        if srv is None:
+            return False
+        self._send_ftp(link, srv.stream(self.hub.t_s, _FTP_BURST_PER_TICK))
+        return srv.streaming or srv.session_open
 
     # -- misc protocol
     def _on_timesync(self, msg: mavlink2.MAVLink_message, link: _Link) -> None:
@@ -808,7 +856,7 @@ class EndpointHub:
     def __init__(self, *, loop: asyncio.AbstractEventLoop, frames: Frames, fleet: Fleet,
                  commanders: list[Commander], params: list[ParamStore], ports: PortPlan, speed: float,
                  signing_key: bytes | None = None, faults: dict[int, LinkFaultSpec] | None = None,
-                 gcs_link: bool = True, seed: int = 0) -> None:
+                 gcs_link: bool = True, seed: int = 0, ftp_fs: VirtualFs | None = None) -> None:
         self.loop = loop
         self.frames = frames
         self.fleet = fleet
@@ -825,6 +873,8 @@ class EndpointHub:
             LinkKind.GCS: streams.StreamSchedule(n, onboard=False),
         }
         self.param_senders: set[tuple[int, LinkKind]] = set()
+        self.ftp_fs: VirtualFs = ftp_fs if ftp_fs is not None else VirtualFs()
+        self.ftp_links: set[_Link] = set()
         self.text_links: set[_Link] = set()
         self.stats_setpoints_accepted = 0
         self.stats_setpoints_rejected = 0
@@ -873,6 +923,10 @@ class EndpointHub:
             for i, kind in list(self.param_senders):
                 if not vehicles[i].send_params_step(kind):
                     self.param_senders.discard((i, kind))
+        if self.ftp_links:
+            for link in list(self.ftp_links):
+                if not link.vehicle.ftp_step(link):
+                    self.ftp_links.discard(link)
         if self.text_links:
             now = time.monotonic()
             for link in list(self.text_links):

@@ -12,7 +12,8 @@ z_ned = 0. Vehicles spawn at ``spawn_ned_m``: resting on the ground, disarmed, w
 that position (position setpoint) until given another setpoint.
 
 Setpoints follow PX4 offboard semantics (NaN = not controlled); see :meth:`Fleet.set_setpoint`.
-``limits`` (PX4 MPC_* parameters) may be changed at any time and apply from the next substep.
+``limits`` (PX4 MPC_* parameters) may be changed at any time and apply from the next substep;
+:meth:`Fleet.set_vehicle_limits` changes one vehicle's.
 
 Timing: :meth:`Fleet.step` advances by whole substeps of 1/physics_rate_hz; a ``dt_s`` that is
 not a multiple carries the remainder to the next call, so ``t_s`` is always a whole number of
@@ -273,6 +274,19 @@ class Fleet:
             arr(yaw_rad, (n,), "yaw_rad"),
             arr(yaw_rate_rad_s, (n,), "yaw_rate_rad_s"),
         )
+
+    def set_vehicle_limits(self, i: int, **values: float) -> None:
+        """Set vehicle i's MPC_* limits (``TrackingLimits`` field names, e.g. ``xy_vel_max_m_s=3.0``);
+        the other vehicles keep theirs (a field shared by all becomes a per-vehicle array)."""
+        i = self._check_index(i)
+        lim = self.limits
+        for name, value in values.items():
+            if name not in TrackingLimits.__dataclass_fields__:
+                raise AttributeError(f"TrackingLimits has no field {name!r}")
+            cur = getattr(lim, name)
+            arr = np.array(np.broadcast_to(np.asarray(cur, dtype=float), (self.n,)))
+            arr[i] = float(value)
+            setattr(lim, name, arr)
 
     def reset_integrators(self, i: int) -> None:
         """Zero vehicle i's velocity-loop integrators."""

@@ -1,30 +1,41 @@
 """PX4 parameters and the MAVLink parameter protocol (PARAM_REQUEST_LIST / _READ / PARAM_SET).
 
-PX4 uses *bytewise* encoding on the wire (PX4_FACTS §4, §7 item 10): an INT32 parameter travels in
-PARAM_VALUE.param_value as the float whose four bytes are the int (MAV_SYS_ID = 1 arrives as
-1.4e-45 with param_type 6); REAL32 parameters are plain floats (type 9). PARAM_SET is echoed with a
-PARAM_VALUE carrying the new value; an unknown name gets no PARAM_VALUE (a STATUSTEXT instead), and
-a PARAM_SET whose type does not match the parameter's is refused the same way (mavlink_parameters.cpp).
+The parameter set is PX4 v1.16's, as PX4 SITL reports it for the SIH quadrotor: names, types and
+defaults in ``sitl_stub/data/px4_params_v1_16.json``, generated from PX4's own parameter definitions
+by ``sitl_stub/data/gen_params.py`` (the file names its source commit and the command that
+regenerates it). The index order is alphabetical, like PX4's generated parameter table.
 
-Only the parameters that matter to clients and to the stub's behaviour exist (PX4 has ~900). The
-index order is alphabetical, like PX4's generated parameter table. Values are per vehicle.
+PX4 uses *bytewise* encoding on the wire: an INT32 parameter travels in PARAM_VALUE.param_value as
+the float whose four bytes are the int (MAV_SYS_ID = 1 arrives as 1.4e-45 with param_type 6);
+REAL32 parameters are plain floats (type 9). PARAM_SET is echoed with a PARAM_VALUE carrying the
+new value; an unknown name gets no PARAM_VALUE (a STATUSTEXT instead), and a PARAM_SET whose type
+does not match the parameter's is refused the same way (PX4 ``mavlink_parameters.cpp``).
+
+Values are per vehicle. :data:`SIMULATED` lists the parameters the stub's behaviour reads; the
+others are stored and reported only.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import struct
+import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from enum import IntEnum
+from functools import cache
+from importlib import resources
+from typing import Any
 
 __all__ = [
-    "PX4_PARAMS",
+    "SIMULATED",
     "ParamSpec",
     "ParamStore",
     "ParamType",
     "decode_bytewise",
     "encode_bytewise",
+    "param_table",
 ]
 
 
@@ -37,55 +48,70 @@ class ParamType(IntEnum):
 
 @dataclass(frozen=True, slots=True)
 class ParamSpec:
-    """One parameter: PX4 name, wire type, default, and a short description with units."""
+    """One parameter: PX4 name, wire type and default (PX4 SITL's, SIH quadrotor)."""
 
     name: str
     type: ParamType
     default: float
-    doc: str
 
 
-def _i(name: str, default: int, doc: str) -> ParamSpec:
-    return ParamSpec(name, ParamType.INT32, float(default), doc)
+# What the stub's behaviour reads (sitl_stub.commander, sitl_stub.app, sitl_stub.endpoint).
+SIMULATED: dict[str, str] = {
+    "BAT1_CAPACITY": "battery capacity [mAh]; <= 0 (PX4's -1, unknown) simulates 5000 mAh",
+    "BAT1_N_CELLS": "number of battery cells",
+    "COM_DISARM_LAND": "auto-disarm this long after landing is detected [s]; <= 0 disables",
+    "COM_DISARM_PRFLT": "auto-disarm this long after arming if no takeoff follows [s]; <= 0 disables",
+    "COM_OBL_RC_ACT": "offboard-loss action: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, 4 Land, 5 Hold, "
+                      "6 Terminate, 7 Disarm",
+    "COM_OF_LOSS_T": "offboard signal timeout [s]",
+    "MAV_FWDEXTSP": "forward external setpoint messages (SET_POSITION_TARGET_*): 0 off, 1 on",
+    "MAV_SYS_ID": "system id (set per vehicle at boot; a change takes effect after reboot on PX4)",
+    "MIS_TAKEOFF_ALT": "default takeoff altitude above home [m] (NAV_TAKEOFF with NaN param7)",
+    "MPC_ACC_HOR_MAX": "maximum horizontal acceleration [m/s^2]",
+    "MPC_LAND_ALT1": "below this height above home the landing descent slows down [m]",
+    "MPC_LAND_ALT2": "below this height above home the descent is MPC_LAND_SPEED [m]",
+    "MPC_LAND_SPEED": "final landing descent speed [m/s]",
+    "MPC_TILTMAX_AIR": "maximum tilt in air [deg]",
+    "MPC_TKO_SPEED": "takeoff climb speed [m/s]",
+    "MPC_XY_CRUISE": "horizontal speed in auto modes (RTL, reposition) [m/s]",
+    "MPC_XY_VEL_MAX": "maximum horizontal velocity [m/s]",
+    "MPC_Z_VEL_MAX_DN": "maximum descent velocity [m/s]",
+    "MPC_Z_VEL_MAX_UP": "maximum climb velocity [m/s]",
+    "RTL_CONE_ANG": "half angle of the RTL return-altitude cone [deg]; 0 = always RTL_RETURN_ALT",
+    "RTL_DESCEND_ALT": "RTL loiter/descend altitude above home [m]",
+    "RTL_RETURN_ALT": "RTL return altitude above home [m]",
+    "SIM_BAT_MIN_PCT": "simulated battery does not drain below this [%]",
+}
+
+_TABLE_FILE = "px4_params_v1_16.json"
 
 
-def _f(name: str, default: float, doc: str) -> ParamSpec:
-    return ParamSpec(name, ParamType.REAL32, default, doc)
+@cache
+def _doc() -> dict[str, Any]:
+    doc: dict[str, Any] = json.loads(resources.files("sitl_stub.data").joinpath(_TABLE_FILE).read_text())
+    return doc
 
 
-# Defaults are PX4 v1.14+ defaults (commander_params.c, mission_params.c, rtl_params.c,
-# mc_pos_control_params.c, mavlink_params.c); MAV_SYS_ID is overridden per vehicle (rcS: instance+1).
-PX4_PARAMS: tuple[ParamSpec, ...] = (
-    _f("BAT1_CAPACITY", 5000.0, "battery capacity [mAh] (PX4 default -1 = unknown; the stub simulates 5000)"),
-    _i("BAT1_N_CELLS", 4, "number of battery cells"),
-    _f("COM_DISARM_LAND", 2.0, "auto-disarm this long after landing is detected [s]; <= 0 disables"),
-    _f("COM_DISARM_PRFLT", 10.0, "auto-disarm this long after arming if no takeoff follows [s]; <= 0 disables"),
-    _i("COM_OBL_RC_ACT", 0, "offboard-loss action: 0 Position, 1 Altitude, 2 Stabilized, 3 Return, "
-       "4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
-    _f("COM_OF_LOSS_T", 1.0, "offboard signal timeout [s]"),
-    _i("MAV_COMP_ID", 1, "component id"),
-    _i("MAV_FWDEXTSP", 1, "forward external setpoint messages (SET_POSITION_TARGET_*): 0 off, 1 on"),
-    _i("MAV_SYS_ID", 1, "system id (takes effect after reboot, as on PX4)"),
-    _i("MAV_TYPE", 2, "MAV_TYPE reported in HEARTBEAT (2 quadrotor)"),
-    _f("MIS_TAKEOFF_ALT", 2.5, "default takeoff altitude above home [m] (NAV_TAKEOFF with NaN param7)"),
-    _f("MPC_ACC_HOR_MAX", 5.0, "maximum horizontal acceleration [m/s^2]"),
-    _f("MPC_LAND_ALT1", 10.0, "below this height above home the landing descent slows down [m]"),
-    _f("MPC_LAND_ALT2", 5.0, "below this height above home the descent is MPC_LAND_SPEED [m]"),
-    _f("MPC_LAND_SPEED", 0.7, "final landing descent speed [m/s]"),
-    _f("MPC_TILTMAX_AIR", 45.0, "maximum tilt in air [deg]"),
-    _f("MPC_TKO_SPEED", 1.5, "takeoff climb speed [m/s]"),
-    _f("MPC_XY_CRUISE", 5.0, "horizontal speed in auto modes (RTL, reposition) [m/s]"),
-    _f("MPC_XY_VEL_MAX", 12.0, "maximum horizontal velocity [m/s]"),
-    _f("MPC_Z_VEL_MAX_DN", 1.5, "maximum descent velocity [m/s]"),
-    _f("MPC_Z_VEL_MAX_UP", 3.0, "maximum climb velocity [m/s]"),
-    _i("NAV_DLL_ACT", 0, "GCS connection loss action (0 disabled; the stub models only 0)"),
-    _i("RTL_CONE_ANG", 45, "half angle of the RTL return-altitude cone [deg]; 0 = always RTL_RETURN_ALT"),
-    _f("RTL_DESCEND_ALT", 30.0, "RTL loiter/descend altitude above home [m]"),
-    _f("RTL_RETURN_ALT", 60.0, "RTL return altitude above home [m]"),
-    _f("SIM_BAT_MIN_PCT", 50.0, "simulated battery does not drain below this [%] (PX4 SITL behaviour)"),
-)
-_SPEC_BY_NAME: dict[str, ParamSpec] = {p.name: p for p in PX4_PARAMS}
-assert list(_SPEC_BY_NAME) == sorted(_SPEC_BY_NAME), "PX4_PARAMS must be sorted by name"
+@cache
+def volatile_names() -> frozenset[str]:
+    """Parameters PX4 marks volatile (left out of PX4's parameter hash)."""
+    return frozenset(_doc().get("volatile", ()))
+
+
+@cache
+def param_table() -> tuple[tuple[ParamSpec, ...], dict[str, int]]:
+    """The PX4 parameter table (sorted by name) and each name's index."""
+    doc = _doc()
+    specs = tuple(ParamSpec(str(n), ParamType(int(t)), float(v)) for n, t, v in doc["params"])
+    names = [s.name for s in specs]
+    if names != sorted(names) or len(set(names)) != len(names):
+        raise ValueError(f"{_TABLE_FILE}: names must be unique and sorted")
+    index = {s.name: i for i, s in enumerate(specs)}
+    missing = sorted(set(SIMULATED) - set(index))
+    if missing:
+        raise ValueError(f"{_TABLE_FILE}: simulated parameters missing: {missing}")
+    return specs, index
+
 
 _F32 = struct.Struct("<f")
 _I32 = struct.Struct("<i")
@@ -109,49 +135,54 @@ class ParamStore:
     """One vehicle's parameter values, in PX4's index order, with change callbacks."""
 
     def __init__(self, overrides: dict[str, float] | None = None) -> None:
-        self._values: dict[str, float] = {p.name: p.default for p in PX4_PARAMS}
-        self._names: tuple[str, ...] = tuple(self._values)
+        specs, index = param_table()
+        self._specs = specs
+        self._index = index
+        self._values: list[float] = [s.default for s in specs]
         self._listeners: list[Callable[[str, float], None]] = []
         for name, value in (overrides or {}).items():
-            if name not in self._values:
+            i = index.get(name)
+            if i is None:
                 raise KeyError(f"unknown parameter {name!r}")
-            self._values[name] = self._coerce(name, value)
+            self._values[i] = self._coerce(specs[i], value)
 
     @staticmethod
-    def _coerce(name: str, value: float) -> float:
-        if _SPEC_BY_NAME[name].type is ParamType.INT32:
+    def _coerce(spec: ParamSpec, value: float) -> float:
+        if spec.type is ParamType.INT32:
             return float(int(value))
         return float(_F32.unpack(_F32.pack(value))[0])  # REAL32 precision
 
     @property
     def count(self) -> int:
-        return len(self._names)
+        return len(self._specs)
 
     def names(self) -> Iterable[str]:
-        return self._names
+        return (s.name for s in self._specs)
 
     def spec(self, name: str) -> ParamSpec | None:
-        return _SPEC_BY_NAME.get(name)
+        i = self._index.get(name)
+        return None if i is None else self._specs[i]
 
     def index(self, name: str) -> int:
-        return self._names.index(name)
+        return self._index[name]
 
     def name_at(self, index: int) -> str | None:
-        return self._names[index] if 0 <= index < len(self._names) else None
+        return self._specs[index].name if 0 <= index < len(self._specs) else None
 
     def __getitem__(self, name: str) -> float:
-        return self._values[name]
+        return self._values[self._index[name]]
 
     def get_int(self, name: str) -> int:
-        return int(self._values[name])
+        return int(self._values[self._index[name]])
 
     def set(self, name: str, value: float) -> None:
         """Set a value (already decoded, not bytewise); notifies listeners on change."""
         if not math.isfinite(value):
             raise ValueError(f"{name}: non-finite value")
-        new = self._coerce(name, value)
-        if new != self._values[name]:
-            self._values[name] = new
+        i = self._index[name]
+        new = self._coerce(self._specs[i], value)
+        if new != self._values[i]:
+            self._values[i] = new
             for cb in self._listeners:
                 cb(name, new)
 
@@ -160,12 +191,25 @@ class ParamStore:
 
     def wire_value(self, name: str) -> tuple[float, int]:
         """(param_value, param_type) for PARAM_VALUE."""
-        spec = _SPEC_BY_NAME[name]
-        return encode_bytewise(self._values[name], spec.type), int(spec.type)
+        i = self._index[name]
+        spec = self._specs[i]
+        return encode_bytewise(self._values[i], spec.type), int(spec.type)
+
+    def hash_check(self) -> int:
+        """PX4's ``param_hash_check()``: CRC32 (PX4's crc32part) over each non-volatile parameter's
+        name and 4-byte value, in index order; sent as the UINT32 ``_HASH_CHECK``."""
+        crc = 0
+        skip = volatile_names()
+        for spec, value in zip(self._specs, self._values, strict=True):
+            if spec.name in skip:
+                continue
+            raw = _I32.pack(int(value)) if spec.type is ParamType.INT32 else _F32.pack(value)
+            crc = zlib.crc32(raw, zlib.crc32(spec.name.encode(), crc ^ 0xFFFFFFFF)) ^ 0xFFFFFFFF
+        return crc
 
     def handle_set(self, name: str, wire: float, wire_type: int) -> str | None:
         """Apply a PARAM_SET. Returns None on success, else the PX4 STATUSTEXT explaining the refusal."""
-        spec = _SPEC_BY_NAME.get(name)
+        spec = self.spec(name)
         if spec is None:
             return f"[pm] unknown param: {name}"
         if wire_type != int(spec.type):

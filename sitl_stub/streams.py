@@ -46,9 +46,9 @@ MAG_NED_GAUSS = (0.215, 0.008, 0.43)  # Zurich
 UINT16_MAX = 65535
 
 # MAV_SYS_STATUS_SENSOR bits
-GYRO, ACCEL, MAG, ABS_PRESSURE, GPS = 0x1, 0x2, 0x4, 0x8, 0x20
+GYRO, ACCEL, MAG, ABS_PRESSURE, DIFF_PRESSURE, GPS = 0x1, 0x2, 0x4, 0x8, 0x10, 0x20
 ANG_RATE, ATT_STAB, YAW_POS, Z_ALT, XY_POS, MOTORS = 0x400, 0x800, 0x1000, 0x2000, 0x4000, 0x8000
-AHRS, BATTERY, PREARM, EXTENSION_USED = 0x200000, 0x2000000, 0x10000000, 0x80000000
+RC_RECEIVER, AHRS, LOGGING, BATTERY, PREARM = 0x10000, 0x200000, 0x1000000, 0x2000000, 0x10000000
 
 
 @dataclass(frozen=True, slots=True)
@@ -75,7 +75,7 @@ STREAMS: tuple[StreamDef, ...] = (
     StreamDef("TIMESYNC", 111, 10.0, 0.0),
     StreamDef("VFR_HUD", 74, 10.0, 4.0),
     StreamDef("GPS_RAW_INT", 24, 8.0, 5.0),
-    StreamDef("EXTENDED_SYS_STATE", 245, 5.0, 1.0),
+    StreamDef("EXTENDED_SYS_STATE", 245, 5.0, 1.0),  # measured 5.0 Hz; MAVSDK's action plugin sets 1 Hz
     StreamDef("SYS_STATUS", 1, 5.0, 1.0),
     StreamDef("ESTIMATOR_STATUS", 230, 1.0, 0.5),
     StreamDef("MISSION_CURRENT", 42, 1.0, 1.0),
@@ -401,17 +401,19 @@ def _extended_sys_state(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
 
 
 def sys_status_bits(c: Commander) -> tuple[int, int, int]:
-    present = GYRO | ACCEL | MAG | ABS_PRESSURE | GPS | ANG_RATE | ATT_STAB | YAW_POS | Z_ALT | XY_POS | MOTORS | (
-        AHRS | BATTERY | PREARM | EXTENSION_USED)
-    enabled = GYRO | ACCEL | MAG | ABS_PRESSURE | GPS | AHRS | BATTERY | PREARM | EXTENSION_USED
-    if c.armed:
-        enabled |= ANG_RATE | ATT_STAB | YAW_POS | Z_ALT | XY_POS | MOTORS
-    health = GYRO | ACCEL | MAG | ABS_PRESSURE | ANG_RATE | ATT_STAB | YAW_POS | Z_ALT | MOTORS | BATTERY | (
-        EXTENSION_USED)
+    """(present, enabled, health) as PX4 v1.16's SYS_STATUS stream fills them from its health report
+    (``streams/SYS_STATUS.hpp``), values measured on PX4 v1.16 SITL (SIH): RC is missing, so it is
+    enabled (required) but neither present nor healthy; GPS is present and the local position healthy
+    once the estimator is ready; the pre-arm bit is "the current mode can arm". No GEOFENCE bit (PX4
+    never sets it) and no MAV_SYS_STATUS_EXTENSION_USED. Armed or not, the bits are the same."""
+    present = GYRO | ACCEL | MAG | ABS_PRESSURE | XY_POS | LOGGING | BATTERY
+    health = GYRO | ACCEL | MAG | ABS_PRESSURE | DIFF_PRESSURE | GPS | ATT_STAB | MOTORS | AHRS | LOGGING | BATTERY
     if c.ready:
-        health |= GPS | AHRS | XY_POS
+        present |= GPS
+        health |= XY_POS
     if c.prearm_ok:
         health |= PREARM
+    enabled = present | RC_RECEIVER  # "enabled if present or unhealthy (required, but missing)"
     return present, enabled, health
 
 

@@ -71,6 +71,14 @@ def _wall(sim_s: float) -> float:
     return sim_s / SPEED * 3.0 + 2.0
 
 
+def _ready(c: MavClient, sysid: int) -> None:
+    """Pre-flight checks pass and the estimate is ready: SYS_STATUS's pre-arm bit (as on PX4, whose
+    heartbeat says STANDBY seconds before the vehicle can arm)."""
+    ss = c.wait_type("SYS_STATUS", _wall(READY_DELAY), sysid,
+                     lambda m: bool(m.onboard_control_sensors_health & 0x10000000))
+    assert ss is not None, f"vehicle {sysid} never ready"
+
+
 def _sim_wait(c: MavClient, sysid: int, sim_s: float) -> None:
     """Let sim_s of the stub's sim time pass (by its ATTITUDE stamps), whatever the real-time factor."""
     m = c.wait_type("ATTITUDE", 2, sysid)
@@ -291,15 +299,17 @@ def test_heartbeat_boot_and_readiness(stub: tuple[StubProcess, list[MavClient]])
     assert att is not None and att.time_boot_ms < (READY_DELAY - 2.0) * 1000, "machine too slow for this check"
     ss = c.wait_type("SYS_STATUS", 1, 3)
     assert ss is not None and not ss.onboard_control_sensors_health & 0x10000000
-    assert not ss.onboard_control_sensors_health & 0x20
+    assert not ss.onboard_control_sensors_present & 0x20  # no GPS yet (PX4: present once the EKF uses it)
     assert c.ack_result(3, 400, 1) == TEMP_REJECTED
     assert c.ack_result(3, 512, 242) == DENIED  # no home yet
     hb = _hb(c, 3, lambda m: m.system_status == 3, timeout=_wall(READY_DELAY))
-    ss = c.wait_type("SYS_STATUS", 2, 3)
+    ss = c.wait_type("SYS_STATUS", _wall(READY_DELAY), 3,
+                     lambda m: bool(m.onboard_control_sensors_health & 0x10000000))  # MAV_SYS_STATUS_PREARM_CHECK
     assert ss is not None
-    for bits in (ss.onboard_control_sensors_present, ss.onboard_control_sensors_health):
-        assert bits & 0x20 and bits & 0x1 and bits & 0x2 and bits & 0x4 and bits & 0x80000000
-    assert ss.onboard_control_sensors_health & 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK
+    # PX4 v1.16 SITL's bits once ready: present 0x300402f, enabled 0x301402f (RC required but missing),
+    # health 0x1320c83f; no GEOFENCE (0x100000) bit
+    assert (ss.onboard_control_sensors_present, ss.onboard_control_sensors_enabled,
+            ss.onboard_control_sensors_health) == (0x300402F, 0x301402F, 0x1320C83F)
     gps = c.wait_type("GPS_RAW_INT", 2, 3, lambda m: m.fix_type == 3)
     assert gps is not None
     home = c.wait_type("HOME_POSITION", 5, 3)
@@ -317,7 +327,7 @@ def test_command_acks_edge_cases(stub: tuple[StubProcess, list[MavClient]]) -> N
     """PX4_FACTS §2-3 and §7 item 7 on a fresh, disarmed vehicle (sysid 3)."""
     _, clients = stub
     c = clients[2]
-    _hb(c, 3, lambda m: m.system_status == 3, timeout=8)
+    _ready(c, 3)
     # ACK addressing: to the sender's ids
     acks = c.command(3, 31000)
     assert acks == [(31000, UNSUPPORTED, 245, 190)]
@@ -390,11 +400,17 @@ def test_parameters(stub: tuple[StubProcess, list[MavClient]]) -> None:
     seen: dict[int, mavlink2.MAVLink_message] = {}
     count = None
     deadline = time.monotonic() + 5
+    first: mavlink2.MAVLink_message | None = None
     while time.monotonic() < deadline and (count is None or len(seen) < count):
         m = c.wait_type("PARAM_VALUE", max(0.01, deadline - time.monotonic()), 3)
         if m is not None:
+            first = first or m
+            if m.param_id == "_HASH_CHECK":  # PX4 sends its parameter hash first (UINT32, index -1)
+                assert m.param_type == 5 and m.param_index == 65535
+                continue
             seen[m.param_index] = m
             count = m.param_count
+    assert first is not None and first.param_id == "_HASH_CHECK"
     assert count is not None and len(seen) == count and sorted(seen) == list(range(count))
     names = [seen[i].param_id for i in range(count)]
     assert names == sorted(names)
@@ -466,7 +482,7 @@ def test_set_message_interval_changes_measured_rate(stub: tuple[StubProcess, lis
 def test_full_flight_arm_takeoff_offboard_hold_rtl_land_autodisarm(stub: tuple[StubProcess, list[MavClient]]) -> None:
     _, clients = stub
     c = clients[0]
-    _hb(c, 1, lambda m: m.system_status == 3, timeout=8)
+    _ready(c, 1)
     # takeoff altitude from the parameter (NAV_TAKEOFF with NaN param7)
     c.send(mavlink2.MAVLink_param_set_message(1, 1, b"MIS_TAKEOFF_ALT", 3.0, 9), 1)
     assert c.wait_type("PARAM_VALUE", 2, 1, lambda m: m.param_id == "MIS_TAKEOFF_ALT") is not None
@@ -516,7 +532,7 @@ def test_full_flight_arm_takeoff_offboard_hold_rtl_land_autodisarm(stub: tuple[S
 def test_offboard_rules_and_offboard_loss_failsafe(stub: tuple[StubProcess, list[MavClient]]) -> None:
     _, clients = stub
     c = clients[1]
-    _hb(c, 2, lambda m: m.system_status == 3, timeout=8)
+    _ready(c, 2)
     # disarmed in OFFBOARD: invalid setpoints are no proof of life
     assert c.ack_result(2, 176, 1, 6, 0) == ACCEPTED
     invalid = [
