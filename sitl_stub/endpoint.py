@@ -49,6 +49,7 @@ from sitl_stub.commander import (
     Setpoint,
 )
 from sitl_stub.ftp import FtpServer, VirtualFs
+from sitl_stub.rootfs import GENERAL_URI, ComponentMetadataMessage, component_general, px4_sitl_rootfs
 
 if TYPE_CHECKING:
     from sitl_stub.commander import Commander
@@ -474,6 +475,7 @@ class VehicleEndpoint:
             mavlink2.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL: self._on_ftp,
         }
         self._attitude_target_warned = False
+        self.ftp_fs: VirtualFs | None = None  # made on the first FTP request (sitl_stub.rootfs)
 
     # -- lifecycle
     async def open(self) -> None:
@@ -597,6 +599,10 @@ class VehicleEndpoint:
         if not math.isfinite(msg_id_f):
             return MAV_RESULT_DENIED
         msg_id = round(msg_id_f)
+        if msg_id == ComponentMetadataMessage.id:
+            link.send(ComponentMetadataMessage(int(self.hub.t_s * 1000) & 0xFFFFFFFF, component_general()[1],
+                                               GENERAL_URI.encode()))
+            return MAV_RESULT_ACCEPTED
         m = streams.build_message(msg_id, self.hub.snapshot(), self.index, self.sysid)
         if m is None:
             return MAV_RESULT_DENIED
@@ -795,7 +801,9 @@ class VehicleEndpoint:
         if msg.target_system not in (0, self.sysid) or msg.target_component not in (0, COMPID):
             return
         if link.ftp is None:
-            link.ftp = FtpServer(self.hub.ftp_fs)
+            if self.ftp_fs is None:
+                self.ftp_fs = px4_sitl_rootfs(self.params)
+            link.ftp = FtpServer(self.ftp_fs)
         replies = link.ftp.handle(msg.payload, (msg.get_srcSystem(), msg.get_srcComponent()), self.hub.t_s)
         self._send_ftp(link, replies)
         if link.ftp.streaming or link.ftp.session_open:
@@ -856,7 +864,7 @@ class EndpointHub:
     def __init__(self, *, loop: asyncio.AbstractEventLoop, frames: Frames, fleet: Fleet,
                  commanders: list[Commander], params: list[ParamStore], ports: PortPlan, speed: float,
                  signing_key: bytes | None = None, faults: dict[int, LinkFaultSpec] | None = None,
-                 gcs_link: bool = True, seed: int = 0, ftp_fs: VirtualFs | None = None) -> None:
+                 gcs_link: bool = True, seed: int = 0) -> None:
         self.loop = loop
         self.frames = frames
         self.fleet = fleet
@@ -873,7 +881,6 @@ class EndpointHub:
             LinkKind.GCS: streams.StreamSchedule(n, onboard=False),
         }
         self.param_senders: set[tuple[int, LinkKind]] = set()
-        self.ftp_fs: VirtualFs = ftp_fs if ftp_fs is not None else VirtualFs()
         self.ftp_links: set[_Link] = set()
         self.text_links: set[_Link] = set()
         self.stats_setpoints_accepted = 0

@@ -153,6 +153,8 @@ class VirtualFs:
         self._files: dict[str, bytes | Callable[[], bytes]] = {}
         self._dirs: dict[str, list[str]] = {"": []}
         self._other: set[str] = set()
+        self._as_link: set[str] = set()  # directories reached through a symlink: listed as "S"
+        self._order: dict[str, list[str]] = {}
 
     @staticmethod
     def norm(path: str) -> str:
@@ -166,12 +168,18 @@ class VirtualFs:
         if name not in self._dirs[parent]:
             self._dirs[parent].append(name)
 
-    def add_dir(self, path: str) -> None:
+    def add_dir(self, path: str, *, listed_as_link: bool = False) -> None:
         path = self.norm(path)
+        if listed_as_link:
+            self._as_link.add(path)
         if path in self._dirs:
             return
         self._dirs[path] = []
         self._add_parent(path)
+
+    def set_order(self, path: str, names: list[str]) -> None:
+        """readdir order of a directory, ``.`` and ``..`` included (names not given follow)."""
+        self._order[self.norm(path)] = list(names)
 
     def add_file(self, path: str, content: bytes | Callable[[], bytes]) -> None:
         path = self.norm(path)
@@ -204,10 +212,17 @@ class VirtualFs:
         names = self._dirs.get(d)
         if names is None:
             return None
-        out: list[tuple[str, str, int]] = [("S", ".", 0), ("S", "..", 0)]
-        for name in names:
+        order = self._order.get(d)
+        if order is None:
+            order = [".", "..", *names]
+        else:
+            order = [*order, *(n for n in names if n not in order)]
+        out: list[tuple[str, str, int]] = []
+        for name in order:
             full = posixpath.join(d, name) if d else name
-            if full in self._dirs:
+            if name in (".", "..") or full in self._as_link:
+                out.append(("S", name, 0))
+            elif full in self._dirs:
                 out.append(("D", name, 0))
             elif full in self._files:
                 out.append(("F", name, self.size(full) or 0))
@@ -376,13 +391,16 @@ class FtpServer:
         p.data[:4] = struct.pack("<I", size)
         return ErrorCode.NONE
 
-    def _read_at(self, offset: int, n: int) -> bytes | None:
-        """read() at ``offset`` from the open file; None (errno set) when it fails."""
+    def _read_at(self, offset: int, n: int, *, set_errno: bool = True) -> bytes | None:
+        """lseek() + read() at ``offset`` in the open file; None when it fails (errno set only if
+        ``set_errno``: PX4's burst stream reports the failure with whatever errno it had before)."""
         if self._open_path is None:
-            self._errno = EBADF
+            if set_errno:
+                self._errno = EBADF
             return None
         if self._open_content is None:
-            self._errno = EISDIR
+            if set_errno:
+                self._errno = EISDIR
             return None
         return self._open_content[offset:offset + n]
 
@@ -432,7 +450,7 @@ class FtpServer:
             if self._stream_offset >= self._file_size:
                 err = ErrorCode.EOF
             else:
-                chunk = self._read_at(self._stream_offset, MAX_DATA)
+                chunk = self._read_at(self._stream_offset, MAX_DATA, set_errno=False)
                 if chunk is None:
                     err = ErrorCode.FAIL_ERRNO
             if err != ErrorCode.NONE or chunk is None:

@@ -1,0 +1,252 @@
+"""MAVLink FTP of sitl_stub against pymavlink's own FTP client (``pymavlink.mavftp.MAVFTP``, the code
+behind MAVProxy's ``ftp`` and ``param ftp``), and a fuzz of 10 000 malformed requests (issue 19).
+
+What PX4 v1.16 SITL answered (measured with pymavlink on a PX4 v1.16.0 SITL, SIH quadrotor) is what
+the tests ask: PX4 has no ``@PARAM/param.pck`` (an ArduPilot virtual file), so a parameter download
+over FTP is NAKed FileNotFound at once and the client falls back to PARAM_REQUEST_LIST, which
+delivers PX4's 904 parameters; ``/`` and ``/etc/extras`` list as on PX4; the component metadata
+announced by COMPONENT_METADATA downloads by burst read and checks against its CRC.
+"""
+
+from __future__ import annotations
+
+import json
+import lzma
+import random
+import socket
+import struct
+import time
+import zlib
+from collections.abc import Iterator
+
+import pytest
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import common as mavlink2
+from pymavlink.mavftp import MAVFTP, FtpError
+from stub_util import StubProcess, free_port_offset, run_stub
+
+from sitl_stub.params import param_table
+
+pytestmark = pytest.mark.network
+
+PX4_SITL_COUNT = 904
+_HDR = struct.Struct("<HBBBBBBI")
+ACK, NAK = 128, 129
+
+
+@pytest.fixture(scope="module")
+def stub() -> Iterator[StubProcess]:
+    k = free_port_offset(1)
+    with run_stub(["--vehicles", "1", "--speed", "1", "--ready-delay", "1", "--no-gcs-link"],
+                  n_vehicles=1, port_offset=k) as sp:
+        yield sp
+        assert sp.alive(), "stub died"
+
+
+@pytest.fixture()
+def master(stub: StubProcess) -> Iterator[mavutil.mavfile]:
+    m = mavutil.mavlink_connection(f"udpin:127.0.0.1:{stub.onboard_port(0)}", source_system=245,
+                                   source_component=190)
+    try:
+        assert m.wait_heartbeat(timeout=10) is not None
+        yield m
+    finally:
+        m.close()
+
+
+def _crc32_px4(data: bytes) -> int:
+    return zlib.crc32(data, 0xFFFFFFFF) ^ 0xFFFFFFFF
+
+
+def test_param_download_over_ftp_falls_back_like_mavproxy(master: mavutil.mavfile, tmp_path: object) -> None:
+    ftp = MAVFTP(master, 1, 1)
+    ftp.cmd_getparams([str(tmp_path) + "/params.parm"])
+    ret = ftp.process_ftp_reply("OpenFileRO", timeout=10)
+    assert ret.error_code == FtpError.FileNotFound  # the NAK, not a timeout (that would be FtpError.Fail)
+    # MAVProxy's fallback: PARAM_REQUEST_LIST, then the missing indices one by one
+    master.mav.param_request_list_send(1, 1)
+    seen: dict[int, mavlink2.MAVLink_message] = {}
+    count: int | None = None
+    deadline = time.monotonic() + 20
+    while time.monotonic() < deadline and (count is None or len(seen) < count):
+        m = master.recv_match(type="PARAM_VALUE", blocking=True, timeout=1)
+        if m is None:
+            if count is not None:
+                for i in set(range(count)) - set(seen):
+                    master.mav.param_request_read_send(1, 1, b"", i)
+            continue
+        if m.param_id == "_HASH_CHECK":
+            continue
+        seen[m.param_index] = m
+        count = m.param_count
+    assert count is not None and len(seen) == count
+    assert abs(count - PX4_SITL_COUNT) <= 0.05 * PX4_SITL_COUNT
+    specs, index = param_table()
+    names = ["BAT1_N_CELLS", "CA_ROTOR_COUNT", "COM_DISARM_LAND", "COM_OF_LOSS_T", "COM_OBL_RC_ACT", "COM_RC_IN_MODE",
+             "EKF2_GPS_DELAY", "IMU_GYRO_RATEMAX", "MAV_TYPE", "MIS_TAKEOFF_ALT", "MPC_ACC_HOR_MAX", "MPC_LAND_SPEED",
+             "MPC_TILTMAX_AIR", "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_DN", "NAV_DLL_ACT", "RTL_RETURN_ALT", "SDLOG_PROFILE",
+             "SYS_AUTOSTART", "SIM_BAT_MIN_PCT"]
+    by_name = {m.param_id: m for m in seen.values()}
+    for name in names:
+        spec = specs[index[name]]
+        m = by_name[name]
+        assert m.param_type == int(spec.type), name
+        value = struct.unpack("<i", struct.pack("<f", m.param_value))[0] if m.param_type == 6 else m.param_value
+        assert value == pytest.approx(spec.default), name
+
+
+def test_list_and_component_metadata_by_burst_read(master: mavutil.mavfile) -> None:
+    ftp = MAVFTP(master, 1, 1)
+    # PX4 answers a request whose seq + 1 is its last small reply's seq with that reply (a lost-ACK
+    # resend): a second client starting at seq 0 after the first test's seq-0 request must not
+    ftp.seq = 500
+    ftp.cmd_list(["/"])
+    ftp.process_ftp_reply("ListDirectory", timeout=10)  # (this pymavlink reports Fail even for a full listing)
+    listing = {e.name: e for e in ftp.list_result}
+    assert {"log", "eeprom", "dataman", "parameters.bson"} <= set(listing)
+    assert listing["dataman"].size_b == 1208528 and listing["log"].is_dir
+    # COMPONENT_METADATA (pymavlink's common dialect has no definition: id 397 arrives unknown)
+    master.mav.command_long_send(1, 1, 512, 0, 397, 0, 0, 0, 0, 0, 0)
+    raw = None
+    deadline = time.monotonic() + 5
+    while raw is None and time.monotonic() < deadline:
+        m = master.recv_match(blocking=True, timeout=0.5)
+        if m is not None and m.get_type() == "UNKNOWN_397":
+            raw = bytes(m.data).ljust(108, b"\x00")
+    assert raw is not None
+    _, file_crc = struct.unpack_from("<II", raw)
+    uri = raw[8:108].rstrip(b"\x00").decode()
+    assert uri == "mftp://etc/extras/component_general.json.xz"
+    data = ftp.read("/etc/extras/component_general.json.xz", 0)
+    assert data is not None
+    general = lzma.decompress(data)
+    assert _crc32_px4(general) == file_crc
+    doc = json.loads(general)
+    [ptype] = [t for t in doc["metadataTypes"] if t["type"] == 1]
+    pdata = ftp.read(ptype["uri"].removeprefix("mftp://"), 0)
+    assert pdata is not None and _crc32_px4(pdata) == ptype["fileCrc"]
+    params = json.loads(lzma.decompress(pdata))["parameters"]
+    assert len(params) == len(param_table()[0])
+
+
+# -- fuzz ------------------------------------------------------------------------------------
+
+
+class _Raw:
+    """A bare UDP MAVLink client: FILE_TRANSFER_PROTOCOL requests and their replies by seq."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+        self.sock.bind(("127.0.0.1", port))
+        self.sock.settimeout(0.5)
+        self.mav = mavlink2.MAVLink(None, 245, 190)
+        self.mav.robust_parsing = True
+        self.remote: tuple[str, int] | None = None
+
+    def recv(self, until: float) -> list[mavlink2.MAVLink_message]:
+        out = []
+        while time.monotonic() < until:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except TimeoutError:
+                continue
+            self.remote = addr
+            for m in self.mav.parse_buffer(data) or []:
+                out.append(m)
+            return out
+        return out
+
+    def send_ftp(self, payload: bytes, target: tuple[int, int] = (1, 1)) -> None:
+        assert self.remote is not None
+        msg = mavlink2.MAVLink_file_transfer_protocol_message(0, target[0], target[1],
+                                                             list(payload.ljust(251, b"\x00")[:251]))
+        self.sock.sendto(msg.pack(self.mav), self.remote)
+        self.mav.seq = (self.mav.seq + 1) % 256
+
+
+def _malformed(rng: random.Random, seq: int) -> tuple[bytes, int | None, int | None]:
+    """A malformed request and the NAK error code PX4 answers it with (None: no NAK expected)."""
+    kind = rng.randrange(7)
+    data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 239)))
+    if kind == 0:  # size beyond the 239-byte data area
+        return _HDR.pack(seq, rng.randrange(256), rng.randrange(256), rng.randrange(240, 256), 0, 0, 0,
+                         rng.randrange(1 << 32)) + data, NAK, 3
+    if kind == 1:  # opcodes PX4 does not know (including the reply opcodes)
+        op = rng.choice([*range(16, 128), *range(128, 256)])
+        return _HDR.pack(seq, 0, op, len(data), 0, 0, 0, 0) + data, NAK, 7
+    if kind == 2:  # ReadFile / TerminateSession without an open session
+        op = rng.choice([1, 5])
+        return _HDR.pack(seq, rng.randrange(256), op, rng.randrange(0, 240), 0, 0, 0, rng.randrange(1 << 32)), NAK, 4
+    if kind == 3:  # paths that do not exist (random bytes, unterminated, ../ escapes)
+        path = rng.choice([b"nonexistent/" + data[:100], b"../" * rng.randrange(1, 30), b"\xff\xfe" + data[:60]])
+        op = rng.choice([3, 4])
+        return _HDR.pack(seq, 0, op, len(path), 0, 0, 0, rng.randrange(4)) + path, NAK, 10
+    if kind == 4:  # writes: the stub's file system is read-only (FailErrno, EROFS)
+        op = rng.choice([6, 8, 9, 10, 12, 13])
+        return _HDR.pack(seq, 0, op, len(data[:200]), 0, 0, 0, 0) + data[:200], NAK, 2
+    if kind == 5:  # truncated payloads (MAVLink 2 zero-fills them: kCmdNone, ACKed)
+        return _HDR.pack(seq, 0, 0, 0, 0, 0, 0, 0)[: rng.randrange(2, 12)], ACK, None
+    # random bytes anywhere: answered somehow, never a crash
+    return struct.pack("<H", seq) + bytes(rng.randrange(256) for _ in range(249)), None, None
+
+
+def test_fuzz_ten_thousand_malformed_requests(stub: StubProcess) -> None:
+    rng = random.Random(19)
+    c = _Raw(stub.onboard_port(0))
+    try:
+        until = time.monotonic() + 10
+        while not any(m.get_type() == "HEARTBEAT" for m in c.recv(until)):
+            assert time.monotonic() < until, "no heartbeat"
+        c.send_ftp(bytes(_HDR.pack(0, 0, 2, 0, 0, 0, 0, 0)))  # ResetSessions
+        n, batch = 10_000, 50
+        seq = 10
+        checked = naks = 0
+        for start in range(0, n, batch):
+            expect: dict[int, tuple[int | None, int | None]] = {}
+            for _ in range(min(batch, n - start)):
+                payload, opcode, err = _malformed(rng, seq)
+                if len(payload) >= 2 and err is not None and rng.random() < 0.01:
+                    # an occasional request with a foreign target: PX4 ignores it
+                    c.send_ftp(payload, (rng.randrange(2, 255), 1))
+                    seq += 2
+                    continue
+                reply_seq = (struct.unpack_from("<H", payload.ljust(2, b"\x00"))[0] + 1) & 0xFFFF
+                expect[reply_seq] = (opcode, err)
+                c.send_ftp(payload)
+                seq += 2  # never seq+1 of the previous reply: no resend of a cached reply
+            got: dict[int, tuple[int, int]] = {}
+            deadline = time.monotonic() + 10
+            while len(got) < len(expect) and time.monotonic() < deadline:
+                for m in c.recv(deadline):
+                    if m.get_type() == "FILE_TRANSFER_PROTOCOL" and m.get_srcSystem() == 1:
+                        p = bytes(m.payload)
+                        s, _, op, size, _, _, _, _ = _HDR.unpack_from(p)
+                        got[s] = (op, p[12] if size else 0)
+            for s, (opcode, err) in expect.items():
+                if opcode is None:
+                    continue
+                assert s in got, f"no reply to seq {s - 1}"
+                assert got[s][0] == opcode, (s, got[s], opcode, err)
+                if err is not None:
+                    assert got[s][1] == err, (s, got[s], err)
+                checked += 1
+                naks += opcode == NAK
+            # a burst started by random bytes is ended, so the next batch is not flooded
+            c.send_ftp(bytes(_HDR.pack(seq, 0, 2, 0, 0, 0, 0, 0)))
+            seq += 2
+        assert checked > 8000 and naks > 6000
+        # the vehicle still answers: a valid list of "/"
+        path = b"/"
+        c.send_ftp(_HDR.pack(seq, 0, 3, len(path), 0, 0, 0, 0) + path)
+        deadline = time.monotonic() + 5
+        ok = False
+        while not ok and time.monotonic() < deadline:
+            for m in c.recv(deadline):
+                if m.get_type() == "FILE_TRANSFER_PROTOCOL":
+                    s, _, op, _, req, _, _, _ = _HDR.unpack_from(bytes(m.payload))
+                    ok = ok or (s == seq + 1 and op == ACK and req == 3)
+        assert ok
+        assert stub.alive()
+    finally:
+        c.sock.close()
