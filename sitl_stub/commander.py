@@ -1,6 +1,6 @@
 """PX4 commander + navigator emulation for one vehicle: arming, modes, auto modes, failsafes.
 
-What is modelled (PX4_FACTS §1-3, §7; PX4 Commander.cpp, UserModeIntention.cpp, failsafe.cpp):
+What is modelled (PX4 Commander.cpp, UserModeIntention.cpp, failsafe.cpp):
 
 - **Boot** disarmed in AUTO_LOITER (Hold). The vehicle becomes *ready* (GPS 3D fix, pre-arm bit,
   home and global position valid) ``ready_delay_s`` of sim time after boot (PX4 SITL needs ~11 s).
@@ -16,7 +16,7 @@ What is modelled (PX4_FACTS §1-3, §7; PX4 Commander.cpp, UserModeIntention.cpp
   landing, COM_DISARM_PRFLT after arming without takeoff.
 - **Offboard loss** (armed in OFFBOARD, last setpoint older than COM_OF_LOSS_T): the action of
   COM_OBL_RC_ACT. For 0/1/2 (Position/Altitude/Stabilized) with no RC this is what PX4 v1.16 did
-  (PX4_FACTS §7 item 9): the heartbeat shows POSCTL/ALTCTL/STABILIZED, the vehicle descends in
+  (docs/px4.md): the heartbeat shows POSCTL/ALTCTL/STABILIZED, the vehicle descends in
   place at landing speed, lands and auto-disarms; after the disarm the heartbeat shows OFFBOARD
   again. 3 Return, 4 Land, 5 Hold fly those modes; 6 Terminate cuts the motors; 7 Disarm disarms.
   Like PX4's mode-fallback failsafe, it clears when setpoints resume (back to OFFBOARD), on a user

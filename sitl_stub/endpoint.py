@@ -1,4 +1,4 @@
-"""Per-vehicle MAVLink endpoints on the PX4 SITL ports (PX4_FACTS §5, §7).
+"""Per-vehicle MAVLink endpoints on the PX4 SITL ports (docs/px4.md).
 
 Vehicle i (sysid i+1, compid 1) has two UDP links, like ``px4-rc.mavlink``:
 

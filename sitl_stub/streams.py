@@ -1,6 +1,6 @@
 """Telemetry streams: PX4's message set and default rates per link mode, scheduled for N vehicles.
 
-Rates are PX4 v1.16 SITL as measured (PX4_FACTS §7): the *onboard* link (14540+i) and the *normal*
+Rates are PX4 v1.16 SITL as measured (docs/px4.md): the *onboard* link (14540+i) and the *normal*
 (GCS, 14550) link with the rates that ``px4-rc.mavlink`` raises on it. Rates are in sim time (a
 ``--speed K`` world sends K times as many messages per wall second, like PX4 lockstep with
 PX4_SIM_SPEED_FACTOR). Messages the pymavlink ``common`` dialect cannot encode (CURRENT_MODE,
@@ -39,7 +39,7 @@ __all__ = [
     "build_message",
 ]
 
-AUTOPILOT_CAPABILITIES = 59647  # measured on PX4 v1.16 SITL (PX4_FACTS §7 item 11)
+AUTOPILOT_CAPABILITIES = 59647  # measured on PX4 v1.16 SITL (docs/px4.md)
 FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # v1.16.0, FIRMWARE_VERSION_TYPE_OFFICIAL
 GRAVITY_M_S2 = 9.80665
 MAG_NED_GAUSS = (0.215, 0.008, 0.43)  # Zurich
