@@ -185,6 +185,12 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
         if not re.fullmatch(r"[0-9a-fA-F]{64}", key_hex):
             raise _ArgError("--signing-key must be 64 hex digits (32 bytes)")
         key = bytes.fromhex(key_hex)
+    elif mission is not None and mission.security.mavlink_key_file is not None:  # the GCS's own key
+        from swarmgcs.mavlink.keys import KeyFileError, read_key_file
+        try:
+            key = read_key_file(mission.security.mavlink_key_file)[0]
+        except KeyFileError as err:
+            raise _ArgError(f"mission security.mavlink_key_file: {err}") from None
     for spec in args.link_fault:
         faults.update(parse_link_fault(spec, n))
     if args.zenoh_listen is not None:

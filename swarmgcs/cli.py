@@ -166,11 +166,38 @@ def cmd_start(args: argparse.Namespace) -> int:
     path = resolve_mission_path(args.mission)
     mission = load_mission(path)
     check_flight(mission, str(path), args.duration)
+    _ensure_key(mission)
     if args.agents:
         from swarmgcs.agents import run_agents
 
         return run_agents(mission, path, Path(args.runs_dir), args.duration, args.json)
     return run_mission(mission, _run_options(args, path, flight_log=not args.no_log))
+
+
+def _ensure_key(mission: Any) -> None:
+    """``[security] create_key``: make the mission's key file at first use (mode 0600)."""
+    from pathlib import Path
+
+    from swarmgcs.mavlink.keys import new_key_file
+
+    sec = mission.security
+    if sec.mavlink_key_file is not None and sec.create_key and not Path(sec.mavlink_key_file).expanduser().exists():
+        p = new_key_file(sec.mavlink_key_file)
+        _err(f"new MAVLink signing key {p} (mode 0600)")
+
+
+# ---------------------------------------------------------------------------------------- keys
+def cmd_keys_new(args: argparse.Namespace) -> int:
+    from swarmgcs.mavlink.keys import new_key_file
+
+    try:
+        p = new_key_file(args.path)
+    except FileExistsError:
+        raise ConfigError(f"{args.path}: exists; not overwritten (a vehicle may hold that key)") from None
+    except OSError as err:
+        raise ConfigError(f"{args.path}: cannot write: {err.strerror or err}") from None
+    print(f"{p}: new 32-byte MAVLink signing key, mode 0600")
+    return EXIT_OK
 
 
 # --------------------------------------------------------------------------------------- agent
@@ -265,6 +292,12 @@ def build_parser() -> argparse.ArgumentParser:
     ag.add_argument("--runs-dir", default="runs", help="where the run folder is created (default ./runs)")
     ag.add_argument("--no-live", action="store_true", help="plain progress lines instead of the live view")
     ag.set_defaults(func=cmd_agent)
+
+    ks = sub.add_parser("keys", help="MAVLink 2 signing keys")
+    ksub = ks.add_subparsers(dest="keys_command", required=True, metavar="KEYS_COMMAND")
+    kn = ksub.add_parser("new", help="write a random 32-byte key file (mode 0600; never overwrites)")
+    kn.add_argument("path", help="the key file to create")
+    kn.set_defaults(func=cmd_keys_new)
 
     rp = sub.add_parser("report", help="paper-style figures and a text summary of a run folder")
     rp.add_argument("run_dir", help="a run folder (runs/<time>-<mission>)")

@@ -418,6 +418,27 @@ class Mqtt(_Strict):
     topic_prefix: PrefixStr = "swarmgcs"  # topics are <prefix>/<mission name>/...: no wildcards
 
 
+class Security(_Strict):
+    """Link authentication. ``mavlink_key_file``: a file of exactly 32 raw bytes (``swarmgcs keys new
+    PATH`` makes one, mode 0600), the MAVLink 2 signing key of every vehicle link; ``~`` is expanded,
+    a relative path is relative to the working directory. The file is checked at load (it must
+    exist and hold 32 bytes) unless ``create_key`` is true: then ``swarmgcs start`` creates it at
+    first use. The bundled simulator signs with the same key (``[sitl] signing_key_hex`` unset).
+    Only the path is ever held here, printed or logged, never the key."""
+
+    create_key: bool = False
+    mavlink_key_file: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
+
+    @field_validator("mavlink_key_file")
+    @classmethod
+    def _key_file(cls, v: str | None, info: ValidationInfo) -> str | None:
+        if v is not None and not info.data.get("create_key", False):
+            from swarmgcs.mavlink.keys import read_key_file
+
+            read_key_file(v)  # KeyFileError (a ValueError) names the path, never the key
+        return v
+
+
 class Mission(_Strict):
     """A whole mission file."""
 
@@ -435,6 +456,7 @@ class Mission(_Strict):
     sitl: Sitl | None = None
     zenoh: Zenoh = Field(default_factory=Zenoh)
     mqtt: Mqtt | None = None
+    security: Security = Field(default_factory=Security)
 
     @model_validator(mode="after")
     def _check(self) -> Mission:

@@ -53,6 +53,7 @@ from swarmgcs.frames import FrameStack, Geodetic, LocalFrame
 from swarmgcs.inputs import PeerStates, SensedFleet
 from swarmgcs.mavlink import CommandError, LinkClosed, LocalNedSetpoint, MavlinkConnection, WaitTimeout
 from swarmgcs.mavlink.connection import rejected_summary
+from swarmgcs.mavlink.keys import KeyFileError, SigningTimestamp, read_key_file
 from swarmgcs.mavlink.plausibility import PlausibilityLimits
 from swarmgcs.mission import TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
@@ -804,6 +805,21 @@ async def _signals(sup: Supervisor) -> AsyncIterator[None]:
             loop.remove_signal_handler(sig)
 
 
+def _signing_key(mission: Mission) -> tuple[bytes | None, int | None]:
+    """(key, first signing timestamp) of ``[security] mavlink_key_file``, or (None, None)."""
+    path = mission.security.mavlink_key_file
+    if path is None:
+        return None, None
+    try:
+        key, warning = read_key_file(path)
+    except KeyFileError as err:
+        raise ConfigError(f"security.mavlink_key_file: {err}") from None
+    if warning is not None:
+        log.warning("%s", warning)
+        say(f"swarmgcs: warning: {warning}")
+    return key, SigningTimestamp(path).start()
+
+
 async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
     mission = sup.mission
     urls = vehicle_urls(mission)
@@ -833,11 +849,16 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
             def mav_event(index: dict[int, int]) -> Callable[[str, int, dict[str, Any]], None]:
                 return lambda kind, sid, d: sup._event(kind, index.get(sid, -1), {"sysid": sid, **d})
 
+            key, ts0 = _signing_key(mission)  # MAVLink 2 signing (docs/mavlink_boundary.md)
+            if key is not None:
+                stamp = SigningTimestamp(str(mission.security.mavlink_key_file))
+                stack.callback(lambda: stamp.save(max((c.codec.signing_timestamp for c in conns.values()), default=0)))
             for i in sup.owned:
                 if urls[i] not in conns:
                     index = {sysids[j]: j for j in sup.owned if urls[j] == urls[i]}
                     conns[urls[i]] = await stack.enter_async_context(MavlinkConnection(
-                        urls[i], name=urls[i], sysids=index, plausibility=limits, on_event=mav_event(index)))
+                        urls[i], name=urls[i], sysids=index, plausibility=limits, on_event=mav_event(index),
+                        signing_key=key, signing_link_id=i % 256, signing_timestamp=ts0))
             sup.vehicles = [
                 VehicleMission(index=i, sysid=sysids[i], conn=conns[urls[i]], ctx=sup.ctx) for i in sup.owned
             ]

@@ -15,6 +15,7 @@ timestamp. ``mavutil`` is never imported.
 from __future__ import annotations
 
 import collections
+import hashlib
 import logging
 import math
 import struct
@@ -63,6 +64,44 @@ class CodecStats:
     last_bad_reason: str | None = None
 
 
+class _SigningMAVLink(mavlink2.MAVLink):
+    """pymavlink's ``MAVLink`` with a signature check that counts why a frame was refused.
+
+    pymavlink records a stream's timestamp *before* it compares the signature, so one forged
+    frame with a far-future timestamp (any key) would make every genuine frame of that stream
+    look old. Here the signature is checked first; only a verified frame moves the stream.
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.sig_rejected: collections.Counter[str] = collections.Counter()
+        self.sig_tolerated: collections.Counter[int] = collections.Counter()
+        self._sig_failed = False
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        signing = self.signing
+        key = signing.secret_key
+        self._sig_failed = True
+        if hashlib.sha256(bytes(key) + bytes(msgbuf[:-6])).digest()[:6] != bytes(msgbuf[-6:]):
+            self.sig_rejected["bad_signature"] += 1
+            return False
+        link_id = msgbuf[-13]
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        stream = (link_id, srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(stream)
+        if last is not None and timestamp <= last:
+            self.sig_rejected["replay"] += 1
+            return False
+        if last is None and timestamp + 6_000_000 < signing.timestamp:  # a new stream > 1 min old
+            self.sig_rejected["old_timestamp"] += 1
+            return False
+        signing.stream_timestamps[stream] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        self._sig_failed = False
+        return True
+
+
 class MavlinkCodec:
     """pymavlink ``MAVLink`` as a sans-IO encoder/decoder with counters and optional signing.
 
@@ -84,7 +123,7 @@ class MavlinkCodec:
             raise ValueError(f"system_id must be 1..255, got {system_id}")
         if not 0 <= component_id <= 255:
             raise ValueError(f"component_id must be 0..255, got {component_id}")
-        self._mav = mavlink2.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._mav = _SigningMAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._mav.robust_parsing = True
         self._rx_bad = 0
         self._rx_messages = 0
@@ -154,7 +193,34 @@ class MavlinkCodec:
             initial_timestamp = int((time.time() - _SIGNING_EPOCH_UNIX_S) * 100_000)
         signing.timestamp = max(int(signing.timestamp), initial_timestamp)
         policy = accept_unsigned if accept_unsigned is not None else (lambda _msg_id: True)
-        signing.allow_unsigned_callback = lambda _mav, msg_id: bool(policy(msg_id))
+        mav = self._mav
+
+        def allow(_mav: Any, msg_id: int) -> bool:
+            ok = bool(policy(msg_id))
+            if ok:
+                mav.sig_tolerated[msg_id] += 1
+            elif not mav._sig_failed:
+                mav.sig_rejected["unsigned"] += 1
+            mav._sig_failed = False
+            return ok
+
+        signing.allow_unsigned_callback = allow
+
+    @property
+    def signing_timestamp(self) -> int:
+        """The timestamp the next signed frame carries (to persist at the end of a run)."""
+        return int(self._mav.signing.timestamp)
+
+    @property
+    def signing_rejected(self) -> dict[str, int]:
+        """Frames refused for signing, by reason: ``unsigned``, ``bad_signature`` (wrong key or
+        forged), ``replay`` (timestamp not after the last one of its stream), ``old_timestamp``."""
+        return dict(self._mav.sig_rejected)
+
+    @property
+    def signing_tolerated(self) -> dict[int, int]:
+        """Unsigned (or badly signed) frames let through by the ``accept_unsigned`` policy, by message id."""
+        return dict(self._mav.sig_tolerated)
 
     def disable_signing(self) -> None:
         signing = self._mav.signing

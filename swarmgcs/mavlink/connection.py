@@ -53,7 +53,7 @@ def rejected_summary(
     for conn in dict.fromkeys(conns):
         bad = conn.codec.stats.rx_bad
         connections[conn.name] = {**dict(conn.rejected), "bad_frames": bad, "foreign_messages": conn._foreign,
-                                  "handler_errors": conn._handler_errors}
+                                  "handler_errors": conn._handler_errors, "signing": conn.signing_summary()}
         total += sum(conn.rejected.values()) + bad
     return {"total": total, "vehicles": vehicles, "connections": connections}
 
@@ -62,6 +62,15 @@ def rejected_summary(
 # --------------------------------------------------------------------------------------------
 # MavlinkConnection
 # --------------------------------------------------------------------------------------------
+PX4_UNSIGNED_ALLOWED: Final = frozenset({
+    mavlink2.MAVLINK_MSG_ID_HEARTBEAT,
+    mavlink2.MAVLINK_MSG_ID_RADIO_STATUS,
+    mavlink2.MAVLINK_MSG_ID_ADSB_VEHICLE,
+    mavlink2.MAVLINK_MSG_ID_COLLISION,
+})
+"""What PX4 accepts unsigned on a signed link. The ground station lets the codec pass them too (so
+they are counted, not "bad frames"), but on a signed link only verified frames reach a vehicle's state."""
+
 _RX_BATCH: Final = 32
 """Datagrams parsed per turn of the receive loop (~15 µs of pymavlink each: ≤ 0.5 ms per turn)."""
 
@@ -92,6 +101,8 @@ class MavlinkConnection:
         heartbeat_hz: float = 1.0,
         command_policy: CommandPolicy | None = None,
         signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        signing_timestamp: int | None = None,
         autopilot_component_id: int = 1,
         name: str | None = None,
         rx_queue_size: int = 4096,
@@ -118,7 +129,13 @@ class MavlinkConnection:
         self._rx_queue_size = rx_queue_size
         self._connect_timeout_s = connect_timeout_s
         self._serial_thread = serial_thread
-        self.codec = MavlinkCodec(system_id, component_id, signing_key=signing_key)
+        self.codec = MavlinkCodec(system_id, component_id)
+        if signing_key is not None:
+            self.codec.enable_signing(signing_key, link_id=signing_link_id, initial_timestamp=signing_timestamp,
+                                      accept_unsigned=PX4_UNSIGNED_ALLOWED.__contains__)
+        self._unsigned_dropped: collections.Counter[str] = collections.Counter()
+        self._unsigned_used = 0
+        self._unsigned_heard: set[int] = set()
         self.commands = CommandSender(
             self._send_to_sysid, system_id=system_id, component_id=component_id, policy=command_policy
         )
@@ -262,10 +279,14 @@ class MavlinkConnection:
                 raise LinkClosed(self._close_reason)
             remaining = deadline - loop.time()
             if remaining <= 0:
-                raise WaitTimeout(
-                    f"{self.name}: no heartbeat from {'any vehicle' if sysid is None else f'sysid {sysid}'} "
-                    f"within {timeout_s} s"
-                )
+                who = "any vehicle" if sysid is None else f"sysid {sysid}"
+                if self.signed:
+                    heard = "" if sysid not in self._unsigned_heard else " (only unsigned or wrongly signed frames)"
+                    raise WaitTimeout(
+                        f"{self.name}: no signed reply from {who} within {timeout_s} s{heard} — does the vehicle "
+                        "have this key? (swarmgcs keys provision MISSION)"
+                    )
+                raise WaitTimeout(f"{self.name}: no heartbeat from {who} within {timeout_s} s")
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(remaining):
                     await self._updated.wait()
@@ -307,6 +328,27 @@ class MavlinkConnection:
             self._on_event(kind, sysid, detail)
         except Exception:  # a recorder's failure must not stop the receive loop
             _log.exception("%s: on_event(%s) failed", self.name, kind)
+
+    @property
+    def signed(self) -> bool:
+        """True if this connection signs its frames and accepts only verified ones into state."""
+        return self.codec.signing_enabled
+
+    def signing_summary(self) -> dict[str, Any]:
+        """Signing figures for summary.json: ``signed``; frames refused by reason; unsigned frames
+        PX4 would tolerate (HEARTBEAT, RADIO_STATUS …) that were dropped unused, by type; and
+        ``unsigned_used``: unsigned frames that reached a vehicle's state (0 on a signed link)."""
+        if not self.signed:
+            return {"signed": False}
+        mav = self.codec.mav
+        return {
+            "signed": True,
+            "link_id": int(mav.signing.link_id),
+            "verified_frames": int(mav.signing.goodsig_count),
+            "rejected": dict(sorted(self.codec.signing_rejected.items())),
+            "unsigned_dropped": dict(sorted(self._unsigned_dropped.items())),
+            "unsigned_used": self._unsigned_used,
+        }
 
     def _address_change_allowed(self, link: VehicleLink, msg: MavMessage, addr: Address) -> bool:
         """May ``link``'s pinned address move to ``addr`` on the strength of ``msg``?
@@ -367,6 +409,11 @@ class MavlinkConnection:
             self._foreign += 1
             return
         mtype = msg.get_type()
+        if self.codec.signing_enabled and not getattr(msg, "_signed", False):
+            # tolerated by PX4's rule (the codec refused every other unsigned frame): counted, never used
+            self._unsigned_dropped[mtype] += 1
+            self._unsigned_heard.add(sysid)
+            return
         link = self._vehicles.get(sysid)
         if link is None:
             if (
@@ -391,6 +438,8 @@ class MavlinkConnection:
                 link._reject_address(addr, mtype)
                 return
             self.commands.handle_ack(msg)
+        if not getattr(msg, "_signed", False) and self.codec.signing_enabled:
+            self._unsigned_used += 1
         link._handle(msg, addr)
 
     def _phantom(self, sysid: int, addr: Address | None) -> None:
