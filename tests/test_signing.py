@@ -1,0 +1,249 @@
+"""MAVLink 2 signing in the ground station (docs/mavlink_boundary.md, "MAVLink signing").
+
+Unit tests of the key file and the persistent timestamp; a MavlinkConnection against scripted
+signing autopilots on real loopback UDP (forged unsigned and wrong-key frames from the vehicle's
+own address, replays, a pin moved by a signed frame); and stub flights under the e2e lock (a
+signed capture with forged and replayed frames from the vehicle's own address, and a ground station
+with the wrong key).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import secrets
+import stat
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from swarmgcs.config import ConfigError, mission_from_dict
+from swarmgcs.mavlink import MavlinkConnection, Px4Mode, mavlink2
+from swarmgcs.mavlink.codec import MavlinkCodec
+from swarmgcs.mavlink.keys import KeyFileError, SigningTimestamp, new_key_file, read_key_file, signing_timestamp_now
+
+try:  # pytest's default rootdir import mode puts tests/ on sys.path
+    from gcs_e2e_util import bundled
+    from test_mavlink_commands import FakeAutopilot, run
+except ImportError:  # pragma: no cover - package-style test layout
+    from tests.gcs_e2e_util import bundled
+    from tests.test_mavlink_commands import FakeAutopilot, run
+
+Msg = Any
+POSCTL_ARMED = (157, Px4Mode.POSCTL.custom_mode)
+
+
+# ------------------------------------------------------------------------------- key files
+def test_new_key_file_is_32_random_bytes_mode_0600_and_never_overwritten(tmp_path: Path) -> None:
+    p = new_key_file(tmp_path / "sub" / "k.key")
+    assert stat.S_IMODE(p.stat().st_mode) == 0o600
+    key, warning = read_key_file(p)
+    assert len(key) == 32 and warning is None
+    before = p.read_bytes()
+    with pytest.raises(FileExistsError):
+        new_key_file(p)
+    assert p.read_bytes() == before
+    assert read_key_file(new_key_file(tmp_path / "k2.key"))[0] != key
+
+
+def test_key_file_errors_name_the_path_never_the_key(tmp_path: Path) -> None:
+    with pytest.raises(KeyFileError, match="no such key file"):
+        read_key_file(tmp_path / "missing.key")
+    short = tmp_path / "short.key"
+    short.write_bytes(b"\x01" * 31)
+    with pytest.raises(KeyFileError, match="exactly 32 raw bytes, this one has 31"):
+        read_key_file(short)
+    hexfile = tmp_path / "hex.key"
+    hexfile.write_text(secrets.token_hex(32))  # text hex is not the format: 64 bytes
+    with pytest.raises(KeyFileError, match="has 64"):
+        read_key_file(hexfile)
+    with pytest.raises(KeyFileError, match="not a regular file"):
+        read_key_file(tmp_path)
+    shared = tmp_path / "shared.key"
+    shared.write_bytes(secrets.token_bytes(32))
+    os.chmod(shared, 0o644)
+    _, warning = read_key_file(shared)
+    assert warning is not None and "0644" in warning and "chmod 600" in warning
+
+
+def _mission(**security: Any) -> dict[str, Any]:
+    return {**bundled("quickstart"), "name": "signed", "security": security}
+
+
+def test_security_table_is_checked_at_load_and_holds_no_key(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError) as err:
+        mission_from_dict(_mission(mavlink_key_file=str(tmp_path / "none.key")), "m.toml")
+    assert "security.mavlink_key_file" in str(err.value) and "none.key" in str(err.value)
+    with pytest.raises(ConfigError, match="security.mavlink_key_fil"):
+        mission_from_dict(_mission(mavlink_key_fil="x"), "m.toml")
+    key_path = new_key_file(tmp_path / "ok.key")
+    key = key_path.read_bytes()
+    m = mission_from_dict(_mission(mavlink_key_file=str(key_path)), "m.toml")
+    assert m.security.mavlink_key_file == str(key_path)
+    for text in (repr(m), str(m), m.model_dump_json()):
+        assert key.hex() not in text and key.hex().upper() not in text
+    # create_key: a missing file is made at first use by `swarmgcs start`, not an error at load
+    m2 = mission_from_dict(_mission(mavlink_key_file=str(tmp_path / "later.key"), create_key=True), "m.toml")
+    assert m2.security.create_key and not (tmp_path / "later.key").exists()
+
+
+def test_signing_timestamp_never_goes_back(tmp_path: Path) -> None:
+    key_path = new_key_file(tmp_path / "k.key")
+    stamp = SigningTimestamp(key_path)
+    assert stamp.path == tmp_path / "k.key.timestamp" and stamp.stored() == 0
+    now = signing_timestamp_now()
+    t1 = stamp.start()
+    assert t1 >= now and stamp.stored() == t1
+    # a run that signed far ahead of the wall clock (or a clock set back): the next run starts after it
+    future = now + 10 * 365 * 86400 * 100_000
+    stamp.save(future)
+    assert stamp.stored() == future
+    assert SigningTimestamp(key_path).start() == future + 1
+    stamp.save(now)  # an older value never replaces a later one
+    assert stamp.stored() == future + 1
+    stamp.path.write_text("garbage")
+    assert stamp.stored() == 0 and stamp.start() >= now
+
+
+# ------------------------------------------------------------------------------- the codec
+def _signer(key: bytes, sysid: int = 1, link_id: int = 0, timestamp: int | None = None) -> Any:
+    mav = mavlink2.MAVLink(None, srcSystem=sysid, srcComponent=1)
+    mav.signing.secret_key = key
+    mav.signing.link_id = link_id
+    mav.signing.sign_outgoing = True
+    mav.signing.timestamp = signing_timestamp_now() if timestamp is None else timestamp
+    return mav
+
+
+def _lp(t_ms: int, x: float = 1.0) -> Msg:
+    return mavlink2.MAVLink_local_position_ned_message(t_ms, x, 2.0, -5.0, 0.0, 0.0, 0.0)
+
+
+def test_codec_counts_each_refusal_and_a_forged_future_stamp_cannot_lock_out_the_vehicle() -> None:
+    key = secrets.token_bytes(32)
+    gcs = MavlinkCodec()
+    gcs.enable_signing(key, accept_unsigned=lambda mid: mid == mavlink2.MAVLINK_MSG_ID_HEARTBEAT)
+    vehicle = _signer(key)
+    good = bytes(_lp(1).pack(vehicle))
+    assert [m.get_type() for m in gcs.decode(good)] == ["LOCAL_POSITION_NED"]
+    assert gcs.decode(good) == []  # the same frame again: a replay
+    # a wrong-key frame stamped a year ahead on the vehicle's stream: refused, and the genuine
+    # stream goes on (pymavlink alone would have moved the stream's timestamp before the hash check)
+    forger = _signer(secrets.token_bytes(32), timestamp=signing_timestamp_now() + 365 * 86400 * 100_000)
+    assert gcs.decode(bytes(_lp(2, 99.0).pack(forger))) == []
+    unsigned = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    assert gcs.decode(bytes(_lp(3, 99.0).pack(unsigned))) == []
+    hb = gcs.decode(bytes(mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(unsigned)))
+    assert len(hb) == 1 and not hb[0].get_signed()  # tolerated as PX4 does, marked unsigned
+    later = gcs.decode(bytes(_lp(4).pack(vehicle)))
+    assert len(later) == 1 and later[0].get_signed() and later[0].x == 1.0
+    assert gcs.signing_rejected == {"replay": 1, "bad_signature": 1, "unsigned": 1}
+    assert gcs.signing_tolerated == {mavlink2.MAVLINK_MSG_ID_HEARTBEAT: 1}
+    # outgoing: signed with the key, the link id, and a timestamp that only goes up
+    gcs.enable_signing(key, link_id=7)
+    rx = mavlink2.MAVLink(None)
+    rx.signing.secret_key = key
+    stamps = []
+    for _ in range(3):
+        frame = gcs.encode(mavlink2.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+        (m,) = rx.parse_buffer(frame)
+        assert m.get_signed() and frame[-13] == 7
+        stamps.append(int.from_bytes(frame[-12:-6], "little"))
+    assert stamps == sorted(set(stamps))
+
+
+# --------------------------------------------------------------------- one connection, loopback
+class SigningAutopilot(FakeAutopilot):
+    """A FakeAutopilot that signs every frame with ``key`` (as PX4 does once provisioned)."""
+
+    @classmethod
+    async def signing(cls, key: bytes, sysid: int = 1, peer: Any = None) -> SigningAutopilot:
+        fake = await cls.start(sysid=sysid, peer=peer)
+        s = fake.mav.signing
+        s.secret_key, s.sign_outgoing, s.link_id, s.timestamp = key, True, 0, signing_timestamp_now()
+        assert isinstance(fake, SigningAutopilot)
+        return fake
+
+    def frame(self, msg: Msg, mav: Any = None) -> bytes:
+        m = mav or self.mav
+        data = bytes(msg.pack(m))
+        m.seq = (m.seq + 1) % 256
+        return data
+
+
+def test_a_signed_link_acts_only_on_frames_signed_with_the_key() -> None:
+    """From the vehicle's own address: unsigned and wrong-key HEARTBEAT (POSCTL armed),
+    LOCAL_POSITION_NED (500 m off) and COMMAND_ACK, and a replay of a genuine frame: none changes the
+    vehicle's state or completes a command; every one is counted by reason."""
+    key = secrets.token_bytes(32)
+
+    async def scenario() -> None:
+        real = await SigningAutopilot.signing(key)
+        async with MavlinkConnection("udpin://127.0.0.1:0", heartbeat_hz=20.0, sysids=[1], signing_key=key,
+                                     signing_link_id=3) as conn:
+            real.peer = conn.local_address
+            unsigned = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+            real.send_raw(bytes(mavlink2.MAVLink_heartbeat_message(2, 12, 29, 0, 3, 3).pack(unsigned)))
+            with pytest.raises(Exception, match="no signed reply from sysid 1 .*only unsigned or wrongly signed"
+                                                r".*does the vehicle have this key\? \(swarmgcs keys provision"):
+                await conn.wait_vehicle(1, timeout_s=0.3)
+            real.heartbeat()
+            v = await conn.wait_vehicle(1, timeout_s=2.0)
+            genuine = real.frame(_lp(1000))
+            real.send_raw(genuine)
+            await v.wait_for(lambda s: s.local_position is not None, 2.0)
+            wrong = _signer(secrets.token_bytes(32))
+            for mav in (unsigned, wrong):
+                real.send_raw(bytes(mavlink2.MAVLink_heartbeat_message(2, 12, *POSCTL_ARMED, 4, 3).pack(mav)))
+                real.send_raw(bytes(_lp(1020, 500.0).pack(mav)))
+            real.send_raw(genuine)  # replayed: same stream, same timestamp
+            # a forged ACK must not complete the arm command; the vehicle's signed one does
+            real.script[mavlink2.MAV_CMD_COMPONENT_ARM_DISARM] = [lambda f, m: None, lambda f, m: f.ack(m, 0)]
+            arm = asyncio.ensure_future(v.arm())
+            await real.wait_for(lambda: len(real.commands) >= 1)
+            for mav in (unsigned, wrong):
+                real.send_raw(bytes(mavlink2.MAVLink_command_ack_message(
+                    mavlink2.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 245, 190).pack(mav)))
+            count = v.state.heartbeat_count
+            real.heartbeat()  # frames of one socket are handled in order
+            s = await v.wait_for(lambda s: s.heartbeat_count > count, 2.0)
+            assert s.mode is Px4Mode.AUTO_LOITER and not s.armed
+            assert s.local_position is not None and s.local_position.pos_ned_m == (1.0, 2.0, -5.0)
+            ack = await arm
+            assert ack.result == 0 and len(real.commands) >= 2  # answered by the retry, not a forgery
+            summary = conn.signing_summary()
+            # the GCS's own frames are signed with the key, on its link id
+            await real.wait_for(lambda: any(m.get_type() == "HEARTBEAT" for m in real.received))
+            assert real.received and all(m.get_signed() and m.get_msgbuf()[-13] == 3 for m in real.received)
+        assert summary["signed"] and summary["link_id"] == 3
+        # wrong key: HEARTBEAT, LOCAL_POSITION_NED, COMMAND_ACK; unsigned: the LP and the ACK
+        assert summary["rejected"] == {"bad_signature": 3, "replay": 1, "unsigned": 2}, summary
+        assert summary["unsigned_dropped"] == {"HEARTBEAT": 3}, summary  # tolerated, never used
+        assert summary["unsigned_used"] == 0
+        assert v.rejected == {}  # nothing reached the plausibility gate or the pin
+        real.close()
+
+    run(scenario())
+
+
+def test_only_a_signed_frame_moves_a_pinned_address() -> None:
+    key = secrets.token_bytes(32)
+
+    async def scenario() -> None:
+        real = await SigningAutopilot.signing(key)
+        async with MavlinkConnection("udpin://127.0.0.1:0", heartbeat_hz=0.0, sysids=[1], signing_key=key) as conn:
+            real.peer = conn.local_address
+            real.heartbeat()
+            v = await conn.wait_vehicle(1, timeout_s=2.0)
+            assert v.address == real.address
+            # the same vehicle from a new port (DHCP, a roaming radio), still signing with its key
+            moved = await SigningAutopilot.start(sysid=1, peer=conn.local_address)
+            moved.mav = real.mav
+            moved.send_raw(real.frame(_lp(2000, 3.0)))
+            await v.wait_for(lambda s: s.local_position is not None and s.local_position.pos_ned_m[0] == 3.0, 2.0)
+            assert v.address == moved.address
+            moved.close()
+        real.close()
+
+    run(scenario())
