@@ -75,7 +75,7 @@ def test_security_table_is_checked_at_load_and_holds_no_key(tmp_path: Path) -> N
     with pytest.raises(ConfigError) as err:
         mission_from_dict(_mission(mavlink_key_file=str(tmp_path / "none.key")), "m.toml")
     assert "security.mavlink_key_file" in str(err.value) and "none.key" in str(err.value)
-    with pytest.raises(ConfigError, match="security.mavlink_key_fil"):
+    with pytest.raises(ConfigError, match=r"security\.mavlink_key_fil"):
         mission_from_dict(_mission(mavlink_key_fil="x"), "m.toml")
     key_path = new_key_file(tmp_path / "ok.key")
     key = key_path.read_bytes()
