@@ -13,6 +13,7 @@ import asyncio
 import os
 import secrets
 import stat
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -247,3 +248,127 @@ def test_only_a_signed_frame_moves_a_pinned_address() -> None:
         real.close()
 
     run(scenario())
+
+
+# ----------------------------------------------------------------------------- stub flights
+E2E_SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
+N_FLIGHT = 2
+
+
+def _flight_mission(name: str, offset: int, key_file: Path, **extra: Any) -> dict[str, Any]:
+    q = bundled("quickstart_signed")
+    return {**q, "name": name,
+            "fleet": {**q["fleet"], "count": N_FLIGHT, "positions_enu_m": q["fleet"]["positions_enu_m"][:N_FLIGHT]},
+            "control": {**q["control"], "settle_hold_s": 4.0, "duration_s": 40.0},
+            "sitl": {"airframe": "f450", "speed": E2E_SPEED, "port_offset": offset},
+            "security": {"mavlink_key_file": str(key_file)}, **extra}
+
+
+def _signing(summary: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    return {url: c["signing"] for url, c in summary["mavlink_rejected"]["connections"].items()}
+
+
+@pytest.mark.e2e
+@pytest.mark.network
+def test_signed_flight_ignores_forged_and_replayed_frames_from_the_vehicles_own_address(tmp_path: Path) -> None:
+    """quickstart_signed (2 vehicles): every link signed; during the capture a relay on vehicle 1's
+    path injects unsigned and wrong-key HEARTBEAT (POSCTL armed) / LOCAL_POSITION_NED (500 m off) /
+    COMMAND_ACK with its sysid, and replays its own signed frames: all refused and counted by reason,
+    the capture succeeds, no unsigned frame is used."""
+    from gcs_e2e_util import finish_run, gcs_with_truth, stub_ports, wait_ports_free, write_mission
+    from test_hostile_mavlink import CorruptingRelay, _free_udp_port, _gcs_port
+
+    offset, victim = 3750, 1
+    key_file = new_key_file(tmp_path / "fleet.key")
+    assert wait_ports_free(stub_ports(offset, N_FLIGHT), 120.0)
+    gcs_port = _free_udp_port()
+    relay = CorruptingRelay(_gcs_port(offset, victim), gcs_port, victim + 1)
+    try:
+        vehicles = [{"url": f"udpin://127.0.0.1:{gcs_port if i == victim else _gcs_port(offset, i)}", "sysid": i + 1}
+                    for i in range(N_FLIGHT)]
+        path = write_mission(tmp_path / "signed.toml", _flight_mission("signed_forged", offset, key_file,
+                                                                         vehicles=vehicles))
+        wrong = _signer(secrets.token_bytes(32), sysid=victim + 1)
+        unsigned = mavlink2.MAVLink(None, srcSystem=victim + 1, srcComponent=1)
+        rounds = 20
+        with gcs_with_truth(path, tmp_path) as (ch, rec):
+            line = r"^\[\s*[\d.]+ s\] " + " ".join(rf"uav{i}:CAPTURE" for i in range(N_FLIGHT)) + r"\s*$"
+            assert ch.wait_line(line, 120.0), ch.tail()
+            t_attack = max(v.t_s for v in rec.latest().values())
+            replayed = 0
+            pace = threading.Event()
+            for _ in range(rounds):
+                with relay.lock:
+                    genuine = relay.last_lp
+                assert genuine is not None and genuine.get_signed(), "the relay saw no signed LOCAL_POSITION_NED"
+                t = int(genuine.time_boot_ms) + 1
+                for mav in (unsigned, wrong):
+                    for msg in (mavlink2.MAVLink_heartbeat_message(2, 12, *POSCTL_ARMED, 4, 3),
+                                _lp(t, 500.0),
+                                mavlink2.MAVLink_command_ack_message(mavlink2.MAV_CMD_COMPONENT_ARM_DISARM,
+                                                                     0, 0, 0, 245, 190)):
+                        relay.b.sendto(bytes(msg.pack(mav)), relay.gcs)
+                relay.b.sendto(bytes(genuine.get_msgbuf()), relay.gcs)  # a replay of a frame already relayed
+                replayed += 1
+                pace.wait(0.05)  # a rate generator, not a synchronisation
+            assert rec.wait_for(lambda lt: len(lt) == N_FLIGHT and lt[victim].t_s > t_attack + 2.0
+                                and lt[victim].mode == "OFFBOARD" and lt[victim].armed, 10.0), rec.latest()
+            r = finish_run(ch, tmp_path, 240.0)
+            track = rec.of(victim)
+    finally:
+        relay.close()
+    s = r.summary
+    sig = _signing(s)
+    ctx = f"exit {r.code}; {s['vehicles']}; signing {sig}; stderr {r.stderr[-5:]}"
+    assert r.code == 0 and s["success"], ctx
+    assert all(v["final_phase"] == "DONE" for v in s["vehicles"].values()), ctx
+    during = [m for m in track if t_attack <= m.t_s <= t_attack + 3.0]
+    assert during and all(m.mode == "OFFBOARD" and m.armed for m in during), ctx
+    # every link signed, nothing unsigned used
+    assert len(sig) == N_FLIGHT and all(c["signed"] and c["unsigned_used"] == 0 and c["verified_frames"] > 100
+                                        for c in sig.values()), ctx
+    victim_sig = sig[f"udpin://127.0.0.1:{gcs_port}"]
+    other = sig[f"udpin://127.0.0.1:{_gcs_port(offset, 0)}"]
+    assert other["rejected"] == {} and other["unsigned_dropped"] == {}, ctx  # no false alarm
+    # wrong key: 3 per round; unsigned: LP + ACK per round (its HEARTBEAT is tolerated, then dropped)
+    assert victim_sig["rejected"].get("bad_signature") == 3 * rounds, ctx
+    assert victim_sig["rejected"].get("unsigned") == 2 * rounds, ctx
+    assert victim_sig["rejected"].get("replay") == replayed, ctx
+    assert victim_sig["unsigned_dropped"] == {"HEARTBEAT": 2 * rounds}, ctx
+    assert s["mavlink_rejected"]["vehicles"][f"uav{victim}"]["rejected"] == {}, ctx  # none reached the gate
+    print(f"signed flight: refused {victim_sig['rejected']}, tolerated-and-dropped {victim_sig['unsigned_dropped']}; "
+          f"verified {[c['verified_frames'] for c in sig.values()]}; min s {s['min_ellipsoidal_distance']}")
+
+
+@pytest.mark.e2e
+@pytest.mark.network
+def test_a_ground_station_with_the_wrong_key_flies_nothing(tmp_path: Path) -> None:
+    """The vehicles sign with one key, the ground station has another: nothing arms or leaves the
+    ground, one clear line per vehicle, exit 1."""
+    from gcs_e2e_util import finish_run, gcs_with_truth, stub_ports, wait_ports_free, write_mission
+
+    offset = 3800
+    key_file = new_key_file(tmp_path / "gcs.key")
+    vehicle_key = secrets.token_hex(32)
+    assert wait_ports_free(stub_ports(offset, N_FLIGHT), 120.0)
+    m = _flight_mission("signed_wrong_key", offset, key_file)
+    m["sitl"]["signing_key_hex"] = vehicle_key  # the stub signs with this one, not the GCS's
+    m["control"]["ready_timeout_s"] = 6.0
+    path = write_mission(tmp_path / "wrong.toml", m)
+    with gcs_with_truth(path, tmp_path) as (ch, rec):
+        r = finish_run(ch, tmp_path, 120.0)
+        truth = {i: rec.of(i) for i in range(N_FLIGHT)}
+    s = r.summary
+    ctx = f"exit {r.code}; {s['vehicles']}; stdout {r.stdout[-8:]}"
+    assert r.code == 1 and not s["success"], ctx
+    for i in range(N_FLIGHT):
+        assert truth[i] and all(not t.armed and t.on_ground for t in truth[i]), (i, truth[i][-1:])
+        assert s["vehicles"][f"uav{i}"]["final_phase"] == "FAILED", ctx
+        lines = [ln for ln in r.stdout + r.stderr if ln.startswith(f"swarmgcs: uav{i} FAILED")]
+        assert len(lines) == 1 and "no signed reply" in lines[0] and "does the vehicle have this key?" in lines[0] \
+            and "swarmgcs keys provision" in lines[0], (lines, ctx)
+    sig = _signing(s)
+    assert all(c["signed"] and c["verified_frames"] == 0 and c["rejected"].get("bad_signature", 0) > 0
+               for c in sig.values()), sig
+    assert key_file.read_bytes().hex() not in "\n".join(r.stdout + r.stderr)
+    print(f"wrong key: {[ln for ln in r.stdout + r.stderr if 'FAILED' in ln]}")
