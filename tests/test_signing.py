@@ -300,7 +300,8 @@ def test_signed_flight_ignores_forged_and_replayed_frames_from_the_vehicles_own_
             for _ in range(rounds):
                 with relay.lock:
                     genuine = relay.last_lp
-                assert genuine is not None and genuine.get_signed(), "the relay saw no signed LOCAL_POSITION_NED"
+                assert genuine is not None and genuine.get_msgbuf()[2] & mavlink2.MAVLINK_IFLAG_SIGNED, (
+                    "the relay saw no signed LOCAL_POSITION_NED")
                 t = int(genuine.time_boot_ms) + 1
                 for mav in (unsigned, wrong):
                     for msg in (mavlink2.MAVLink_heartbeat_message(2, 12, *POSCTL_ARMED, 4, 3),
