@@ -28,6 +28,7 @@ from swarmgcs.mavlink import (
     mavlink2,
     parse_url,
 )
+from swarmgcs.mavlink.keys import signing_timestamp_now
 
 try:  # pytest's default rootdir import mode puts tests/ on sys.path
     from test_mavlink_commands import FakeAutopilot, gcs_with, run
@@ -677,6 +678,10 @@ def test_body_exception_propagates_unwrapped_and_tasks_stop() -> None:
 def test_outgoing_signing() -> None:
     async def scenario() -> None:
         fake = await FakeAutopilot.start(sysid=1)
+        # a signed link hears only a signing vehicle (tests/test_signing.py has the refusals)
+        fake.mav.signing.secret_key = bytes(range(32))
+        fake.mav.signing.sign_outgoing = True
+        fake.mav.signing.timestamp = signing_timestamp_now()
         async with gcs_with([fake], signing_key=bytes(range(32))) as conn:
             await conn.vehicle(1).arm()
             [cmd] = fake.commands

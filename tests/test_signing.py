@@ -373,3 +373,18 @@ def test_a_ground_station_with_the_wrong_key_flies_nothing(tmp_path: Path) -> No
                for c in sig.values()), sig
     assert key_file.read_bytes().hex() not in "\n".join(r.stdout + r.stderr)
     print(f"wrong key: {[ln for ln in r.stdout + r.stderr if 'FAILED' in ln]}")
+
+
+def test_keys_new_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from swarmgcs.cli import main
+
+    p = tmp_path / "k.key"
+    with pytest.raises(SystemExit) as ex:
+        main(["keys", "new", str(p)])
+    assert ex.value.code == 0 and stat.S_IMODE(p.stat().st_mode) == 0o600 and len(p.read_bytes()) == 32
+    before = p.read_bytes()
+    with pytest.raises(SystemExit) as ex:
+        main(["keys", "new", str(p)])
+    out = capsys.readouterr()
+    assert ex.value.code == 2 and "not overwritten" in out.err and p.read_bytes() == before
+    assert before.hex() not in out.out + out.err
