@@ -200,6 +200,34 @@ def cmd_keys_new(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def cmd_keys_provision(args: argparse.Namespace) -> int:
+    import asyncio
+
+    from swarmgcs.config import resolve_mission_path, vehicle_urls
+    from swarmgcs.mavlink.keys import SigningTimestamp, read_key_file
+    from swarmgcs.mavlink.provision import provision_vehicle
+
+    path = resolve_mission_path(args.mission)
+    mission = load_mission(path)
+    key_file = mission.security.mavlink_key_file
+    if key_file is None:
+        raise ConfigError(f"{path}: security.mavlink_key_file: not set (the key to provision)")
+    _ensure_key(mission)
+    key, warning = read_key_file(key_file)
+    if warning:
+        _err(f"warning: {warning}")
+    urls = vehicle_urls(mission)
+    stamp = SigningTimestamp(key_file)
+    failed = 0
+    for i, url in enumerate(urls):
+        given = mission.vehicles[i].sysid if mission.vehicles else None
+        sysid = given if given is not None else i + 1
+        res = asyncio.run(provision_vehicle(url, sysid, key, stamp, timeout_s=args.timeout))
+        failed += not res.ok
+        print(f"uav{i} (sysid {sysid}, {url}): {'ok' if res.ok else 'FAILED'}: {res.detail}")
+    return EXIT_OK if failed == 0 else 1
+
+
 # --------------------------------------------------------------------------------------- agent
 def cmd_agent(args: argparse.Namespace) -> int:
     import re
@@ -298,6 +326,10 @@ def build_parser() -> argparse.ArgumentParser:
     kn = ksub.add_parser("new", help="write a random 32-byte key file (mode 0600; never overwrites)")
     kn.add_argument("path", help="the key file to create")
     kn.set_defaults(func=cmd_keys_new)
+    kp = ksub.add_parser("provision", help="send the key to each vehicle (SETUP_SIGNING; refused while armed)")
+    kp.add_argument("mission", help="mission TOML file or bundled name ([security] mavlink_key_file)")
+    kp.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each vehicle (default 5)")
+    kp.set_defaults(func=cmd_keys_provision)
 
     rp = sub.add_parser("report", help="paper-style figures and a text summary of a run folder")
     rp.add_argument("run_dir", help="a run folder (runs/<time>-<mission>)")

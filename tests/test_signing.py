@@ -388,3 +388,65 @@ def test_keys_new_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     out = capsys.readouterr()
     assert ex.value.code == 2 and "not overwritten" in out.err and p.read_bytes() == before
     assert before.hex() not in out.out + out.err
+
+
+@pytest.mark.e2e
+@pytest.mark.network
+def test_keys_provision_against_the_stub_then_signed_commands_then_refused_while_armed(tmp_path: Path) -> None:
+    """A stub without a key: `swarmgcs keys provision` gives both vehicles the mission's key (each then
+    answers signed); a second run finds nothing to do; a signed connection arms vehicle 0 (its signed
+    command is obeyed); provisioning another key is then refused for the armed vehicle (exit 1), which
+    keeps the first key."""
+    import subprocess
+
+    from gcs_e2e_util import SWARMGCS, external_stub, gcs_mission_for, stub_ports, wait_ports_free, write_mission
+
+    offset = 3850
+    key_file = new_key_file(tmp_path / "fleet.key")
+    key = key_file.read_bytes()
+    q = bundled("quickstart")
+    base = {**q, "name": "provision",
+            "fleet": {**q["fleet"], "count": N_FLIGHT, "positions_enu_m": q["fleet"]["positions_enu_m"][:N_FLIGHT]},
+            "sitl": {"airframe": "f450", "speed": 1.0, "port_offset": offset}}  # no flight: real time
+    stub_mission = write_mission(tmp_path / "stub.toml", base)
+    assert wait_ports_free(stub_ports(offset, N_FLIGHT), 120.0)
+
+    def provision(mission: Path) -> subprocess.CompletedProcess[str]:
+        return subprocess.run([*SWARMGCS, "keys", "provision", str(mission), "--timeout", "5"], check=False,
+                              capture_output=True, text=True, timeout=120, cwd=tmp_path)
+
+    with external_stub(stub_mission, offset) as stub:
+        gcs = gcs_mission_for(stub, tmp_path / "gcs.toml", base, N_FLIGHT,
+                              security={"mavlink_key_file": str(key_file)})
+        first = provision(gcs)
+        assert first.returncode == 0, first.stdout + first.stderr
+        assert [ln.split(":", 1)[0] for ln in first.stdout.splitlines()][:N_FLIGHT] == ["uav0 (sysid 1, udpin",
+                                                                                        "uav1 (sysid 2, udpin"]
+        assert first.stdout.count("ok: key set (signed heartbeat received)") == N_FLIGHT, first.stdout
+        again = provision(gcs)
+        assert again.returncode == 0 and again.stdout.count("already signs with this key") == N_FLIGHT, again.stdout
+        assert key.hex() not in first.stdout + first.stderr + again.stdout + again.stderr
+
+        async def arm_vehicle0() -> None:
+            url = f"udpin://127.0.0.1:{14540 + offset}"
+            async with MavlinkConnection(url, sysids=[1], signing_key=key, heartbeat_hz=2.0) as conn:
+                v = await conn.wait_vehicle(1, timeout_s=5.0)
+                await v.wait_for(lambda s: s.is_armable, 30.0)
+                await v.arm()  # a signed command, obeyed
+                await v.wait_for(lambda s: s.armed, 5.0)
+
+        run(arm_vehicle0(), timeout_s=60.0)
+        # vehicle 0 stays armed on the ground for COM_DISARM_PRFLT (10 s at speed 1): provision another key now
+        other = new_key_file(tmp_path / "other.key")
+        gcs2 = gcs_mission_for(stub, tmp_path / "gcs2.toml", base, N_FLIGHT, security={"mavlink_key_file": str(other)})
+        res = subprocess.run([*SWARMGCS, "keys", "provision", str(gcs2), "--timeout", "1"],
+                             check=False, capture_output=True, text=True, timeout=60, cwd=tmp_path)
+        lines = res.stdout.splitlines()
+        assert res.returncode == 1, res.stdout + res.stderr
+        assert lines[0].startswith("uav0") and "FAILED: armed: refused" in lines[0], lines
+        # vehicle 1 (disarmed) holds the first key: an unsigned SETUP_SIGNING with another key is ignored
+        assert lines[1].startswith("uav1") and "FAILED" in lines[1] and "another key" in lines[1], lines
+        # vehicle 0 kept the first key: it still answers signed with it
+        final = provision(gcs)
+        assert final.stdout.count("already signs with this key") == N_FLIGHT, final.stdout
+    print(f"provision: {first.stdout.strip()} | armed: refused")
