@@ -183,7 +183,7 @@ def _ensure_key(mission: Any) -> None:
     sec = mission.security
     if sec.mavlink_key_file is not None and sec.create_key and not Path(sec.mavlink_key_file).expanduser().exists():
         p = new_key_file(sec.mavlink_key_file)
-        _err(f"new MAVLink signing key {p} (mode 0600)")
+        print(f"swarmgcs: new MAVLink signing key {p} (mode 0600)", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------------------- keys
