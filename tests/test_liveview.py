@@ -63,7 +63,8 @@ class ViewFlight:
 def view_flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ViewFlight]:
     work = tmp_path_factory.mktemp("liveview")
     # settle hold beyond the duration: the capture phase lasts --duration, for the tests to watch it
-    mission = e2e_mission(work / "m.toml", control={"settle_hold_s": 200.0, "duration_s": 400.0, "end_on_capture": False})
+    mission = e2e_mission(work / "m.toml",
+                          control={"settle_hold_s": 200.0, "duration_s": 400.0, "end_on_capture": False})
     port, fport = free_tcp_port(), free_tcp_port()
     with flying(mission, work / "runs", "--duration", "60", "--view", f"127.0.0.1:{port}",
                 "--foxglove", str(fport)) as fl:  # fmt: skip
