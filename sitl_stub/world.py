@@ -4,7 +4,7 @@
   loop). Real time by default; ``speed = K`` runs K times faster than the wall clock. When the CPU
   cannot keep up, sim time slips (it never bursts to catch up by more than ``max_batch`` steps) and
   the achieved real-time factor is measured (:attr:`World.rtf`).
-- **Frames** (DESIGN §3): the fleet flies in *world NED* whose origin is the mission origin (ground at
+- **Frames** (docs/architecture.md §2): the fleet flies in *world NED* whose origin is the mission origin (ground at
   z = 0). Each vehicle's PX4 local NED frame has its origin at that vehicle's spawn point; both are
   tangent planes of the WGS-84 ellipsoid, so world <-> local is an exact rigid transform
   (rotation ``R_i`` + translation) and geodetic positions come from pymap3d, consistent for all

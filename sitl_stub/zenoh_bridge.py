@@ -1,4 +1,4 @@
-"""Ground truth on Zenoh (DESIGN §7): ``target/truth``, ``uav/<id>/truth``, ``clock`` under a prefix.
+"""Ground truth on Zenoh (docs/zenoh.md): ``target/truth``, ``uav/<id>/truth``, ``clock`` under a prefix.
 
 Loopback only by default: multicast scouting is off and the session uses only the explicit
 ``tcp/127.0.0.1:PORT`` listen / connect endpoints it is given. For a multi-machine swarm, pass the

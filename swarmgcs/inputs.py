@@ -1,6 +1,6 @@
 """Where the capture law's inputs come from when they are not the ground station's own telemetry.
 
-- :class:`SensedFleet`: relative sensing (``uav/<id>/sense/*``, DESIGN §6-7) for the vehicles this
+- :class:`SensedFleet`: relative sensing (``uav/<id>/sense/*``, docs/zenoh.md) for the vehicles this
   process flies: one :class:`swarmgcs.sensing.SensingInput` (subscriptions, target Kalman filter,
   latest neighbour set) per vehicle, the estimate-versus-truth audit when a simulator publishes
   truth, and the vectorised views the fleet tick needs (targets and neighbour offsets as arrays).

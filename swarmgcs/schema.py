@@ -1,4 +1,4 @@
-"""Message schemas shared by ``sitl_stub`` and ``swarmgcs`` on Zenoh (DESIGN §7).
+"""Message schemas shared by ``sitl_stub`` and ``swarmgcs`` on Zenoh (docs/zenoh.md).
 
 The only module both sides import on the live path. Every payload is a versioned msgspec Struct
 encoded as JSON, carrying its sim-time stamp ``t_s`` and the ``sender`` that published it. Field

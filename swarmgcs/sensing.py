@@ -1,6 +1,6 @@
 """Ground-station side of relative sensing: one vehicle's ``sense/target`` and ``sense/neighbors``.
 
-Data path (DESIGN §7, STYLE 9)::
+Data path (docs/zenoh.md)::
 
     Zenoh thread                            event loop
     ───────────                             ──────────

@@ -1,6 +1,6 @@
 """MQTT telemetry out and operator commands in (aiomqtt), never in the way of control.
 
-Topics under ``<topic_prefix>/<mission>/`` (DESIGN §8, payloads in docs/telemetry.md):
+Topics under ``<topic_prefix>/<mission>/`` (docs/telemetry.md, payloads in docs/telemetry.md):
 
 - ``status`` — retained ``{"state": "online"|"offline", "t_s", "mission", ...}``; the broker
   publishes the retained last-will ``{"state": "offline", "reason": "connection lost"}`` when the

@@ -5,7 +5,7 @@ Bounds for the 1 m/s velocity step, and why:
 - time to 50 % ≤ 0.8 s. The velocity loop is PX4's (MPC_XY_VEL_P_ACC = 1.8 /s): a first-order
   response with a 0.56 s time constant reaches 50 % after 0.39 s; the attitude loop and the
   motor lag add roughly 2ζ/ω_n + τ_m ≈ 0.1-0.2 s. PX4 SIH with the same gains measured 50 % of a
-  2 m/s step in 0.55 s (PX4_FACTS §7); 0.8 s is that figure with 45 % margin.
+  2 m/s step in 0.55 s (docs/px4.md); 0.8 s is that figure with 45 % margin.
 - 10-90 % rise time ≤ 2.0 s: 2.2/K_v = 1.22 s for the first-order part plus the inner-loop lag
   and the slower integrator/drag mode. (PX4 SIH needs 5-11 s to 90 % because its drag of
   1 N s/m on 1 kg is fought by a slow integrator; our airframes have 0.12-0.31 /s of drag.)

@@ -62,7 +62,7 @@ pytestmark = [pytest.mark.e2e, pytest.mark.network]
 SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
 SETTLE_HOLD_S = 10.0  # sim seconds every vehicle must stay contained before the capture counts
 FLIGHT_TIMEOUT_S = 240.0  # wall; a flight takes ~30 s at 3x
-ALT_TOLERANCE_M = 1.0  # planar capture: |z_i - z_T| once settled (PX4 holds z within ~0.45 m, PX4_FACTS §7.12)
+ALT_TOLERANCE_M = 1.0  # planar capture: |z_i - z_T| once settled (PX4 holds z within ~0.45 m, docs/px4.md)
 
 
 def _context(r: RunResult) -> str:

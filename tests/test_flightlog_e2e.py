@@ -1,4 +1,4 @@
-"""The flight log of a real ``swarmgcs start`` run killed mid-capture (DESIGN §10, issue 7 acceptance 2).
+"""The flight log of a real ``swarmgcs start`` run killed mid-capture (docs/telemetry.md, issue 7 acceptance 2).
 
 A quickstart run SIGKILLed a few seconds into the capture (session fixture ``killed_flight``) leaves
 a ``flight.mcap`` that is readable up to at most 2 s (run clock) before the kill, and that

@@ -180,7 +180,7 @@ def test_param_value_bytewise_round_trip(value: float, ptype: int) -> None:
 
 
 def test_int32_one_travels_as_denormal_float() -> None:
-    # PX4_FACTS §7 item 10: MAV_SYS_ID = 1 arrives as 1.4e-45 with param_type 6.
+    # docs/px4.md: MAV_SYS_ID = 1 arrives as 1.4e-45 with param_type 6.
     raw = encode_param_value(1, INT32)
     assert struct.unpack("<f", raw)[0] == pytest.approx(1.4e-45, rel=0.01)
 

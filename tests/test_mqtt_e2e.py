@@ -1,4 +1,4 @@
-"""MQTT telemetry and operator commands during real ``swarmgcs start`` flights (DESIGN §8, issue 7).
+"""MQTT telemetry and operator commands during real ``swarmgcs start`` flights (docs/telemetry.md, issue 7).
 
 Every flight is the quickstart mission (4 simulated F450s, its own MAVLink port offset, at
 tests/conftest.py::SPEED, 3x unless SWARMGCS_E2E_SPEED says otherwise)
@@ -318,7 +318,7 @@ def test_operator_command_for_a_vehicle_not_capturing_is_refused_with_reason(ope
 
 @pytest.mark.timeout(150)
 def test_summary_setpoint_rate_is_the_capture_rate(operator_flight: OperatorFlight) -> None:
-    """summary.json ``setpoint_rate_hz`` is the rate the capture law sent setpoints at (DESIGN §10).
+    """summary.json ``setpoint_rate_hz`` is the rate the capture law sent setpoints at (docs/telemetry.md).
 
     uav0 and uav3 captured without interruption from their CAPTURE to the end of the capture, then
     landed: flight.mcap holds one ``/vehicle/<i>/setpoint`` record per setpoint sent.

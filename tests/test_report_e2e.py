@@ -1,5 +1,5 @@
 """``swarmgcs report`` on a real quickstart run (session fixture ``quickstart_flight``) draws every
-figure of issue 7 / DESIGN §10 with non-trivial content (acceptance 3).
+figure of issue 7 / docs/telemetry.md with non-trivial content (acceptance 3).
 
 "Non-trivial" is checked on the figure objects and on the pixels:
 

@@ -7,7 +7,7 @@ velocity NED, hold(), return_to_launch(), land(), auto-disarm. Judged on the stu
 
 Tolerances: takeoff altitude 2.5 ± 0.3 m; offboard 1.5 m/s north for 4 sim s: final north speed
 1.5 ± 0.3 m/s, north displacement from the onset of motion 4-7 m, east drift < 0.5 m, altitude change < 1 m (PX4 itself
-drifts ~1 m with velocity-only setpoints, PX4_FACTS §7 item 5); hold: speed < 0.3 m/s; RTL + land:
+drifts ~1 m with velocity-only setpoints, docs/px4.md); hold: speed < 0.3 m/s; RTL + land:
 back within 1.5 m of the spawn point, on the ground, disarmed.
 """
 

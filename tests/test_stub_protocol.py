@@ -324,7 +324,7 @@ def test_heartbeat_boot_and_readiness(stub: tuple[StubProcess, list[MavClient]])
 
 # ------------------------------------------------------------------------------------------ commands
 def test_command_acks_edge_cases(stub: tuple[StubProcess, list[MavClient]]) -> None:
-    """PX4_FACTS §2-3 and §7 item 7 on a fresh, disarmed vehicle (sysid 3)."""
+    """docs/px4.md on a fresh, disarmed vehicle (sysid 3)."""
     _, clients = stub
     c = clients[2]
     _ready(c, 3)
@@ -589,7 +589,7 @@ def test_offboard_rules_and_offboard_loss_failsafe(stub: tuple[StubProcess, list
         assert math.hypot(lp.vx, lp.vy) < 0.3
         z_air = lp.z
     # stream stopped: after COM_OF_LOSS_T (1 s) the PX4 v1.16 no-RC fallback: POSCTL shown, descend,
-    # land, auto-disarm, then OFFBOARD shown again (PX4_FACTS §7 item 9). The loss starts at the
+    # land, auto-disarm, then OFFBOARD shown again (docs/px4.md). The loss starts at the
     # newest ATTITUDE already sent when the stream has stopped (not the next one read: on a loaded
     # machine this reader lags, and an old queued sample would make the failsafe look slower).
     t_stop = c.newest_queued("ATTITUDE", 2) or c.wait_type("ATTITUDE", 1, 2)

@@ -1,6 +1,6 @@
 """Setpoint generation from the capture law: the paper's double-integrator *reference model*.
 
-Two modes (DESIGN §4), both pure and vectorised over agents (N, d):
+Two modes (docs/capture.md), both pure and vectorised over agents (N, d):
 
 - ``reference``: each agent carries a reference state (x_r, v_r), integrated at the control rate
   with a_r = u/m where u is the law evaluated on that state; the vehicle tracks v_r with a_r as

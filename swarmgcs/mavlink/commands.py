@@ -9,7 +9,7 @@
   (target 0 or our own ids); others are ignored. A target compid of 0 matches any compid.
 - Duplicate ACKs are ignored: the first final ACK ends the exchange, and the next command with
   the same (target, command id) waits ``duplicate_ack_window_s`` after it, so that PX4's second
-  DO_SET_MODE ACK (4–12 ms later, PX4_FACTS §7 item 4) cannot be taken as the next command's ACK.
+  DO_SET_MODE ACK (4–12 ms later, docs/px4.md) cannot be taken as the next command's ACK.
 - One command in flight per (target sysid, command id); others queue on a lock (bounded wait).
 - Every wait also wakes on "link closed" and raises :class:`LinkClosed`, so nothing hangs.
 """
