@@ -225,6 +225,9 @@ class Supervisor:
             name = f"uav{vid}"
             where = f" in {detail['phase']}" if "phase" in detail else ""
             say(f"swarmgcs: {name} FAILED{where}: {detail.get('error')}")
+        line = _boundary_line(kind, vid, detail)
+        if line is not None and not self.opts.json_out:  # once per episode / source, never per frame
+            say(f"swarmgcs: {line}")
 
     # ----------------------------------------------------------------------------- containment
     def fleet_phase(self) -> str:
@@ -1329,6 +1332,19 @@ async def _fly_and_judge(sup: Supervisor, mission: Mission, opts: RunOptions) ->
         code = 0 if final["success"] else 1
     sup.final = final
     return code
+
+
+def _boundary_line(kind: str, vid: int, d: dict[str, Any]) -> str | None:
+    """The console line of a MAVLink-boundary event (docs/mavlink_boundary.md), None for other kinds."""
+    who = f"uav{vid}" if vid >= 0 else f"sysid {d.get('sysid')}"
+    if kind == "telemetry_rejected":
+        return f"{who}: implausible {d.get('message')} dropped ({d.get('reason')}, {d.get('count')} so far)"
+    if kind == "address_rejected":
+        msg, src, pinned = d.get("message", "frames"), d.get("source"), d.get("pinned")
+        return f"{who}: {msg} from {src} ignored (vehicle pinned at {pinned})"
+    if kind == "phantom_sysid":
+        return f"sysid {d.get('sysid')} from {d.get('source')} ignored: not a vehicle of this mission"
+    return None
 
 
 def _minimal_summary(sup: Supervisor) -> dict[str, Any]:

@@ -182,6 +182,9 @@ def test_forged_frames_from_other_addresses_move_nothing_and_are_counted(tmp_pat
     assert s["mavlink_rejected"]["vehicles"][f"uav{victim}"]["address"] != f"127.0.0.1:{forger.port}", ctx
     sources = sorted(e["source"] for e in s["events"] if e["kind"] == "address_rejected")
     assert sources == sorted([f"127.0.0.1:{forger.port}", f"127.0.0.1:{hijacker.port}"]), ctx
+    # the operator is told once per foreign source on the console, not once per frame
+    said = [ln for ln in r.stderr if f"uav{victim}: " in ln and "ignored (vehicle pinned at" in ln]
+    assert len(said) == 2, (said, ctx)
     conn0 = s["mavlink_rejected"]["connections"][f"udpin://127.0.0.1:{_gcs_port(offset, 0)}"]
     assert conn0["phantom_sysid"] == sent["phantom"] and conn0["handler_errors"] == 0, ctx
     assert sorted(e["sysid"] for e in s["events"] if e["kind"] == "phantom_sysid") == [77, 78], ctx
