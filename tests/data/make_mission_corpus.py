@@ -35,7 +35,8 @@ SEEDS = sorted((REPO / "config" / "missions").glob("*.toml"))
 OUT = HERE / "missions_fuzz"
 
 # string keys whose every value (even "" or "*") is a valid mission: mutated only as "any"
-FREE_STRINGS = {"description", "username", "password", "ca_file"}
+# (mavlink_key_file: with [security] create_key = true nearly any string is a file name to create)
+FREE_STRINGS = {"description", "username", "password", "ca_file", "mavlink_key_file"}
 BAD_NUMBERS: list[Any] = [math.nan, math.inf, -math.inf, 1e9, -1e9, "12", True]
 BAD_STRINGS: list[Any] = ["", "*", "a/**", "#", "x" * 1200, 7, ["a"]]
 
