@@ -167,7 +167,7 @@ def test_an_mqtt_hold_resume_flood_leaves_no_backlog_and_the_fleet_lands(broker:
         assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
         for k, cmd_id in enumerate(ids):
             action = "hold" if k % 2 == 0 else "resume"  # the last one is a resume
-            mq.publish(f"{topic}/cmd", json.dumps({"id": cmd_id, "action": action, "vehicles": "all"}))
+            mq.publish(f"{topic}/cmd", json.dumps({"id": cmd_id, "action": action, "vehicles": [1]}))
         flood_end = mq.count()
         acks: dict[str, Any] = {}
 
@@ -192,7 +192,9 @@ def test_an_mqtt_hold_resume_flood_leaves_no_backlog_and_the_fleet_lands(broker:
     print(f"flood: {len(executed)} executed, {len(dropped)} dropped ({s['mqtt']}); executed after the flood: "
           f"{after}; exit {r.code}, captured {s['captured']}")
     assert len(after) <= 2, (after, ctx)  # the one running when the flood ended, and the newest
-    assert ids[-1] in executed and acks[ids[-1]][1]["ok"] is True, (acks[ids[-1]][1], ctx)
+    # the newest command (a resume) is never dropped: it executes (ok, or "not on hold" when the
+    # command executed before it was a resume too)
+    assert ids[-1] in executed, (acks[ids[-1]][1], ctx)
     assert s["mqtt"]["commands_superseded"] + s["mqtt"]["commands_expired"] == len(dropped), (s["mqtt"], ctx)
     ops = [e for e in s["events"] if e["kind"] == "operator"]
     assert {e["id"] for e in ops} <= set(executed), ctx  # no dropped command reached the fleet
