@@ -894,11 +894,19 @@ class Supervisor:
 
     # ------------------------------------------------------------------------------- operator
     async def operator_loop(self, tm: Telemetry) -> None:
-        """Operator commands from MQTT (already authenticated and validated by Telemetry)."""
-        while True:
-            cmd = await tm.commands.get()
-            ok, reason = await self.operator_command(cmd)
-            tm.ack(cmd.id, ok, reason)
+        """Operator commands from MQTT (already authenticated and validated by Telemetry). Every
+        command gets one ack, also one interrupted or still waiting when the fleet stops."""
+        cmd: OperatorCommand | None = None
+        try:
+            while True:
+                cmd = await tm.commands.get()
+                ok, reason = await self.operator_command(cmd)
+                tm.ack(cmd.id, ok, reason)
+                cmd = None
+        finally:
+            if cmd is not None:
+                tm.ack(cmd.id, False, "interrupted: the ground station stopped taking commands")
+            tm.commands.drain("not executed: the ground station stopped taking commands")
 
     async def operator_command(self, cmd: OperatorCommand, source: str = "mqtt") -> tuple[bool, str]:
         """Apply one validated operator command (MQTT or the live page) and record its event."""

@@ -134,6 +134,13 @@ class CommandQueue:
         self._items.append(cmd)
         self._nonempty.set()
 
+    def drain(self, reason: str) -> int:
+        """Drop every waiting command with ``reason`` (each gets its ack); how many there were."""
+        items, self._items = self._items, deque()
+        for cmd in items:
+            self._on_drop(cmd, reason)
+        return len(items)
+
     async def get(self) -> OperatorCommand:
         """The oldest waiting command that has not expired (waits for one)."""
         while True:
@@ -547,7 +554,7 @@ class Telemetry:
         """A queued command dropped unexecuted (expired or superseded): its one ack."""
         if reason.startswith("expired"):
             self._expired += 1
-        else:
+        elif reason.startswith("superseded"):
             self._superseded += 1
         _log.warning("mqtt: command %r (%s) dropped: %s", cmd.id, cmd.action, reason)
         self._pending.discard(cmd.id)

@@ -600,3 +600,17 @@ def test_flood_of_hold_resume_leaves_one_to_execute(broker: Broker) -> None:
                 assert [(await tm.commands.get()).id for _ in range(2)] == ["h-all", "h-0"]
 
     asyncio.run(main())
+
+
+def test_commands_still_waiting_when_the_fleet_stops_each_get_one_ack() -> None:
+    """CommandQueue.drain: what the operator loop calls as it stops; every waiting command is
+    answered once (not counted as superseded or expired), the queue is left empty."""
+    from swarmgcs.telemetry import CommandQueue, OperatorCommand
+
+    dropped: list[tuple[str, str]] = []
+    q = CommandQueue(10, lambda c, why: dropped.append((c.id, why)), clock=lambda: 0.0)
+    for i, action in enumerate(("land", "hold")):
+        q.put_nowait(OperatorCommand(f"c{i}", action, (i,), False, 0.0))  # type: ignore[arg-type]
+    assert q.drain("not executed: stopping") == 2
+    assert dropped == [("c0", "not executed: stopping"), ("c1", "not executed: stopping")]
+    assert q.empty() and q.drain("again") == 0
