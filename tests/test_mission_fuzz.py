@@ -156,6 +156,20 @@ def test_valid_file_flies_and_lands(name: str, tmp_path: Path) -> None:
     """An ``ok`` corpus file (its own speed factor, α, seed, altitude) flown with --duration 5 on the
     bundled simulator (own port offset): exit 0 or 1 (captured or not in 5 s), no traceback, and
     the simulator's truth shows every vehicle on the ground and disarmed at the end."""
+    _flies_and_lands(name, tmp_path)
+
+
+FLY_ALL = sorted(k for k, v in INDEX.items() if v["expect"] == "ok" and k not in FLY and k.endswith(".toml"))
+
+
+@pytest.mark.soak
+@pytest.mark.parametrize("name", FLY_ALL)
+def test_every_valid_file_flies_and_lands(name: str, tmp_path: Path) -> None:
+    """Every other ``ok`` corpus file, as :func:`test_valid_file_flies_and_lands` (opt-in: ~20 s each)."""
+    _flies_and_lands(name, tmp_path)
+
+
+def _flies_and_lands(name: str, tmp_path: Path) -> None:
     assert INDEX[name]["expect"] == "ok"
     data = tomllib.loads((CORPUS / name).read_text())
     n = int(data["fleet"]["count"])
