@@ -433,9 +433,15 @@ class VehicleMission:
         if ctx.clear_for_takeoff(self):
             return
         self.ctx.on_event("takeoff_wait", self.index, {"reason": "target near the take-off spot"})
-        async with asyncio.timeout(ctx.deadline(ctx.ready_timeout_s)):
-            while not ctx.clear_for_takeoff(self):
-                await self._race(asyncio.sleep(ctx.wall(0.2)))
+        try:
+            async with asyncio.timeout(ctx.deadline(ctx.ready_timeout_s)):
+                while not ctx.clear_for_takeoff(self):
+                    await self._race(asyncio.sleep(ctx.wall(0.2)))
+        except TimeoutError:
+            raise WaitTimeout(
+                f"the target stayed within reach of the take-off spot for control.ready_timeout_s = "
+                f"{ctx.ready_timeout_s:g} s (take-off gate, docs/capture.md): not taking off"
+            ) from None
 
     async def _egress(self, stream: SetpointStream) -> None:
         """After the capture, in OFFBOARD: the fleet's controller flies the vehicle away from the
