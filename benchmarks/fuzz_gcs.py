@@ -50,6 +50,7 @@ from collections import Counter
 from pathlib import Path
 from typing import Any
 
+from gcs_scale import _toml  # the benchmarks share one mission writer (run from benchmarks/)
 from pymavlink.dialects.v20 import common as mav
 
 from swarmgcs.config import bundled_mission_dir
@@ -284,20 +285,6 @@ class Fuzzer:
 
 
 # ------------------------------------------------------------------------------------ mission
-def _toml(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml(x)}" for k, x in v.items()) + " }"
-    raise TypeError(type(v))
-
-
 def write_mission(path: Path, offset: int, speed: float, gcs_ports: list[int]) -> Path:
     q = tomllib.loads((bundled_mission_dir() / "quickstart.toml").read_text())
     q["name"] = "fuzz_gcs"

@@ -29,6 +29,7 @@ import msgspec
 import numpy as np
 
 from swarmgcs.flightlog import FlightLog, schema_for_topic
+from swarmgcs.liveview.snapshot import json_default
 
 __all__ = ["DEFAULT_FOXGLOVE_PORT", "FoxgloveTee", "start_foxglove"]
 
@@ -37,14 +38,6 @@ log = logging.getLogger("swarmgcs.liveview.foxglove")
 DEFAULT_FOXGLOVE_PORT = 8766
 
 
-def _enc_hook(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, set | frozenset | tuple):
-        return list(obj)
-    return str(obj)
 
 
 _STATE_RGB = {"CAPTURE": (0.56, 0.14, 0.67), "HOLD": (0.98, 0.75, 0.18), "END": (0.43, 0.30, 0.25),
@@ -75,7 +68,7 @@ class FoxgloveTee:
         self._scene_period_s = scene_period_s
         self._scene_on_sim = scene_clock == "sim"
         self._channels: dict[str, Any] = {}
-        self._enc = msgspec.json.Encoder(enc_hook=_enc_hook)
+        self._enc = msgspec.json.Encoder(enc_hook=json_default)
         self._meta: tuple[float, bytes] | None = None
         self._meta_repeated = time.monotonic()
         self.logged = 0

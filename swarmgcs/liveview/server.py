@@ -34,11 +34,10 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any, Literal
 
 import msgspec
-import numpy as np
 from aiohttp import WSMsgType, web
 
 from swarmgcs.console import say
-from swarmgcs.liveview.snapshot import build_hello, build_snapshot
+from swarmgcs.liveview.snapshot import build_hello, build_snapshot, json_default
 from swarmgcs.telemetry import OperatorCommand
 
 if TYPE_CHECKING:
@@ -77,17 +76,9 @@ def parse_hostport(text: str | None, default_port: int = DEFAULT_PORT) -> tuple[
     return host, int(port_s)
 
 
-def _enc_hook(obj: Any) -> Any:
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, np.generic):
-        return obj.item()
-    if isinstance(obj, set | frozenset | tuple):
-        return list(obj)
-    return str(obj)
 
 
-_ENC = msgspec.json.Encoder(enc_hook=_enc_hook)
+_ENC = msgspec.json.Encoder(enc_hook=json_default)
 
 
 def _dumps(obj: Any) -> str:

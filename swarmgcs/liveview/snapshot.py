@@ -138,3 +138,14 @@ def build_snapshot(sup: Supervisor, seq: int) -> dict[str, Any]:
         "settle_time_s": judge.settle_time_s,
         "capture_started": sup.capture_started is not None,
     }
+
+
+def json_default(obj: Any) -> Any:
+    """msgspec ``enc_hook`` of the live view and Foxglove: numpy and sets as JSON, anything else as text."""
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, set | frozenset | tuple):
+        return list(obj)
+    return str(obj)
