@@ -38,32 +38,7 @@ from swarmgcs.mavlink.commands import (
     CommandUnsupported,
     LinkClosed,
 )
-from swarmgcs.mavlink.link import (
-    Attitude,
-    Battery,
-    GlobalPosition,
-    GpsGlobalOrigin,
-    GpsRaw,
-    Heartbeat,
-    HomePosition,
-    LandedState,
-    LinkStats,
-    LocalNedSetpoint,
-    LocalPositionNed,
-    MavlinkConnection,
-    MessageSubscription,
-    ParamError,
-    ParamTimeout,
-    ParamValue,
-    SetpointStream,
-    StatusText,
-    SysStatus,
-    VehicleLink,
-    VehicleNotReady,
-    VehicleState,
-    WaitTimeout,
-    rejected_summary,
-)
+from swarmgcs.mavlink.connection import MavlinkConnection, rejected_summary
 from swarmgcs.mavlink.plausibility import PlausibilityLimits, TelemetryGate
 from swarmgcs.mavlink.px4 import (
     Px4MainMode,
@@ -75,6 +50,7 @@ from swarmgcs.mavlink.px4 import (
     is_armed,
     mode_name,
 )
+from swarmgcs.mavlink.stream import SetpointStream
 from swarmgcs.mavlink.transport import (
     Endpoint,
     Transport,
@@ -83,6 +59,28 @@ from swarmgcs.mavlink.transport import (
     open_transport,
     parse_url,
 )
+from swarmgcs.mavlink.types import (
+    Attitude,
+    Battery,
+    GlobalPosition,
+    GpsGlobalOrigin,
+    GpsRaw,
+    Heartbeat,
+    HomePosition,
+    LandedState,
+    LinkStats,
+    LocalNedSetpoint,
+    LocalPositionNed,
+    ParamError,
+    ParamTimeout,
+    ParamValue,
+    StatusText,
+    SysStatus,
+    VehicleNotReady,
+    VehicleState,
+    WaitTimeout,
+)
+from swarmgcs.mavlink.vehicle import MessageSubscription, VehicleLink
 
 __all__ = [
     "MAV_RESULT_ACCEPTED",
