@@ -168,7 +168,6 @@ def test_an_mqtt_hold_resume_flood_leaves_no_backlog_and_the_fleet_lands(broker:
         for k, cmd_id in enumerate(ids):
             action = "hold" if k % 2 == 0 else "resume"  # the last one is a resume
             mq.publish(f"{topic}/cmd", json.dumps({"id": cmd_id, "action": action, "vehicles": [1]}))
-        flood_end = mq.count()
         acks: dict[str, Any] = {}
 
         def every_ack(m: Any) -> bool:
@@ -182,7 +181,14 @@ def test_an_mqtt_hold_resume_flood_leaves_no_backlog_and_the_fleet_lands(broker:
         assert rec.wait_for(_landed_disarmed, 5.0), rec.latest()
         msgs = mq.snapshot()
     all_acks = [m for m in msgs if m.topic == f"{topic}/cmd/ack"]
-    acked_after_flood = {m.json()["id"] for m in msgs[flood_end:] if m.topic == f"{topic}/cmd/ack"}
+    # "after the flood" is when the ground station had the newest command: the first ack that
+    # names it (a waiting command superseded by it, or its own ack). The broker may hand the last
+    # commands to the ground station later than to this recorder (a loaded machine), so the end of
+    # the test's publishing is not that moment.
+    newest = f"'{ids[-1]}'"
+    mark = next(k for k, m in enumerate(all_acks)
+                if m.json()["id"] == ids[-1] or newest in str(m.json().get("reason", "")))
+    acked_after_flood = {m.json()["id"] for m in all_acks[mark:]}
     ctx = _common(r)
     s = r.summary
     assert len(all_acks) == FLOOD and set(acks) == set(ids), ctx  # exactly one ack each
@@ -191,7 +197,8 @@ def test_an_mqtt_hold_resume_flood_leaves_no_backlog_and_the_fleet_lands(broker:
     after = [i for i in executed if i in acked_after_flood]
     print(f"flood: {len(executed)} executed, {len(dropped)} dropped ({s['mqtt']}); executed after the flood: "
           f"{after}; exit {r.code}, captured {s['captured']}")
-    assert len(after) <= 2, (after, ctx)  # the one running when the flood ended, and the newest
+    assert dropped, ("the flood never outpaced execution: nothing to supersede", ctx)
+    assert len(after) <= 2, (after, ctx)  # the one running when the newest arrived, and the newest
     # the newest command (a resume) is never dropped: it executes (ok, or "not on hold" when the
     # command executed before it was a resume too)
     assert ids[-1] in executed, (acks[ids[-1]][1], ctx)

@@ -21,6 +21,7 @@ import asyncio
 import json
 import re
 import shutil
+import signal
 import struct
 import time
 from collections.abc import Iterator
@@ -62,11 +63,12 @@ class ViewFlight:
 @pytest.fixture(scope="module")
 def view_flight(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ViewFlight]:
     work = tmp_path_factory.mktemp("liveview")
-    # settle hold beyond the duration: the capture phase lasts --duration, for the tests to watch it
+    # settle hold beyond the duration: the capture phase lasts --duration, longer than the tests need
+    # however slow the machine (the last test ends the flight with a Ctrl-C: every vehicle lands)
     mission = e2e_mission(work / "m.toml",
-                          control={"settle_hold_s": 200.0, "duration_s": 400.0, "end_on_capture": False})
+                          control={"settle_hold_s": 900.0, "duration_s": 1000.0, "end_on_capture": False})
     port, fport = free_tcp_port(), free_tcp_port()
-    with flying(mission, work / "runs", "--duration", "60", "--view", f"127.0.0.1:{port}",
+    with flying(mission, work / "runs", "--duration", "900", "--view", f"127.0.0.1:{port}",
                 "--foxglove", str(fport)) as fl:  # fmt: skip
         m = fl.child.wait_line(r"live view: (http://\S+/)\?token=(\S+)", 60.0)
         assert m is not None, f"no live view URL printed\n{fl.child.tail()}"
@@ -260,13 +262,16 @@ def test_page_in_a_browser(view_flight: ViewFlight) -> None:
             moved = [n for n in names if before[n] != after[n]]
             assert moved == names, (before, after)
             # the three ellipses, drawn around the target
-            tx, ty = (float(page.get_attribute("#target", a) or "nan") for a in ("cx", "cy"))
+            # read in one evaluation, so that no update of the page falls between the target and its ellipses
+            geo = page.evaluate(
+                "() => Object.fromEntries(['target', 'ell-distancing', 'ell-balance', 'ell-containment'].map(id => "
+                "[id, ['cx', 'cy', 'rx'].map(a => Number(document.getElementById(id).getAttribute(a)))]))"
+            )
+            tx, ty = geo["target"][0], geo["target"][1]
             rx = {}
             for name in ("distancing", "balance", "containment"):
-                ell = page.locator(f"#ell-{name}")
-                assert float(ell.get_attribute("cx") or "nan") == pytest.approx(tx)
-                assert float(ell.get_attribute("cy") or "nan") == pytest.approx(ty)
-                rx[name] = float(ell.get_attribute("rx") or 0)
+                cx, cy, rx[name] = geo[f"ell-{name}"]
+                assert (cx, cy) == (pytest.approx(tx), pytest.approx(ty)), geo
             assert 0 < rx["distancing"] < rx["balance"] < rx["containment"]
             assert page.is_visible("#ell-containment")
             # the table: one row per vehicle, in capture, with s and distance
@@ -331,7 +336,9 @@ def _check_screenshot(path: Path) -> None:
 @pytest.mark.timeout(300)
 def test_run_records_the_page_command(view_flight: ViewFlight) -> None:
     t0 = time.monotonic()
+    view_flight.flight.child.proc.send_signal(signal.SIGINT)  # the operator's Ctrl-C: every vehicle lands
     code, summary = view_flight.flight.finish(timeout_s=180.0 / min(SPEED, 1.0))
+    assert code == 1, view_flight.flight.child.tail()  # interrupted (docs/safety.md)
     ops = [e for e in summary["events"] if e["kind"] == "operator" and e.get("source") == "view"]
     assert [(e["action"], e["vehicles"], e["ok"]) for e in ops] == [("land", [1], True)], ops
     assert summary["vehicles"]["uav1"]["final_phase"] == "DONE"
