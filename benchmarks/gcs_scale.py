@@ -26,6 +26,11 @@ Sides (each a process of its own, so its CPU is measured alone; a fresh stub for
   chromium driven by Playwright, on the same machine) for the whole capture window; against
   ``start`` in the same invocation (``--sides start,start-view --repeat K``): the live page's cost
   on the control loop (jitter p99) and on CPU (the browser's own CPU is not counted);
+- ``start-signed``: ``start`` with MAVLink 2 signing on every link (``[security] mavlink_key_file``,
+  a fresh key per run; the stub signs with the same key, and the stream trimming is signed too);
+  against ``start`` in the same invocation (``--n 100 --sides start,start-signed``) what signing
+  costs: ``ratio cpu_signed_over_start@N``, the jitter p99 of both, and each run's ``signing``
+  (links signed, frames verified, unsigned frames used: 0);
 - ``direct`` / ``direct-log``: ``swarmgcs.mavlink`` (MavlinkConnection, VehicleLink,
   SetpointStream) plus one vectorised capture tick, without / with an MCAP ``FlightLog`` writing
   each vehicle's telemetry and setpoint every tick (what the supervisor logs);
@@ -102,7 +107,7 @@ def onboard_port(i: int, offset: int) -> int:
 
 
 def mission_dict(n: int, offset: int, duration_s: float, zenoh: str | None, with_sitl: bool,
-                 mqtt: dict[str, Any] | None = None) -> dict[str, Any]:
+                 mqtt: dict[str, Any] | None = None, key_file: Path | None = None) -> dict[str, Any]:
     spawn, tgt, P = scene(n)
     m: dict[str, Any] = {
         "name": f"gcs_scale_{n}",
@@ -125,6 +130,8 @@ def mission_dict(n: int, offset: int, duration_s: float, zenoh: str | None, with
         m["zenoh"] = {"connect": [zenoh]}
     if mqtt is not None:
         m["mqtt"] = mqtt
+    if key_file is not None:  # MAVLink 2 signing: the stub reads the same key from its mission
+        m["security"] = {"mavlink_key_file": str(key_file)}
     return m
 
 
@@ -312,12 +319,13 @@ def start_supports_no_log() -> bool:
     return "--no-log" in out.stdout
 
 
-def trim_streams(n: int, offset: int, timeout_s: float = 30.0) -> int:
+def trim_streams(n: int, offset: int, timeout_s: float = 30.0, key: bytes | None = None) -> int:
     """SET_MESSAGE_INTERVAL for every stream of every vehicle, sent from the port the side will bind.
 
     COMMAND_ACK does not say which message id it answers, so a vehicle counts as trimmed once it
     has ACCEPTED one round of all its commands; a round with a missing ACK is sent again (the
-    commands are idempotent). Returns how many vehicles were trimmed.
+    commands are idempotent). With ``key`` (a signing stub) the commands are signed with it.
+    Returns how many vehicles were trimmed.
     """
     from pymavlink.dialects.v20 import common as mav
 
@@ -330,6 +338,9 @@ def trim_streams(n: int, offset: int, timeout_s: float = 30.0) -> int:
         s.setblocking(False)
         socks[port] = s
     enc = mav.MAVLink(None, 255, 190)
+    if key is not None:
+        enc.signing.secret_key, enc.signing.sign_outgoing, enc.signing.link_id = key, True, 200
+        enc.signing.timestamp = int((time.time() - 1420070400) * 100_000)
     dec = mav.MAVLink(None, 255, 190)
     dec.robust_parsing = True
     addr: dict[int, tuple[str, int]] = {}
@@ -696,14 +707,14 @@ async def run_mavsdk(n: int, offset: int, duration_s: float, sync_setpoints: boo
 
 # ------------------------------------------------------------------------------ start side
 def run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool = True,
-              mqtt: bool = False, view: bool = False) -> dict[str, Any]:
+              mqtt: bool = False, view: bool = False, signed: bool = False) -> dict[str, Any]:
     with contextlib.ExitStack() as stack:
         cfg = None
         if mqtt:
             port = stack.enter_context(mqtt_broker(workdir))
             cfg = {"host": "127.0.0.1", "port": port, "username": MQTT_USER, "password": MQTT_PASS,
                    "state_rate_hz": MQTT_STATE_HZ, "queue_size": 1000}
-        return _run_start(n, offset, duration_s, workdir, log, cfg, view)
+        return _run_start(n, offset, duration_s, workdir, log, cfg, view, signed)
 
 
 @contextlib.contextmanager
@@ -728,18 +739,25 @@ def browser_on(url: str) -> Iterator[dict[str, Any]]:
 
 
 def _run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool,
-               mqtt: dict[str, Any] | None, view: bool = False) -> dict[str, Any]:
+               mqtt: dict[str, Any] | None, view: bool = False, signed: bool = False) -> dict[str, Any]:
     from swarmgcs.flightlog import read_flightlog
+
+    key_file: Path | None = None
+    if signed:  # one fleet key, fresh per run (swarmgcs keys new): stub and ground station both sign with it
+        from swarmgcs.mavlink.keys import new_key_file
+
+        key_file = workdir / f"fleet_{n}_{time.monotonic_ns()}.key"
+        new_key_file(key_file)
 
     if not log and not start_supports_no_log():
         raise RuntimeError("this swarmgcs has no `swarmgcs start --no-log` (needed for the log-off sides)")
     zenoh = f"tcp/127.0.0.1:{free_tcp()}"
-    stub_m = write_toml(workdir / f"stub_{n}.toml", mission_dict(n, offset, duration_s, None, True))
-    gcs_m = write_toml(workdir / f"gcs_{n}.toml", mission_dict(n, offset, duration_s, zenoh, False, mqtt))
+    stub_m = write_toml(workdir / f"stub_{n}.toml", mission_dict(n, offset, duration_s, None, True, key_file=key_file))
+    gcs_m = write_toml(workdir / f"gcs_{n}.toml", mission_dict(n, offset, duration_s, zenoh, False, mqtt, key_file))
     sub = StateCounter(int(mqtt["port"]), f"gcs_scale_{n}") if mqtt is not None else None
     states = 0
     with stub(n, offset, stub_m, zenoh) as sp:
-        trimmed = trim_streams(n, offset)
+        trimmed = trim_streams(n, offset, key=key_file.read_bytes() if key_file is not None else None)
         argv = [sys.executable, "-c", "from swarmgcs.cli import main; main()", "start", str(gcs_m), "--no-live",
                 "--duration", str(duration_s), "--runs-dir", str(workdir / "runs")]
         view_args = ["--view", f"127.0.0.1:{free_tcp()}"] if view else []
@@ -784,6 +802,13 @@ def _run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool,
            "jitter_ms_p99": summary["loop_jitter_ms_p99"], "cpu_cores": (c1 - c0) / (w1 - w0), "window_s": t1 - t0,
            "trimmed_vehicles": trimmed, "lost": summary["vehicles_lost"], "failed": summary["vehicles_failed"],
            "stub": stub_rtf(sp), "flight_log": log}
+    if signed:  # every link signed; what the signature check refused and what unsigned got through
+        conns = summary["mavlink_rejected"]["connections"].values()
+        sig = [c.get("signing", {}) for c in conns]
+        res["signing"] = {"links": len(sig), "signed_links": sum(bool(c.get("signed")) for c in sig),
+                          "verified_frames": sum(int(c.get("verified_frames", 0)) for c in sig),
+                          "unsigned_used": sum(int(c.get("unsigned_used", 0)) for c in sig),
+                          "rejected": sum(sum(c.get("rejected", {}).values()) for c in sig)}
     if view:
         res["view_snapshots_rendered_hz"] = page.get("snapshots_rendered", 0) / (w1 - w0)
     if mqtt is not None:
@@ -793,7 +818,7 @@ def _run_start(n: int, offset: int, duration_s: float, workdir: Path, log: bool,
 
 
 # ------------------------------------------------------------------------------ driver
-START_SIDES = ("start", "start-mqtt", "start-nolog", "start-nolog-mqtt", "start-view")
+START_SIDES = ("start", "start-mqtt", "start-nolog", "start-nolog-mqtt", "start-view", "start-signed")
 
 
 def worker(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> None:
@@ -809,7 +834,7 @@ def worker(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> 
 def run_side(side: str, n: int, offset: int, duration_s: float, workdir: Path) -> dict[str, Any]:
     if side in START_SIDES:
         res = run_start(n, offset, duration_s, workdir, log="nolog" not in side, mqtt="mqtt" in side,
-                        view=side == "start-view")
+                        view=side == "start-view", signed=side == "start-signed")
     else:
         stub_m = write_toml(workdir / f"stub_{n}.toml", mission_dict(n, offset, duration_s, None, True))
         with stub(n, offset, stub_m, None) as sp:
@@ -906,6 +931,9 @@ def main(argv: Sequence[str] | None = None) -> None:
                 a, b = results.get(f"{ours}@{n}", {}), results.get(f"{theirs}@{n}", {})
                 if "cpu_cores" in a and "cpu_cores" in b and a["cpu_cores"] > 0:
                     ratios[f"cpu_{theirs}_over_{ours}@{n}"] = b["cpu_cores"] / a["cpu_cores"]
+        a, b = results.get(f"start@{n}", {}), results.get(f"start-signed@{n}", {})
+        if "cpu_cores" in a and "cpu_cores" in b and a["cpu_cores"] > 0:  # what MAVLink 2 signing costs
+            ratios[f"cpu_signed_over_start@{n}"] = b["cpu_cores"] / a["cpu_cores"]
     for k, v in ratios.items():
         print(f"ratio {k}: {v:.2f}")
     print(json.dumps({"benchmark": "gcs_scale", "rate_hz": RATE_HZ, "duration_s": args.duration,

@@ -54,7 +54,8 @@ class StubConfig:
     name: str = "stub"
     speed: float = 1.0
     port_offset: int = 0
-    signing_key: bytes | None = None
+    # MAVLink 2 signing: one key for every vehicle, or one per vehicle (None: that vehicle unsigned)
+    signing_key: bytes | tuple[bytes | None, ...] | None = None
     spawn_enu_m: np.ndarray | None = None
     origin: GeoOrigin = field(default_factory=GeoOrigin)
     target: Target | None = None
@@ -161,7 +162,10 @@ class Stub:
         if cfg.gcs_link:
             parts.append(f"gcs udp {rng(plan.gcs_local(0), plan.gcs_local(last))} -> 127.0.0.1:{plan.gcs_remote(0)}")
         parts.append(f"speed {cfg.speed:g}x")
-        parts.append("signing on" if cfg.signing_key else "signing off")
+        keys = cfg.signing_key if isinstance(cfg.signing_key, tuple) else (cfg.signing_key,)
+        signed = sum(k is not None for k in keys)
+        parts.append("signing off" if not signed else "signing on" if signed == len(keys)
+                     else f"signing on for {signed} of {len(keys)} vehicles")
         if cfg.zenoh_enabled:
             eps = ",".join(cfg.zenoh_listen + cfg.zenoh_connect)
             parts.append(f"zenoh {eps} prefix {cfg.zenoh_prefix}")

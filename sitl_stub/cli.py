@@ -17,6 +17,7 @@ import re
 import signal
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -107,6 +108,25 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _mission_keys(mission: Any) -> tuple[bytes | None, ...] | None:
+    """Each vehicle's signing key from the mission ([[vehicles]] / [security] mavlink_key_file), or None."""
+    from swarmgcs.config import vehicle_key_files
+    from swarmgcs.mavlink.keys import KeyFileError, read_key_file
+
+    files = vehicle_key_files(mission)
+    if all(f is None for f in files):
+        return None
+    out: list[bytes | None] = []
+    for i, f in enumerate(files):
+        own = bool(mission.vehicles) and mission.vehicles[i].mavlink_key_file is not None
+        where = f"vehicles[{i}].mavlink_key_file" if own else "security.mavlink_key_file"
+        try:
+            out.append(None if f is None else read_key_file(f)[0])
+        except KeyFileError as err:
+            raise _ArgError(f"mission {where}: {err}") from None
+    return tuple(out)
+
+
 def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
     """Parse arguments into a StubConfig (returned as object to keep imports lazy) and the log level."""
     from sitl_stub.app import StubConfig
@@ -182,17 +202,13 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
     if not 0 <= offset <= 30000 or 18570 + offset + n > 65535:
         raise _ArgError(f"--port-offset {offset} puts ports outside 1..65535")
     key_hex = args.signing_key if args.signing_key is not None else (sitl.signing_key_hex if sitl else None)
-    key: bytes | None = None
+    key: bytes | tuple[bytes | None, ...] | None = None
     if key_hex is not None:
         if not re.fullmatch(r"[0-9a-fA-F]{64}", key_hex):
             raise _ArgError("--signing-key must be 64 hex digits (32 bytes)")
         key = bytes.fromhex(key_hex)
-    elif mission is not None and mission.security.mavlink_key_file is not None:  # the GCS's own key
-        from swarmgcs.mavlink.keys import KeyFileError, read_key_file
-        try:
-            key = read_key_file(mission.security.mavlink_key_file)[0]
-        except KeyFileError as err:
-            raise _ArgError(f"mission security.mavlink_key_file: {err}") from None
+    elif mission is not None and mission.fleet.count == n:  # the GCS's own keys, vehicle by vehicle
+        key = _mission_keys(mission)
     for spec in args.link_fault:
         faults.update(parse_link_fault(spec, n))
     if args.zenoh_listen is not None:

@@ -863,7 +863,8 @@ class EndpointHub:
 
     def __init__(self, *, loop: asyncio.AbstractEventLoop, frames: Frames, fleet: Fleet,
                  commanders: list[Commander], params: list[ParamStore], ports: PortPlan, speed: float,
-                 signing_key: bytes | None = None, faults: dict[int, LinkFaultSpec] | None = None,
+                 signing_key: bytes | Sequence[bytes | None] | None = None,
+                 faults: dict[int, LinkFaultSpec] | None = None,
                  gcs_link: bool = True, seed: int = 0) -> None:
         self.loop = loop
         self.frames = frames
@@ -886,8 +887,11 @@ class EndpointHub:
         self.stats_setpoints_accepted = 0
         self.stats_setpoints_rejected = 0
         faults = faults or {}
+        keys = [signing_key] * n if signing_key is None or isinstance(signing_key, bytes) else list(signing_key)
+        if len(keys) != n:
+            raise ValueError(f"{len(keys)} signing keys for {n} vehicles")
         self.vehicles = [
-            VehicleEndpoint(self, i, commanders[i], params[i], faults.get(i), signing_key, seed * 7919 + i)
+            VehicleEndpoint(self, i, commanders[i], params[i], faults.get(i), keys[i], seed * 7919 + i)
             for i in range(n)
         ]
         self._snap: streams.Snapshot | None = None

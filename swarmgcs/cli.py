@@ -205,15 +205,18 @@ def cmd_start(args: argparse.Namespace) -> int:
 
 
 def _ensure_key(mission: Any) -> None:
-    """``[security] create_key``: make the mission's key file at first use (mode 0600)."""
+    """``[security] create_key``: make the mission's missing key files at first use (mode 0600)."""
     from pathlib import Path
 
+    from swarmgcs.config import vehicle_key_files
     from swarmgcs.mavlink.keys import new_key_file
 
-    sec = mission.security
-    if sec.mavlink_key_file is not None and sec.create_key and not Path(sec.mavlink_key_file).expanduser().exists():
-        p = new_key_file(sec.mavlink_key_file)
-        print(f"swarmgcs: new MAVLink signing key {p} (mode 0600)", file=sys.stderr)
+    if not mission.security.create_key:
+        return
+    for f in dict.fromkeys(f for f in vehicle_key_files(mission) if f is not None):
+        if not Path(f).expanduser().exists():
+            p = new_key_file(f)
+            print(f"swarmgcs: new MAVLink signing key {p} (mode 0600)", file=sys.stderr)
 
 
 # ---------------------------------------------------------------------------------------- keys
@@ -233,28 +236,50 @@ def cmd_keys_new(args: argparse.Namespace) -> int:
 def cmd_keys_provision(args: argparse.Namespace) -> int:
     import asyncio
 
-    from swarmgcs.config import resolve_mission_path, vehicle_urls
-    from swarmgcs.mavlink.keys import SigningTimestamp, read_key_file
+    from swarmgcs.config import resolve_mission_path, vehicle_key_files, vehicle_urls
+    from swarmgcs.mavlink.keys import KeyFileError, SigningTimestamp, read_key_file
     from swarmgcs.mavlink.provision import provision_vehicle
 
     path = resolve_mission_path(args.mission)
     mission = load_mission(path)
-    key_file = mission.security.mavlink_key_file
-    if key_file is None:
-        raise ConfigError(f"{path}: security.mavlink_key_file: not set (the key to provision)")
+    files = vehicle_key_files(mission)
+    if all(f is None for f in files):
+        raise ConfigError(f"{path}: security.mavlink_key_file: not set, nor any vehicles[i].mavlink_key_file "
+                          "(the key to provision)")
     _ensure_key(mission)
-    key, warning = read_key_file(key_file)
-    if warning:
-        _err(f"warning: {warning}")
+    current: list[tuple[bytes, SigningTimestamp]] = []
+    for cf in args.current_key:
+        try:
+            ck, warning = read_key_file(cf)
+        except KeyFileError as err:
+            raise ConfigError(f"--current-key: {err}") from None
+        if warning:
+            _err(f"warning: {warning}")
+        current.append((ck, SigningTimestamp(cf)))
+    keys: dict[str, bytes] = {}
+    for i, f in enumerate(files):
+        if f is None or f in keys:
+            continue
+        own = bool(mission.vehicles) and mission.vehicles[i].mavlink_key_file is not None
+        try:
+            keys[f], warning = read_key_file(f)
+        except KeyFileError as err:
+            raise ConfigError(f"{path}: {f'vehicles[{i}]' if own else 'security'}.mavlink_key_file: {err}") from None
+        if warning:
+            _err(f"warning: {warning}")
     urls = vehicle_urls(mission)
-    stamp = SigningTimestamp(key_file)
     failed = 0
     for i, url in enumerate(urls):
         given = mission.vehicles[i].sysid if mission.vehicles else None
         sysid = given if given is not None else i + 1
-        res = asyncio.run(provision_vehicle(url, sysid, key, stamp, timeout_s=args.timeout))
+        f = files[i]
+        if f is None:
+            print(f"uav{i} (sysid {sysid}, {url}): skipped: no key (its link is not signed)")
+            continue
+        res = asyncio.run(provision_vehicle(url, sysid, keys[f], SigningTimestamp(f), timeout_s=args.timeout,
+                                            current_keys=current))
         failed += not res.ok
-        print(f"uav{i} (sysid {sysid}, {url}): {'ok' if res.ok else 'FAILED'}: {res.detail}")
+        print(f"uav{i} (sysid {sysid}, {url}): {'ok' if res.ok else 'FAILED'}: {res.detail} [{f}]")
     return EXIT_OK if failed == 0 else 1
 
 
@@ -361,9 +386,12 @@ def build_parser() -> argparse.ArgumentParser:
     kn = ksub.add_parser("new", help="write a random 32-byte key file (mode 0600; never overwrites)")
     kn.add_argument("path", help="the key file to create")
     kn.set_defaults(func=cmd_keys_new)
-    kp = ksub.add_parser("provision", help="send the key to each vehicle (SETUP_SIGNING; refused while armed)")
-    kp.add_argument("mission", help="mission TOML file or bundled name ([security] mavlink_key_file)")
+    kp = ksub.add_parser("provision", help="send each vehicle its key (SETUP_SIGNING; refused while armed)")
+    kp.add_argument("mission", help="mission TOML file or bundled name ([security] / [[vehicles]] mavlink_key_file)")
     kp.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for each vehicle (default 5)")
+    kp.add_argument("--current-key", action="append", default=[], metavar="PATH",
+                    help="key rotation: a key the vehicles may hold now (repeatable); SETUP_SIGNING to a "
+                         "vehicle that signs with it is signed with it")
     kp.set_defaults(func=cmd_keys_provision)
 
     rp = sub.add_parser("report", help="paper-style figures and a text summary of a run folder")

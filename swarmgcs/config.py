@@ -60,6 +60,7 @@ __all__ = [
     "resolve_mission_path",
     "semantic_errors",
     "spawn_positions_enu_m",
+    "vehicle_key_files",
     "vehicle_urls",
 ]
 
@@ -382,6 +383,9 @@ class Vehicle(_Strict):
 
     url: Annotated[str, Field(max_length=300)]
     sysid: Annotated[int, Field(ge=1, le=254)] | None = None
+    # this vehicle's own MAVLink 2 signing key (a 32-byte file, as [security] mavlink_key_file, which
+    # it overrides); vehicles that share a url share one link, so they must share its key
+    mavlink_key_file: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
 
     @field_validator("url")
     @classmethod
@@ -522,11 +526,12 @@ class Mqtt(_Strict):
 
 class Security(_Strict):
     """Link authentication. ``mavlink_key_file``: a file of exactly 32 raw bytes (``swarmgcs keys new
-    PATH`` makes one, mode 0600), the MAVLink 2 signing key of every vehicle link; ``~`` is expanded,
-    a relative path is relative to the working directory. The file is checked at load (it must
-    exist and hold 32 bytes) unless ``create_key`` is true: then ``swarmgcs start`` creates it at
-    first use. The bundled simulator signs with the same key (``[sitl] signing_key_hex`` unset).
-    Only the path is ever held here, printed or logged, never the key."""
+    PATH`` makes one, mode 0600), the MAVLink 2 signing key of every vehicle link without a key of
+    its own (``[[vehicles]] mavlink_key_file``); ``~`` is expanded, a relative path is relative to
+    the working directory. Every key file is checked at load (it must exist and hold 32 bytes)
+    unless ``create_key`` is true: then ``swarmgcs start`` and ``swarmgcs keys provision`` create
+    missing ones at first use. The bundled simulator signs each vehicle with its key (``[sitl]
+    signing_key_hex`` unset). Only paths are ever held here, printed or logged, never a key."""
 
     create_key: bool = False
     mavlink_key_file: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
@@ -752,7 +757,44 @@ def semantic_errors(mission: Mission, duration_s: float | None = None) -> list[t
     lo_w, hi_w = m.sensing.random_outage_window_s
     if lo_w > hi_w:
         out.append(("sensing.random_outage_window_s", f"[{lo_w:g}, {hi_w:g}]: the start must not be after the end"))
+    out += _key_errors(m)
     return out
+
+
+def vehicle_key_files(mission: Mission) -> list[str | None]:
+    """The MAVLink 2 signing key file of each vehicle: its ``[[vehicles]] mavlink_key_file``, else
+    ``[security] mavlink_key_file``, else None (that vehicle's link is not signed)."""
+    default = mission.security.mavlink_key_file
+    if not mission.vehicles:
+        return [default] * mission.fleet.count
+    return [v.mavlink_key_file if v.mavlink_key_file is not None else default for v in mission.vehicles]
+
+
+def _key_errors(m: Mission) -> list[tuple[str, str]]:
+    """Per-vehicle key files: readable 32-byte files (unless ``security.create_key``), and one key per link."""
+    from swarmgcs.mavlink.keys import KeyFileError, read_key_file
+
+    out: list[tuple[str, str]] = []
+    if not m.vehicles:
+        return out
+    files = vehicle_key_files(m)
+    first_on_url: dict[str, int] = {}
+    for i, v in enumerate(m.vehicles):
+        key = f"vehicles[{i}].mavlink_key_file"
+        if v.mavlink_key_file is not None and not m.security.create_key:
+            try:
+                read_key_file(v.mavlink_key_file)
+            except KeyFileError as err:
+                out.append((key, str(err)))
+        j = first_on_url.setdefault(v.url, i)
+        if j != i and _same_path(files[i]) != _same_path(files[j]):
+            out.append((key, f"{files[i]!s}: vehicles[{j}] shares url {v.url} and signs with {files[j]!s}: one link "
+                             "signs with one key (give the vehicles their own ports, or the same key)"))
+    return out
+
+
+def _same_path(p: str | None) -> str | None:
+    return None if p is None else str(Path(p).expanduser().resolve())
 
 
 def _airframe_error(name: str) -> str | None:

@@ -19,6 +19,7 @@ and waits for disarm (bounded, shielded). A second Ctrl-C exits at once.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import logging
@@ -45,7 +46,7 @@ from swarmgcs.capture.controller import (
     egress_step,
     reach_m,
 )
-from swarmgcs.config import ConfigError, Mission, vehicle_urls
+from swarmgcs.config import ConfigError, Mission, vehicle_key_files, vehicle_urls
 from swarmgcs.console import SafeFileHandler, say, verdict
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
 from swarmgcs.frames import FrameStack, Geodetic, LocalFrame
@@ -169,6 +170,7 @@ class Supervisor:
         self.sim_exit: dict[str, Any] | None = None  # the simulator child died under the flight
         self.sitl: SitlProcess | None = None
         self.signal_t: float | None = None  # monotonic time of the first Ctrl-C / SIGTERM / SIGHUP
+        self.key_files: dict[str, str | None] = {}  # MAVLink url -> the signing key file of its link (a path)
         self.final: dict[str, Any] = {}  # the summary with the safety keys (set at the end of the run)
         self._operator_lock = asyncio.Lock()  # operator commands (MQTT, live page) run one at a time
 
@@ -1068,7 +1070,16 @@ class Supervisor:
             by_sender.update(self.truth.rejected_by_sender())
         if self.peers is not None:
             by_sender.update(self.peers.rejected_by_sender())
+        conns = {v.conn.name: v.conn for v in self.vehicles}
+        sig = {url: c.signing_summary() for url, c in conns.items()}
+        rejected: collections.Counter[str] = collections.Counter()
+        for c in sig.values():
+            rejected.update(c.get("rejected", {}))
         return {
+            "mavlink": {"links": len(sig), "signed_links": sum(bool(c["signed"]) for c in sig.values()),
+                        "key_files": {url: self.key_files.get(url) for url in sig},
+                        "rejected": dict(sorted(rejected.items())),
+                        "unsigned_used": sum(int(c.get("unsigned_used", 0)) for c in sig.values())},
             "zenoh": {"tls": z.tls is not None, "usrpwd": z.user is not None, "accepts_users": z.users_file is not None,
                       "rejected_sender": sum(sum(d.values()) for d in by_sender.values()),
                       "rejected_by_sender": by_sender},
@@ -1121,19 +1132,23 @@ async def _signals(sup: Supervisor) -> AsyncIterator[None]:
             loop.remove_signal_handler(sig)
 
 
-def _signing_key(mission: Mission) -> tuple[bytes | None, int | None]:
-    """(key, first signing timestamp) of ``[security] mavlink_key_file``, or (None, None)."""
-    path = mission.security.mavlink_key_file
+def _signing_key(path: str | None, key_path: str) -> tuple[bytes | None, int | None]:
+    """(key, first signing timestamp) of the key file ``path`` (named ``key_path`` in the mission), or (None, None)."""
     if path is None:
         return None, None
     try:
         key, warning = read_key_file(path)
     except KeyFileError as err:
-        raise ConfigError(f"security.mavlink_key_file: {err}") from None
+        raise ConfigError(f"{key_path}: {err}") from None
     if warning is not None:
         log.warning("%s", warning)
         say(f"swarmgcs: warning: {warning}")
     return key, SigningTimestamp(path).start()
+
+
+def _save_stamp(key_file: str, urls: list[str], conns: dict[str, MavlinkConnection]) -> None:
+    """Store the last signing timestamp used with ``key_file`` (on any of its links)."""
+    SigningTimestamp(key_file).save(max((conns[u].codec.signing_timestamp for u in urls if u in conns), default=0))
 
 
 async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
@@ -1166,16 +1181,25 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
             def mav_event(index: dict[int, int]) -> Callable[[str, int, dict[str, Any]], None]:
                 return lambda kind, sid, d: sup._event(kind, index.get(sid, -1), {"sysid": sid, **d})
 
-            key, ts0 = _signing_key(mission)  # MAVLink 2 signing (docs/mavlink_boundary.md)
-            if key is not None:
-                stamp = SigningTimestamp(str(mission.security.mavlink_key_file))
-                stack.callback(lambda: stamp.save(max((c.codec.signing_timestamp for c in conns.values()), default=0)))
+            # MAVLink 2 signing (docs/mavlink_boundary.md, docs/security.md): one key per link, a
+            # vehicle's own key or the fleet's; each key file's timestamp is stored when the run ends
+            key_files = vehicle_key_files(mission)
+            keys: dict[str, tuple[bytes | None, int | None]] = {}
+            for i in sup.owned:
+                kf = key_files[i]
+                if kf is not None and kf not in keys:
+                    own = bool(mission.vehicles) and mission.vehicles[i].mavlink_key_file is not None
+                    where = f"vehicles[{i}].mavlink_key_file" if own else "security.mavlink_key_file"
+                    keys[kf] = _signing_key(kf, where)
+                    stack.callback(_save_stamp, kf, [urls[j] for j in sup.owned if key_files[j] == kf], conns)
             for i in sup.owned:
                 if urls[i] not in conns:
                     index = {sysids[j]: j for j in sup.owned if urls[j] == urls[i]}
+                    key, ts0 = keys.get(key_files[i] or "", (None, None))
                     conns[urls[i]] = await stack.enter_async_context(MavlinkConnection(
                         urls[i], name=urls[i], sysids=index, plausibility=limits, on_event=mav_event(index),
                         signing_key=key, signing_link_id=i % 256, signing_timestamp=ts0))
+                    sup.key_files[urls[i]] = key_files[i]
             sup.vehicles = [
                 VehicleMission(index=i, sysid=sysids[i], conn=conns[urls[i]], ctx=sup.ctx) for i in sup.owned
             ]

@@ -89,6 +89,65 @@ def test_security_table_is_checked_at_load_and_holds_no_key(tmp_path: Path) -> N
     assert m2.security.create_key and not (tmp_path / "later.key").exists()
 
 
+def test_per_vehicle_keys_are_checked_at_load_one_key_per_link(tmp_path: Path) -> None:
+    from swarmgcs.config import vehicle_key_files
+
+    fleet_key, k0, k1 = (new_key_file(tmp_path / f"{n}.key") for n in ("fleet", "uav0", "uav1"))
+    q = bundled("quickstart")
+    n = q["fleet"]["count"]
+
+    def mission(vehicles: list[dict[str, Any]], **security: Any) -> dict[str, Any]:
+        return {**q, "name": "per_vehicle", "vehicles": vehicles, "security": security}
+
+    urls = [{"url": f"udpin://127.0.0.1:{15540 + i}", "sysid": i + 1} for i in range(n)]
+    own = [dict(urls[0], mavlink_key_file=str(k0)), dict(urls[1], mavlink_key_file=str(k1)), *urls[2:]]
+    m = mission_from_dict(mission(own, mavlink_key_file=str(fleet_key)), "m.toml")
+    assert vehicle_key_files(m) == [str(k0), str(k1)] + [str(fleet_key)] * (n - 2)  # own key, else the fleet's
+    m = mission_from_dict(mission(own), "m.toml")
+    assert vehicle_key_files(m) == [str(k0), str(k1)] + [None] * (n - 2)  # the others unsigned
+    # a missing or short key file: the error names the vehicle's key path and the file, never a key
+    bad = [dict(urls[0], mavlink_key_file=str(tmp_path / "none.key")), *urls[1:]]
+    with pytest.raises(ConfigError) as err:
+        mission_from_dict(mission(bad), "m.toml")
+    assert "m.toml: vehicles[0].mavlink_key_file: " in str(err.value) and "none.key: no such key file" in str(err.value)
+    short = tmp_path / "short.key"
+    short.write_bytes(b"\x07" * 16)
+    with pytest.raises(ConfigError, match=r"vehicles\[1\]\.mavlink_key_file: .*short\.key: .*this one has 16"):
+        mission_from_dict(mission([urls[0], dict(urls[1], mavlink_key_file=str(short)), *urls[2:]]), "m.toml")
+    # created at first use with create_key: not an error at load
+    later = [dict(urls[0], mavlink_key_file=str(tmp_path / "later.key")), *urls[1:]]
+    m = mission_from_dict(mission(later, create_key=True), "m.toml")
+    assert vehicle_key_files(m)[0] == str(tmp_path / "later.key")
+    # two vehicles on one url are one link: one key
+    shared = [dict(urls[0], mavlink_key_file=str(k0)), dict(urls[1], url=urls[0]["url"], mavlink_key_file=str(k1)),
+              *urls[2:]]
+    with pytest.raises(ConfigError, match=r"m\.toml: vehicles\[1\]\.mavlink_key_file: .*uav1\.key: vehicles\[0\] "
+                                          r"shares url udpin://127\.0\.0\.1:15540 and signs with .*uav0\.key: "
+                                          "one link signs with one key"):
+        mission_from_dict(mission(shared), "m.toml")
+    same = [dict(urls[0], mavlink_key_file=str(k0)), dict(urls[1], url=urls[0]["url"], mavlink_key_file=str(k0)),
+            *urls[2:]]
+    mission_from_dict(mission(same), "m.toml")  # the same key file: fine
+
+
+def test_the_stub_signs_each_vehicle_with_its_key_from_the_mission(tmp_path: Path) -> None:
+    from gcs_e2e_util import write_mission
+
+    from sitl_stub.cli import build_config
+
+    k0, fleet_key = new_key_file(tmp_path / "uav0.key"), new_key_file(tmp_path / "fleet.key")
+    q = bundled("quickstart")
+    n = q["fleet"]["count"]
+    vehicles = [{"url": f"udpin://127.0.0.1:{15540 + i}", "sysid": i + 1} for i in range(n)]
+    vehicles[0]["mavlink_key_file"] = str(k0)
+    path = write_mission(tmp_path / "m.toml", {**q, "name": "stub_keys", "vehicles": vehicles},
+                         security={"mavlink_key_file": str(fleet_key)})
+    cfg, _ = build_config(["--mission", str(path)])
+    assert cfg.signing_key == (k0.read_bytes(),) + (fleet_key.read_bytes(),) * (n - 1)
+    cfg, _ = build_config(["--mission", str(path), "--signing-key", "ab" * 32])  # one key for all, given
+    assert cfg.signing_key == bytes.fromhex("ab" * 32)
+
+
 def test_signing_timestamp_never_goes_back(tmp_path: Path) -> None:
     key_path = new_key_file(tmp_path / "k.key")
     stamp = SigningTimestamp(key_path)
@@ -390,63 +449,142 @@ def test_keys_new_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert before.hex() not in out.out + out.err
 
 
-@pytest.mark.e2e
-@pytest.mark.network
-def test_keys_provision_against_the_stub_then_signed_commands_then_refused_while_armed(tmp_path: Path) -> None:
-    """A stub without a key: `swarmgcs keys provision` gives both vehicles the mission's key (each then
-    answers signed); a second run finds nothing to do; a signed connection arms vehicle 0 (its signed
-    command is obeyed); provisioning another key is then refused for the armed vehicle (exit 1), which
-    keeps the first key."""
+def _provision(mission: Path, cwd: Path, *extra: str, timeout_s: float = 5.0) -> Any:
     import subprocess
 
-    from gcs_e2e_util import SWARMGCS, external_stub, gcs_mission_for, stub_ports, wait_ports_free, write_mission
+    from gcs_e2e_util import SWARMGCS
+
+    return subprocess.run([*SWARMGCS, "keys", "provision", str(mission), "--timeout", str(timeout_s), *extra],
+                          check=False, capture_output=True, text=True, timeout=120, cwd=cwd)
+
+
+def _quickstart_n(name: str, offset: int, **control: Any) -> dict[str, Any]:
+    q = bundled("quickstart")
+    return {**q, "name": name,
+            "fleet": {**q["fleet"], "count": N_FLIGHT, "positions_enu_m": q["fleet"]["positions_enu_m"][:N_FLIGHT]},
+            "control": {**q["control"], **control},
+            "sitl": {"airframe": "f450", "speed": 1.0, "port_offset": offset}}
+
+
+@pytest.mark.e2e
+@pytest.mark.network
+def test_keys_provision_then_a_signed_flight_then_refused_while_armed(tmp_path: Path) -> None:
+    """A stub without keys, a mission with a key per vehicle ([[vehicles]] mavlink_key_file):
+    `swarmgcs keys provision` gives each vehicle its own key (each then answers signed with it; a
+    second run finds nothing to do); `swarmgcs start` flies the mission signed and captures; mid-flight,
+    with every vehicle armed and in OFFBOARD, a rotation to new keys (`--current-key` with the keys the
+    vehicles hold, over the stub's GCS link) is refused for each vehicle, and a SETUP_SIGNING signed
+    with the current key sent straight to the armed vehicle is ignored by the stub (as PX4 does): after
+    the landing each vehicle still signs with its first key."""
+    from gcs_e2e_util import (
+        SWARMGCS,
+        TruthRecorder,
+        external_stub,
+        finish_run,
+        gcs_mission_for,
+        started,
+        stub_ports,
+        wait_ports_free,
+        write_mission,
+    )
 
     offset = 3850
-    key_file = new_key_file(tmp_path / "fleet.key")
-    key = key_file.read_bytes()
-    q = bundled("quickstart")
-    base = {**q, "name": "provision",
-            "fleet": {**q["fleet"], "count": N_FLIGHT, "positions_enu_m": q["fleet"]["positions_enu_m"][:N_FLIGHT]},
-            "sitl": {"airframe": "f450", "speed": 1.0, "port_offset": offset}}  # no flight: real time
+    keys = [new_key_file(tmp_path / f"uav{i}.key") for i in range(N_FLIGHT)]
+    base = _quickstart_n("provision_flight", offset, settle_hold_s=12.0, duration_s=60.0)
     stub_mission = write_mission(tmp_path / "stub.toml", base)
     assert wait_ports_free(stub_ports(offset, N_FLIGHT), 120.0)
 
-    def provision(mission: Path) -> subprocess.CompletedProcess[str]:
-        return subprocess.run([*SWARMGCS, "keys", "provision", str(mission), "--timeout", "5"], check=False,
-                              capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    vehicles = [{"url": f"udpin://127.0.0.1:{14540 + offset + i}", "sysid": i + 1, "mavlink_key_file": str(keys[i])}
+                for i in range(N_FLIGHT)]
 
-    with external_stub(stub_mission, offset) as stub:
-        gcs = gcs_mission_for(stub, tmp_path / "gcs.toml", base, N_FLIGHT,
-                              security={"mavlink_key_file": str(key_file)})
-        first = provision(gcs)
+    with external_stub(stub_mission, offset, "--ready-delay", "1") as stub, \
+            TruthRecorder(prefix=stub.prefix, connect=stub.zenoh_endpoint) as rec:
+        gcs = gcs_mission_for(stub, tmp_path / "gcs.toml", base, N_FLIGHT, urls=vehicles)
+        first = _provision(gcs, tmp_path)
+        out = first.stdout.splitlines()
         assert first.returncode == 0, first.stdout + first.stderr
-        assert [ln.split(":", 1)[0] for ln in first.stdout.splitlines()][:N_FLIGHT] == ["uav0 (sysid 1, udpin",
-                                                                                        "uav1 (sysid 2, udpin"]
-        assert first.stdout.count("ok: key set (signed heartbeat received)") == N_FLIGHT, first.stdout
-        again = provision(gcs)
+        for i in range(N_FLIGHT):  # each vehicle its own key, named by path
+            assert out[i].startswith(f"uav{i} (sysid {i + 1}, ") and out[i].endswith(f"[{keys[i]}]"), out
+            assert "ok: key set (signed heartbeat received)" in out[i], out
+        again = _provision(gcs, tmp_path)
         assert again.returncode == 0 and again.stdout.count("already signs with this key") == N_FLIGHT, again.stdout
-        assert key.hex() not in first.stdout + first.stderr + again.stdout + again.stderr
+        secret = [k.read_bytes().hex() for k in keys]
+        assert not any(h in first.stdout + first.stderr + again.stdout + again.stderr for h in secret)
 
-        async def arm_vehicle0() -> None:
-            url = f"udpin://127.0.0.1:{14540 + offset}"
-            async with MavlinkConnection(url, sysids=[1], signing_key=key, heartbeat_hz=2.0) as conn:
-                v = await conn.wait_vehicle(1, timeout_s=5.0)
-                await v.wait_for(lambda s: s.is_armable, 30.0)
-                await v.arm()  # a signed command, obeyed
-                await v.wait_for(lambda s: s.armed, 5.0)
+        # the signed flight; mid-capture, key changes for armed vehicles
+        new_key = new_key_file(tmp_path / "fleet.new.key")
+        rotate = gcs_mission_for(stub, tmp_path / "rotate.toml", base, N_FLIGHT,  # the stub's GCS link: one port
+                                 urls=[{"url": f"udpin://127.0.0.1:{14550 + offset}", "sysid": i + 1}
+                                       for i in range(N_FLIGHT)], security={"mavlink_key_file": str(new_key)})
+        with started([*SWARMGCS, "start", str(gcs), "--no-live"], cwd=tmp_path) as ch:
+            line = r"^\[\s*[\d.]+ s\] " + " ".join(rf"uav{i}:CAPTURE" for i in range(N_FLIGHT)) + r"\s*$"
+            assert ch.wait_line(line, 120.0), ch.tail()
+            assert rec.wait_for(lambda lt: len(lt) == N_FLIGHT and all(v.armed and not v.on_ground
+                                                                       for v in lt.values()), 10.0), rec.latest()
+            t0 = max(v.t_s for v in rec.latest().values())
+            refused = _provision(rotate, tmp_path, *(a for k in keys for a in ("--current-key", str(k))),
+                                 timeout_s=2.0)
+            # straight to vehicle 0's GCS-link port, signed with the key it holds: the stub ignores it too
+            raw = mavlink2.MAVLink(None, srcSystem=255, srcComponent=190)
+            raw.signing.secret_key, raw.signing.sign_outgoing, raw.signing.link_id = keys[0].read_bytes(), True, 9
+            raw.signing.timestamp = signing_timestamp_now()
+            import socket
 
-        run(arm_vehicle0(), timeout_s=60.0)
-        # vehicle 0 stays armed on the ground for COM_DISARM_PRFLT (10 s at speed 1): provision another key now
-        other = new_key_file(tmp_path / "other.key")
-        gcs2 = gcs_mission_for(stub, tmp_path / "gcs2.toml", base, N_FLIGHT, security={"mavlink_key_file": str(other)})
-        res = subprocess.run([*SWARMGCS, "keys", "provision", str(gcs2), "--timeout", "1"],
-                             check=False, capture_output=True, text=True, timeout=60, cwd=tmp_path)
-        lines = res.stdout.splitlines()
-        assert res.returncode == 1, res.stdout + res.stderr
-        assert lines[0].startswith("uav0") and "FAILED: armed: refused" in lines[0], lines
-        # vehicle 1 (disarmed) holds the first key: an unsigned SETUP_SIGNING with another key is ignored
-        assert lines[1].startswith("uav1") and "FAILED" in lines[1] and "another key" in lines[1], lines
-        # vehicle 0 kept the first key: it still answers signed with it
-        final = provision(gcs)
-        assert final.stdout.count("already signs with this key") == N_FLIGHT, final.stdout
-    print(f"provision: {first.stdout.strip()} | armed: refused")
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+                sock.sendto(bytes(mavlink2.MAVLink_setup_signing_message(1, 1, new_key.read_bytes(),
+                                                                         signing_timestamp_now()).pack(raw)),
+                            ("127.0.0.1", 18570 + offset))
+            t1 = max(v.t_s for v in rec.latest().values())
+            during = [m for i in range(N_FLIGHT) for m in rec.of(i) if t0 <= m.t_s <= t1]
+            r = finish_run(ch, tmp_path, 240.0)
+        lines = refused.stdout.splitlines()
+        assert refused.returncode == 1, refused.stdout + refused.stderr
+        for i in range(N_FLIGHT):
+            assert lines[i].startswith(f"uav{i}") and "FAILED: armed: refused" in lines[i], lines
+        assert during and all(m.armed and m.mode == "OFFBOARD" for m in during), during[-1:]
+        s = r.summary
+        ctx = f"exit {r.code}; {s['vehicles']}; stderr {r.stderr[-5:]}"
+        assert r.code == 0 and s["success"], ctx
+        sec = s["security"]["mavlink"]
+        assert sec["signed_links"] == sec["links"] == N_FLIGHT and sec["unsigned_used"] == 0, sec
+        assert sorted(sec["key_files"].values()) == sorted(str(k) for k in keys), sec
+        assert all(c["signed"] and c["verified_frames"] > 100 for c in _signing(s).values()), _signing(s)
+        assert not any(h in "\n".join(r.stdout + r.stderr) for h in secret)
+        # landed and disarmed: each vehicle still holds its first key
+        assert rec.wait_for(lambda lt: all(not v.armed and v.on_ground for v in lt.values()), 30.0), rec.latest()
+        final = _provision(gcs, tmp_path, timeout_s=3.0)
+        assert final.returncode == 0 and final.stdout.count("already signs with this key") == N_FLIGHT, final.stdout
+    print(f"provision: {first.stdout.strip()} | mid-flight: {lines} | flight exit {r.code}")
+
+
+@pytest.mark.e2e
+@pytest.mark.network
+def test_key_rotation_against_the_stub(tmp_path: Path) -> None:
+    """Key rotation on the ground: vehicles hold the fleet's old key; `keys provision` of a mission naming
+    the new key, with `--current-key OLD`, sends SETUP_SIGNING signed with the old key and each vehicle
+    then signs with the new one; the old key is refused from then on (a ground station still holding it
+    gets no signed reply), and without `--current-key` an unsigned SETUP_SIGNING cannot change a key."""
+    from gcs_e2e_util import external_stub, gcs_mission_for, stub_ports, wait_ports_free, write_mission
+
+    offset = 3900
+    old, new = new_key_file(tmp_path / "fleet-2026.key"), new_key_file(tmp_path / "fleet-2027.key")
+    base = _quickstart_n("rotation", offset)
+    stub_mission = write_mission(tmp_path / "stub.toml", base)
+    assert wait_ports_free(stub_ports(offset, N_FLIGHT), 120.0)
+    with external_stub(stub_mission, offset) as stub:
+        m_old = gcs_mission_for(stub, tmp_path / "old.toml", base, N_FLIGHT, security={"mavlink_key_file": str(old)})
+        m_new = gcs_mission_for(stub, tmp_path / "new.toml", base, N_FLIGHT, security={"mavlink_key_file": str(new)})
+        assert _provision(m_old, tmp_path).returncode == 0
+        blocked = _provision(m_new, tmp_path, timeout_s=2.0)  # no --current-key: the vehicles keep the old key
+        assert blocked.returncode == 1 and blocked.stdout.count("--current-key") == N_FLIGHT, blocked.stdout
+        rotated = _provision(m_new, tmp_path, "--current-key", str(old), timeout_s=3.0)
+        assert rotated.returncode == 0, rotated.stdout + rotated.stderr
+        assert rotated.stdout.count("ok: rotated from the current key (signed heartbeat received)") == N_FLIGHT, \
+            rotated.stdout
+        assert _provision(m_new, tmp_path).stdout.count("already signs with this key") == N_FLIGHT
+        gone = _provision(m_old, tmp_path, timeout_s=2.0)  # the old key is dead on every vehicle
+        assert gone.returncode == 1 and gone.stdout.count("FAILED") == N_FLIGHT, gone.stdout
+        assert _provision(m_new, tmp_path).stdout.count("already signs with this key") == N_FLIGHT
+        text = "".join(p.stdout + p.stderr for p in (blocked, rotated, gone))
+        assert old.read_bytes().hex() not in text and new.read_bytes().hex() not in text
+    print(f"rotation: {rotated.stdout.strip()}")
