@@ -28,6 +28,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import hashlib
 import logging
 import math
 import random
@@ -277,23 +278,47 @@ class _Link:
             log.exception("vehicle %d %s link: error handling a datagram", self.vehicle.index, self.kind.name)
 
     def _fast_setpoint(self, data: bytes) -> mavlink2.MAVLink_message | None:
-        """A datagram that is exactly one unsigned, CRC-valid SET_POSITION_TARGET_LOCAL_NED, decoded directly."""
+        """A datagram that is exactly one CRC-valid SET_POSITION_TARGET_LOCAL_NED (unsigned on a link
+        without a key; on a signed link, signed with its key and not a replay), decoded directly.
+        Anything else (None) goes through pymavlink, which refuses and counts what does not pass."""
         n = len(data)
-        if n < 13 or data[0] != 253 or data[2] != 0 or n != data[1] + 12 or self.mav.signing.secret_key is not None:
+        if n < 13 or data[0] != 253:
+            return None
+        length, flags = data[1], data[2]
+        key = self.mav.signing.secret_key
+        if n != length + (12 if key is None else 25) or flags != (0 if key is None else mavlink2.MAVLINK_IFLAG_SIGNED):
             return None
         if (data[7] | (data[8] << 8) | (data[9] << 16)) != _SPT_ID or _mcrf4xx is None:
             return None
-        if _mcrf4xx(data[1:-2] + bytes((_SPT_CRC_EXTRA,)), 0xFFFF) != (data[-2] | (data[-1] << 8)):
+        end = 10 + length
+        if _mcrf4xx(data[1:end] + bytes((_SPT_CRC_EXTRA,)), 0xFFFF) != (data[end] | (data[end + 1] << 8)):
             return None
-        payload = data[10:-2]
+        if key is not None and not self._fast_signature_ok(data, key):
+            return None
+        payload = data[10:end]
         if len(payload) < 53:
             payload = payload + bytes(53 - len(payload))
         (tb, x, y, z, vx, vy, vz, ax, ay, az, yaw, yaw_rate, tm, ts, tc, frame) = _SPT_PAYLOAD.unpack(payload[:53])
         m = mavlink2.MAVLink_set_position_target_local_ned_message(
             tb, ts, tc, frame, tm, x, y, z, vx, vy, vz, ax, ay, az, yaw, yaw_rate)
         m._msgbuf = bytearray(data)
-        m._header = mavlink2.MAVLink_header(_SPT_ID, 0, data[3], data[1], data[4], data[5], data[6])
+        m._header = mavlink2.MAVLink_header(_SPT_ID, flags, data[3], length, data[4], data[5], data[6])
+        m._signed = key is not None
         return m
+
+    def _fast_signature_ok(self, data: bytes, key: bytes) -> bool:
+        """pymavlink's signature check (MAVLink 2 signing): the signature, then the stream's timestamp."""
+        if hashlib.sha256(key + data[:-6]).digest()[:6] != data[-6:]:
+            return False
+        signing = self.mav.signing
+        ts = int.from_bytes(data[-12:-6], "little")
+        stream = (data[-13], data[5], data[6])  # (link id, sysid, compid)
+        last = signing.stream_timestamps.get(stream)
+        if (ts <= last) if last is not None else (ts + 6_000_000 < signing.timestamp):
+            return False  # a replay, or a new stream more than a minute old
+        signing.stream_timestamps[stream] = ts
+        signing.timestamp = max(signing.timestamp, ts)
+        return True
 
     def _not_for_us(self, data: bytes) -> bool:
         """A setpoint or command addressed to another vehicle, on a vehicle with one link (so nothing

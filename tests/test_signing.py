@@ -148,6 +148,43 @@ def test_the_stub_signs_each_vehicle_with_its_key_from_the_mission(tmp_path: Pat
     assert cfg.signing_key == bytes.fromhex("ab" * 32)
 
 
+def test_the_stubs_fast_setpoint_path_checks_signatures_as_pymavlink_does() -> None:
+    """sitl_stub decodes a lone SET_POSITION_TARGET_LOCAL_NED directly (no pymavlink parse); on a
+    signed link only one signed with the key and not a replay, the rest left to pymavlink to refuse."""
+    from sitl_stub.endpoint import _Link
+
+    key = secrets.token_bytes(32)
+    link = object.__new__(_Link)  # only its codec state is used here
+    link.mav = mavlink2.MAVLink(None, 1, 1)
+    link.mav.robust_parsing = True  # as the stub's
+
+    def spt(mav: Any, x: float) -> bytes:
+        return bytes(mavlink2.MAVLink_set_position_target_local_ned_message(
+            0, 1, 1, 1, 0b110111111000, x, 2.0, -5.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav))
+
+    gcs = _signer(key, sysid=255)
+    unsigned = mavlink2.MAVLink(None, srcSystem=255, srcComponent=1)
+    m = link._fast_setpoint(spt(unsigned, 1.0))  # a link without a key: unsigned is the normal case
+    assert m is not None and m.x == 1.0 and not m._signed
+    assert link._fast_setpoint(spt(gcs, 1.0)) is None  # signed frames on an unsigned link: pymavlink's
+    s = link.mav.signing
+    s.secret_key, s.sign_outgoing, s.timestamp = key, True, signing_timestamp_now()
+    good = spt(gcs, 3.0)
+    m = link._fast_setpoint(good)
+    assert m is not None and m.x == 3.0 and m._signed and m.get_header().incompat_flags == 1
+    assert link._fast_setpoint(good) is None  # replay
+    assert link._fast_setpoint(spt(unsigned, 9.0)) is None
+    assert link._fast_setpoint(spt(_signer(secrets.token_bytes(32), sysid=255), 9.0)) is None  # wrong key
+    old = _signer(key, sysid=255, link_id=5, timestamp=signing_timestamp_now() - 120 * 100_000)
+    assert link._fast_setpoint(spt(old, 9.0)) is None  # a new stream two minutes old
+    m = link._fast_setpoint(spt(gcs, 4.0))
+    assert m is not None and m.x == 4.0  # the genuine stream goes on
+    # what the fast path refused, pymavlink refuses too (the stub's slow path)
+    for frame in (good, spt(unsigned, 9.0)):
+        parsed = link.mav.parse_buffer(frame) or []
+        assert parsed and all(isinstance(x, mavlink2.MAVLink_bad_data) for x in parsed), parsed
+
+
 def test_signing_timestamp_never_goes_back(tmp_path: Path) -> None:
     key_path = new_key_file(tmp_path / "k.key")
     stamp = SigningTimestamp(key_path)
