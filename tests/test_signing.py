@@ -527,7 +527,7 @@ def test_keys_provision_then_a_signed_flight_then_refused_while_armed(tmp_path: 
 
     offset = 3850
     keys = [new_key_file(tmp_path / f"uav{i}.key") for i in range(N_FLIGHT)]
-    base = _quickstart_n("provision_flight", offset, settle_hold_s=12.0, duration_s=60.0)
+    base = _quickstart_n("provision_flight", offset, settle_hold_s=30.0, duration_s=90.0)
     stub_mission = write_mission(tmp_path / "stub.toml", base)
     assert wait_ports_free(stub_ports(offset, N_FLIGHT), 120.0)
 

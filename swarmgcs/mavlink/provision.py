@@ -30,6 +30,9 @@ __all__ = ["ProvisionResult", "provision_vehicle"]
 
 _log = logging.getLogger(__name__)
 
+# The provisioning tool's own signing link id: a replay stream apart from a flying ground station's
+# (link ids 0, 1, ... per connection; the vehicle keeps one timestamp per (link id, sysid, compid)).
+LINK_ID = 255
 _ARMED = "armed: refused (a vehicle takes a new key only on the ground, disarmed)"
 
 
@@ -41,7 +44,7 @@ class ProvisionResult:
 
 async def _signed_reply(url: str, sysid: int, key: bytes, stamp: SigningTimestamp, timeout_s: float) -> bool:
     async with MavlinkConnection(url, sysids=[sysid], signing_key=key, signing_timestamp=stamp.start(),
-                                 heartbeat_hz=1.0) as conn:
+                                 signing_link_id=LINK_ID, heartbeat_hz=1.0) as conn:
         try:
             await conn.wait_vehicle(sysid, timeout_s=timeout_s)
             return True
@@ -55,7 +58,7 @@ async def _send_setup_signing(url: str, sysid: int, key: bytes, stamp: SigningTi
                               signer: tuple[bytes, SigningTimestamp] | None) -> ProvisionResult | None:
     """SETUP_SIGNING(key) to ``sysid``, signed with ``signer``'s key (or unsigned); a result if it was not sent."""
     old_key, old_stamp = signer if signer is not None else (None, None)
-    async with MavlinkConnection(url, sysids=[sysid], heartbeat_hz=1.0, signing_key=old_key,
+    async with MavlinkConnection(url, sysids=[sysid], heartbeat_hz=1.0, signing_key=old_key, signing_link_id=LINK_ID,
                                  signing_timestamp=old_stamp.start() if old_stamp is not None else None) as conn:
         try:
             try:
