@@ -23,9 +23,9 @@ import time
 
 import numpy as np
 
-from sitl_stub.airframe import load_airframe
-from sitl_stub.dynamics import DEFAULT_PHYSICS_RATE_HZ
-from sitl_stub.fleet import Fleet
+from swarmgcs.scenario.airframe import load_airframe
+from swarmgcs.scenario.dynamics import DEFAULT_PHYSICS_RATE_HZ
+from swarmgcs.scenario.fleet import Fleet
 
 NAN = float("nan")
 

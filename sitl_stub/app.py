@@ -17,13 +17,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sitl_stub.airframe import load_airframe
 from sitl_stub.commander import Commander
 from sitl_stub.endpoint import EndpointHub, LinkFaultSpec, LinkKind, PortPlan
-from sitl_stub.fleet import Fleet
 from sitl_stub.params import ParamStore
 from sitl_stub.world import Frames, GeoOrigin, World, enu_to_ned
 from swarmgcs import schema
+from swarmgcs.scenario.airframe import load_airframe
+from swarmgcs.scenario.fleet import Fleet
 
 if TYPE_CHECKING:
     from sitl_stub.sensing import SensingPublisher, SensorParams
@@ -123,7 +123,7 @@ class Stub:
         return float(self.airframe.arm_length_m * 1.55)
 
     def _target_ned(self, t_s: float) -> np.ndarray:
-        from swarmgcs.capture.targets import target_state
+        from swarmgcs.scenario.targets import target_state
 
         assert self.cfg.target is not None
         pos_enu, _, _ = target_state(self.cfg.target, t_s)
@@ -184,7 +184,7 @@ class Stub:
         if tick % self._truth_every:
             return
         if self.cfg.target is not None:
-            from swarmgcs.capture.targets import target_state
+            from swarmgcs.scenario.targets import target_state
 
             p, v, a = target_state(self.cfg.target, t_s)
             pub.target(schema.TargetTruth(t_s=t_s, sender=pub.sender, pos_enu_m=_t3(p), vel_enu_m_s=_t3(v),
@@ -203,7 +203,7 @@ class Stub:
         pub = self.sensing
         if pub is None or self.cfg.target is None or not pub.due(t_s):
             return
-        from swarmgcs.capture.targets import target_state
+        from swarmgcs.scenario.targets import target_state
 
         pos_enu = enu_to_ned(np.asarray(self.fleet.pos_ned_m))  # NED -> ENU is the same swap
         target_enu = target_state(self.cfg.target, t_s)[0]

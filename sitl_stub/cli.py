@@ -220,7 +220,7 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
         if not math.isfinite(v):
             raise _ArgError(f"--param {item!r}: value must be finite")
         overrides[pname] = v
-    from sitl_stub.airframe import AirframeError, load_airframe
+    from swarmgcs.scenario.airframe import AirframeError, load_airframe
 
     try:
         load_airframe(airframe)

@@ -156,7 +156,7 @@ class _Action(enum.Enum):
 
 
 class FleetLike(Protocol):
-    """What the commander needs from ``sitl_stub.fleet.Fleet`` (world NED, ground at z = 0)."""
+    """What the commander needs from ``swarmgcs.scenario.fleet.Fleet`` (world NED, ground at z = 0)."""
 
     @property
     def pos_ned_m(self) -> np.ndarray: ...

@@ -53,9 +53,9 @@ from sitl_stub.rootfs import GENERAL_URI, ComponentMetadataMessage, component_ge
 
 if TYPE_CHECKING:
     from sitl_stub.commander import Commander
-    from sitl_stub.fleet import Fleet
     from sitl_stub.params import ParamStore
     from sitl_stub.world import Frames
+    from swarmgcs.scenario.fleet import Fleet
 
 __all__ = [
     "ALWAYS_ACCEPTED_UNSIGNED",

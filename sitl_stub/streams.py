@@ -26,8 +26,8 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 if TYPE_CHECKING:
     from sitl_stub.commander import Commander
-    from sitl_stub.fleet import Fleet
     from sitl_stub.world import Frames
+    from swarmgcs.scenario.fleet import Fleet
 
 __all__ = [
     "AUTOPILOT_CAPABILITIES",

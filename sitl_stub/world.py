@@ -27,7 +27,7 @@ import numpy as np
 import pymap3d
 
 if TYPE_CHECKING:
-    from sitl_stub.fleet import Fleet
+    from swarmgcs.scenario.fleet import Fleet
 
 __all__ = ["Contact", "Frames", "GeoOrigin", "World", "enu_to_ned"]
 
@@ -160,7 +160,7 @@ class _Stats:
 class World:
     """Clock + fleet stepping + hooks (commanders, telemetry streams, truth publishing).
 
-    ``fleet`` is ``sitl_stub.fleet.Fleet`` (world NED). ``hooks`` run after every physics step, in
+    ``fleet`` is ``swarmgcs.scenario.fleet.Fleet`` (world NED). ``hooks`` run after every physics step, in
     order, with (t_s, dt_s, tick). ``target_ned`` (optional) gives the target's world-NED position at
     a sim time, for contact detection.
     """

@@ -217,7 +217,7 @@ class Target(_Strict):
     waypoints_enu_m: Annotated[list[PosVec3], Field(max_length=10000)] = Field(default_factory=list)
     speed_m_s: Annotated[float, Field(gt=0.0, le=100.0, allow_inf_nan=False)] = 1.0
     start_time_s: DurNN = 0.0
-    ramp_s: DurNN = 0.0  # ease-in of the motion after start_time_s (swarmgcs/capture/targets.py)
+    ramp_s: DurNN = 0.0  # ease-in of the motion after start_time_s (swarmgcs/scenario/targets.py)
     body_radius_m: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.3
 
     @model_validator(mode="after")
@@ -651,7 +651,7 @@ def semantic_errors(mission: Mission, duration_s: float | None = None) -> list[t
     the target slower than ``control.max_speed_m_s`` (``sim.speed_max_m_s`` offline); hold times
     shorter than the phase they are judged in; link faults and sysids that name real vehicles.
     """
-    from swarmgcs.capture.targets import target_state
+    from swarmgcs.scenario.targets import target_state
 
     out: list[tuple[str, str]] = []
     m, ctl, tgt = mission, mission.control, mission.target
@@ -757,7 +757,7 @@ def semantic_errors(mission: Mission, duration_s: float | None = None) -> list[t
 
 def _airframe_error(name: str) -> str | None:
     """Why sitl_stub could not load this airframe, or None."""
-    from sitl_stub.airframe import AirframeError, load_airframe
+    from swarmgcs.scenario.airframe import AirframeError, load_airframe
 
     try:
         load_airframe(name)
@@ -855,7 +855,7 @@ def spawn_positions_enu_m(mission: Mission, rng: np.random.Generator | None = No
         boxes = [(g.box_min_enu_m, g.box_max_enu_m) for g in f.groups for _ in range(g.count)]
     else:
         boxes = [(f.box_min_enu_m, f.box_max_enu_m)] * f.count
-    from swarmgcs.capture.targets import target_state
+    from swarmgcs.scenario.targets import target_state
 
     d = mission.capture.dim
     tgt0 = target_state(mission.target, 0.0)[0]

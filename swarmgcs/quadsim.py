@@ -2,7 +2,7 @@
 
 No MAVLink and no sockets: the law is evaluated at the control rate on the vehicles' measured
 (true) state by the ground station's controller and its setpoints go straight into
-``sitl_stub.fleet.Fleet`` as offboard setpoints; the Fleet flies them through the full cascade
+``swarmgcs.scenario.fleet.Fleet`` as offboard setpoints; the Fleet flies them through the full cascade
 (eq. 15-21) and rigid-body model (eq. 8-14). The offline counterpart of a stub flight, and the
 paper's §IV-A MATLAB experiment (Crazyflie 2.0, static target) with and without the PD of eq. 20.
 
@@ -51,11 +51,11 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from sitl_stub.airframe import Airframe, load_airframe
-from sitl_stub.fleet import Fleet, FleetEvent, FleetEventKind
 from swarmgcs.capture import CaptureParams, ellipsoidal_distance
 from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
 from swarmgcs.monitor import BatchMonitor
+from swarmgcs.scenario.airframe import Airframe, load_airframe
+from swarmgcs.scenario.fleet import Fleet, FleetEvent, FleetEventKind
 
 TargetFn = Callable[[float], tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]]
 

@@ -24,11 +24,11 @@ from typing import Any
 
 import numpy as np
 
-from swarmgcs.capture import target_state
 from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
 from swarmgcs.capture.reference import limit_norm
 from swarmgcs.config import Mission, spawn_positions_enu_m
 from swarmgcs.monitor import BatchMonitor
+from swarmgcs.scenario.targets import target_state
 
 __all__ = ["SimResult", "predict_flight", "run_batch", "run_mission_quadrotor", "summarize_runs"]
 

@@ -95,8 +95,8 @@ class SitlProcess:
     async def __aenter__(self) -> SitlProcess:
         args = [
             sys.executable,
-            "-c",
-            "from sitl_stub.cli import main; main()",
+            "-m",
+            "sitl_stub",
             "--mission",
             str(self.mission_path),
             "--zenoh-listen",

@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from swarmgcs.bus import TruthCache, ZenohBus
-from swarmgcs.capture import CaptureParams, ellipsoidal_distance, target_state
+from swarmgcs.capture import CaptureParams, ellipsoidal_distance
 from swarmgcs.capture.controller import (
     Controller,
     ControllerConfig,
@@ -64,6 +64,7 @@ from swarmgcs.mavlink.plausibility import PlausibilityLimits
 from swarmgcs.mission import END_TIMEOUT_S, TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
 from swarmgcs.rundir import open_run_dir
+from swarmgcs.scenario.targets import target_state
 from swarmgcs.sensing import SimClock
 from swarmgcs.sitlproc import SitlError, SitlProcess, exit_text
 from swarmgcs.telemetry import OperatorCommand, Telemetry

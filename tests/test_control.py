@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from sitl_stub.airframe import STANDARD_GRAVITY_M_S2, load_airframe
-from sitl_stub.control import (
+from swarmgcs.scenario.airframe import STANDARD_GRAVITY_M_S2, load_airframe
+from swarmgcs.scenario.control import (
     ControlGains,
     Setpoints,
     TrackingLimits,
@@ -34,8 +34,8 @@ from sitl_stub.control import (
     limit_thrust_vector,
     mix,
 )
-from sitl_stub.dynamics import STATE_SIZE, QuadParams, derivative_packed, euler_rates
-from sitl_stub.fleet import Fleet
+from swarmgcs.scenario.dynamics import STATE_SIZE, QuadParams, derivative_packed, euler_rates
+from swarmgcs.scenario.fleet import Fleet
 
 AIRFRAMES = ["crazyflie2", "f450"]
 NAN = float("nan")

@@ -12,15 +12,15 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from sitl_stub.airframe import (
+from swarmgcs.scenario.airframe import (
     STANDARD_GRAVITY_M_S2,
     Airframe,
     AirframeError,
     airframe_search_dirs,
     load_airframe,
 )
-from sitl_stub.control import mix
-from sitl_stub.dynamics import (
+from swarmgcs.scenario.control import mix
+from swarmgcs.scenario.dynamics import (
     ROT,
     STATE_SIZE,
     QuadParams,
@@ -34,7 +34,7 @@ from sitl_stub.dynamics import (
     rotor_wrench,
     thrust_axis_ned,
 )
-from sitl_stub.fleet import Fleet, FleetEventKind
+from swarmgcs.scenario.fleet import Fleet, FleetEventKind
 
 AIRFRAMES = ["crazyflie2", "f450"]
 G = STANDARD_GRAVITY_M_S2

@@ -15,7 +15,6 @@ import pytest
 
 from sitl_stub.sensing import SensorParams, sense
 from swarmgcs import schema
-from swarmgcs.capture.targets import target_state
 from swarmgcs.config import Target, load_mission
 from swarmgcs.estimation import (
     BoundCheck,
@@ -28,6 +27,7 @@ from swarmgcs.estimation import (
     Track,
     ca_matrices,
 )
+from swarmgcs.scenario.targets import target_state
 
 PAPER_SENSING_SCENARIOS = [
     "compare_static6",

@@ -66,8 +66,8 @@ def test_adversarial_errors_move_rest_level_the_right_way() -> None:
 
 def test_target_kinds_are_consistent() -> None:
     """Velocity and acceleration of every target kind are the derivatives of its position."""
-    from swarmgcs.capture import target_state
     from swarmgcs.config import Target
+    from swarmgcs.scenario.targets import target_state
 
     t = np.linspace(0.0, 50.0, 5001)
     dt = t[1] - t[0]
@@ -86,8 +86,8 @@ def test_target_kinds_are_consistent() -> None:
 def test_target_ramp_eases_the_start() -> None:
     """With ramp_s the speed grows linearly from 0 (acceleration = full speed / ramp_s), the
     derivatives stay consistent, and after the ramp the path is the unramped one, R/2 later."""
-    from swarmgcs.capture import target_state
     from swarmgcs.config import Target
+    from swarmgcs.scenario.targets import target_state
 
     t = np.linspace(0.0, 60.0, 6001)
     dt = t[1] - t[0]

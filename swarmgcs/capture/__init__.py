@@ -1,4 +1,4 @@
-"""Pure numpy capture law (paper eq. 4-7), ellipsoid metrics and target trajectories.
+"""Pure numpy capture law (paper eq. 4-7) and ellipsoid metrics (target trajectories: ``swarmgcs.scenario.targets``).
 
 The law's pieces that make setpoints (``law.capture_control``, ``law.closing_speed_guard``) are
 composed in one place only, ``swarmgcs.capture.controller``; they are not re-exported here.
@@ -13,7 +13,6 @@ from swarmgcs.capture.law import (
     interaction_term,
 )
 from swarmgcs.capture.repulsion import RepulsionKind, repulsion_force, repulsion_magnitude
-from swarmgcs.capture.targets import target_state
 
 __all__ = [
     "CaptureParams",
@@ -28,5 +27,4 @@ __all__ = [
     "repulsion_force",
     "repulsion_magnitude",
     "semi_axes_m",
-    "target_state",
 ]

@@ -6,12 +6,12 @@ missing key, a wrong type or a value outside its range raises :class:`AirframeEr
 message that names the file and the full key path (``f450.toml: gains.vel_p_xy_per_s``).
 
 ``load_airframe("f450")`` looks for ``f450.toml`` in the source tree's ``config/airframes``
-(``Path(sitl_stub.__file__).resolve().parent.parent / "config" / "airframes"``) and then in the
+(``Path(swarmgcs.__file__).resolve().parent.parent / "config" / "airframes"``) and then in the
 installed package data (``swarmgcs/data/airframes``, where ``swarmgcs/data`` is a link to
 ``../config``). Anything that contains a path separator or ends in ``.toml`` is taken as a path.
 
 Frames: the body frame is FRD (x forward, y right, z down) and the world frame NED; see
-``sitl_stub.dynamics`` for how the paper's z-up equations map onto them. Rotor numbering follows
+``swarmgcs.scenario.dynamics`` for how the paper's z-up equations map onto them. Rotor numbering follows
 the paper's Fig. 2: rotor 1 front, 2 left, 3 back, 4 right for ``configuration = "plus"``; for
 ``"x"`` the same four rotors are turned 45° clockwise (seen from above): 1 front-right,
 2 front-left, 3 back-left, 4 back-right. Rotors 1 and 3 spin the opposite way to 2 and 4.
@@ -37,7 +37,7 @@ class AirframeError(ValueError):
 
 @dataclass(frozen=True)
 class Gains:
-    """Low-level controller gains (sitl_stub.control).
+    """Low-level controller gains (swarmgcs.scenario.control).
 
     Attitude PD (paper eq. 18) is written on the closed-loop angular acceleration, so its gains
     are ω_n² and 2ζω_n of each axis: ``att_kp_per_s2`` [rad/s² per rad], ``att_kd_per_s``
@@ -148,11 +148,10 @@ _GAIN_KEYS: dict[str, tuple[str, Any]] = {
 
 def airframe_search_dirs() -> list[Path]:
     """Directories searched for ``<name>.toml``, in order."""
-    import sitl_stub
     import swarmgcs
 
     return [
-        Path(sitl_stub.__file__).resolve().parent.parent / "config" / "airframes",
+        Path(swarmgcs.__file__).resolve().parent.parent / "config" / "airframes",
         Path(swarmgcs.__file__).parent / "data" / "airframes",
     ]
 

@@ -54,7 +54,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from sitl_stub.airframe import STANDARD_GRAVITY_M_S2, Airframe
+from swarmgcs.scenario.airframe import STANDARD_GRAVITY_M_S2, Airframe
 
 __all__ = [
     "DEFAULT_PHYSICS_RATE_HZ",

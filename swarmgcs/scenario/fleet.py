@@ -1,8 +1,8 @@
 """N quadrotors of one airframe flown by the control cascade: the simulator's vehicle model.
 
-``Fleet`` owns the packed state of N vehicles (``sitl_stub.dynamics``), their setpoints and
+``Fleet`` owns the packed state of N vehicles (``swarmgcs.scenario.dynamics``), their setpoints and
 controller memory, and advances them in fixed physics substeps: each substep runs the control
-cascade once (``sitl_stub.control.cascade``, zero-order hold) and one RK4 step of eq. 8-13, then
+cascade once (``swarmgcs.scenario.control.cascade``, zero-order hold) and one RK4 step of eq. 8-13, then
 the ground contact. Everything is vectorised over the N vehicles; there is no Python loop over
 vehicles in :meth:`Fleet.step`.
 
@@ -30,9 +30,9 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-from sitl_stub.airframe import Airframe
-from sitl_stub.control import ControlGains, Setpoints, TrackingLimits, cascade
-from sitl_stub.dynamics import (
+from swarmgcs.scenario.airframe import Airframe
+from swarmgcs.scenario.control import ControlGains, Setpoints, TrackingLimits, cascade
+from swarmgcs.scenario.dynamics import (
     DEFAULT_PHYSICS_RATE_HZ,
     EUL,
     OMG,

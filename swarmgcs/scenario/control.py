@@ -13,7 +13,7 @@
       ▼
     mixer (eq. 21) with saturation of ω² before the square root  ->  rotor speed commands
 
-Conventions: world NED, body FRD, Z-Y-X Euler angles (see ``sitl_stub.dynamics``); arrays are
+Conventions: world NED, body FRD, Z-Y-X Euler angles (see ``swarmgcs.scenario.dynamics``); arrays are
 (N, 3) / (N,) / (N, 4) with one row per vehicle.
 
 Where this departs from the paper as printed, and why:
@@ -39,8 +39,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from sitl_stub.airframe import Airframe
-from sitl_stub.dynamics import EUL, OMG, POS, ROT, VEL, QuadParams, euler_rates
+from swarmgcs.scenario.airframe import Airframe
+from swarmgcs.scenario.dynamics import EUL, OMG, POS, ROT, VEL, QuadParams, euler_rates
 
 __all__ = [
     "CascadeOutput",
@@ -367,7 +367,7 @@ def cascade(
     *,
     use_pd_eq20: bool = True,
 ) -> CascadeOutput:
-    """One control step for N vehicles on the packed state ``x`` (N, 16) (see sitl_stub.dynamics).
+    """One control step for N vehicles on the packed state ``x`` (N, 16) (see swarmgcs.scenario.dynamics).
 
     Disarmed vehicles get zero rotor commands; disarmed or resting vehicles have their velocity
     integrators reset (PX4 resets them while landed). ``yaw_des_rad`` is the yaw reference that
