@@ -104,6 +104,7 @@ class QuadCaptureResult:
     hard_landings: int
     flight_min_s: float = math.inf  # over every airborne sample, take-off included
     flight_violations: int = 0
+    guard_active_s: float = 0.0  # agent-seconds of the capture phase with the closing-speed guard acting
     events: list[FleetEvent] = field(default_factory=list, repr=False)
 
     @property
@@ -241,14 +242,16 @@ def run_quadrotor_capture(
     # Phase 2: capture, the ground station's controller on the measured state; the vehicles track
     # its velocity setpoints with its acceleration feed-forward (PX4 offboard velocity control)
     steps = round(duration_s * control_rate_hz)
+    guard_ticks = 0
     for _ in range(steps):
         tc = fleet.t_s - t0
         pT, vT, aT = tfn(tc)
         x = ned_to_enu(fleet.pos_ned_m)
         v = ned_to_enu(fleet.vel_ned_m_s)
-        sp, _, state = ctl.step(
+        sp, flags, state = ctl.step(
             state, Measured(x[:, :d], v[:, :d]), TargetEstimate(pT[:d], vT[:d], aT[:d]), None, dt
         )
+        guard_ticks += int(np.count_nonzero(flags.guard))
         if d == 3:
             fleet.set_setpoints(
                 vel_ned_m_s=enu_to_ned(sp.vel_m_s), acc_ned_m_s2=enu_to_ned(sp.acc_m_s2), yaw_rad=np.zeros(n)
@@ -292,6 +295,7 @@ def run_quadrotor_capture(
         hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in events),
         flight_min_s=float(flight.min_s[0]),
         flight_violations=int(flight.violations[0]),
+        guard_active_s=guard_ticks * dt,
         events=events,
     )
 

@@ -249,6 +249,7 @@ def run_mission_quadrotor(
         containment_c=cfg.params.c,
         min_separation_m=res.min_separation_m,
         max_settled_s=float(np.max(tail)) if len(tail) else None,
+        guard_active_s=res.guard_active_s,
     )
 
 

@@ -257,3 +257,20 @@ def test_thrust_vector_limits_priorities() -> None:
 def test_setpoints_empty_is_all_nan() -> None:
     sp = Setpoints.empty(3)
     assert np.isnan(sp.pos_ned_m).all() and np.isnan(sp.yaw_rate_rad_s).all()
+
+
+@pytest.mark.parametrize("airframe", AIRFRAMES)
+def test_velocity_step_2m_s_reaches_half_when_px4_sih_does(airframe: str) -> None:
+    """PX4 v1.16 SIH, a velocity-only offboard setpoint of 2 m/s from hover: 50 % in about 0.55 s
+    (docs/px4.md). The stub's cascade has PX4's gains: the same within 0.1 s of sim time
+    (``python benchmarks/velocity_step.py`` prints the whole response beside SIH's)."""
+    fleet = Fleet(load_airframe(airframe), np.array([[0.0, 0.0, -10.0]]))
+    t_half = None
+    for _ in range(200):
+        fleet.set_setpoint(0, vel_ned_m_s=[2.0, 0.0, 0.0])
+        fleet.step(0.01)
+        if fleet.vel_ned_m_s[0, 0] >= 1.0:
+            t_half = fleet.t_s
+            break
+    assert t_half is not None
+    assert abs(t_half - 0.55) <= 0.1, t_half

@@ -1,0 +1,113 @@
+"""Monte-Carlo of the closing-speed guard on the stub's airframe: elliptical rings, moving targets,
+the paper's MRS gains (alpha = 11.57, beta = 10, gamma = 1, 2.5 kg), random bounded estimate errors.
+
+Each scenario is a bundled F450 mission with its distancing circle replaced by an ellipse of
+semi-axes ``--axes`` (default 8 x 6 m; c = 1.5 as bundled), flown by ``swarmgcs sim``'s quadrotor
+model (``[sim] model = "quadrotor"``: the stub's F450 airframe and PX4-like cascade, the ground
+station's own controller and judge) for ``--seeds`` seeds (spawn points and error realisation)
+and every guard candidate of ``--guards`` (``closing_rate_s:closing_margin_m``). Prints one JSON
+line per run and a markdown table per guard (min s over every seed, violations, settle time).
+
+    python benchmarks/guard_montecarlo.py --seeds 20 --guards 1.0:0.3,2.0:0.0 --jobs 2
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from swarmgcs.config import load_mission, mission_from_dict
+
+SCENARIOS = {
+    # name: (bundled mission, what moves)
+    "mrs_line": ("paper_mrs_moving", "line, 2.83 m/s"),
+    "circle6": ("compare_circle6", "circle r 10 m, 1 m/s"),
+    "circle6_split": ("compare_circle6_split", "circle r 10 m, 1 m/s, two groups"),
+    "flower3": ("compare_flower3", "hypotrochoid"),
+}
+
+
+@dataclass(frozen=True)
+class Job:
+    scenario: str
+    seed: int
+    rate_s: float
+    margin_m: float
+    axes_m: tuple[float, float]
+    duration_s: float
+
+
+def _mission(job: Job) -> Any:
+    path = f"config/missions/{SCENARIOS[job.scenario][0]}.toml"
+    data = load_mission(path).model_dump()
+    a, b = job.axes_m
+    data["capture"].update(P=[[1.0 / a**2, 0.0], [0.0, 1.0 / b**2]], closing_rate_s=job.rate_s,
+                           closing_margin_m=job.margin_m)  # fmt: skip
+    data["sim"].update(model="quadrotor", airframe="f450", duration_s=job.duration_s)
+    data["fleet"]["seed"] = job.seed
+    return mission_from_dict(data)
+
+
+def run(job: Job) -> dict[str, Any]:
+    from swarmgcs.sim import run_mission_quadrotor
+
+    r = run_mission_quadrotor(_mission(job), seed=job.seed)
+    return {
+        "scenario": job.scenario, "seed": job.seed, "closing_rate_s": job.rate_s,
+        "closing_margin_m": job.margin_m, "captured": r.captured, "min_s": r.min_ellipsoidal_distance,
+        "violations": r.distancing_violations, "settle_s": r.settle_time_s,
+        "min_separation_m": r.min_separation_m, "guard_active_s": r.guard_active_s,
+    }  # fmt: skip
+
+
+def _table(rows: list[dict[str, Any]]) -> str:
+    out = ["| scenario | target | seeds | captured | violations | min s | 5th pct of per-seed min s "
+           "| settle s median / max | min separation m |",
+           "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    for name, (_, what) in SCENARIOS.items():
+        rs = [r for r in rows if r["scenario"] == name]
+        if not rs:
+            continue
+        mins = np.array([r["min_s"] for r in rs])
+        settle = [r["settle_s"] for r in rs if r["settle_s"] is not None]
+        st = f"{np.median(settle):.1f} / {max(settle):.1f}" if settle else "-"
+        out.append(f"| {name} | {what} | {len(rs)} | {sum(r['captured'] for r in rs)} | "
+                   f"{sum(r['violations'] for r in rs)} | {mins.min():.3f} | {np.percentile(mins, 5):.3f} | "
+                   f"{st} | {min(r['min_separation_m'] for r in rs):.2f} |")  # fmt: skip
+    return "\n".join(out)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--first-seed", type=int, default=1)
+    ap.add_argument("--scenarios", default=",".join(SCENARIOS))
+    ap.add_argument("--guards", default="1.0:0.3", help="closing_rate_s:closing_margin_m,...")
+    ap.add_argument("--axes", default="8,6", help="semi-axes of the distancing ellipse, m")
+    ap.add_argument("--duration", type=float, default=30.0, help="capture phase, s")
+    ap.add_argument("--jobs", type=int, default=1)
+    args = ap.parse_args()
+    a, b = (float(x) for x in args.axes.split(","))
+    guards = [tuple(float(x) for x in g.split(":")) for g in args.guards.split(",")]
+    jobs = [Job(s, seed, g[0], g[1], (a, b), args.duration) for g in guards for s in args.scenarios.split(",")
+            for seed in range(args.first_seed, args.first_seed + args.seeds)]  # fmt: skip
+    rows: list[dict[str, Any]] = []
+    with ProcessPoolExecutor(max_workers=args.jobs) as ex:
+        for row in ex.map(run, jobs):
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    for rate, margin in guards:
+        sel = [r for r in rows if r["closing_rate_s"] == rate and r["closing_margin_m"] == margin]
+        print(f"\nguard closing_rate_s = {rate}, closing_margin_m = {margin}, ellipse {a} x {b} m, "
+              f"capture {args.duration} s\n{_table(sel)}")  # fmt: skip
+    sys.stdout.flush()
+
+
+if __name__ == "__main__":
+    main()
