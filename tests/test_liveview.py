@@ -211,7 +211,7 @@ def test_foxglove_channels_and_messages(view_flight: ViewFlight) -> None:
         ch = channels[topic]
         name, schema = schema_for_topic(topic)
         assert ch["encoding"] == "json" and ch["schemaEncoding"] == "jsonschema" and ch["schemaName"] == name
-        assert json.loads(ch["schema"]) == schema  # the flight log's own schema (swarmgcs/flightlog.py)
+        assert json.loads(ch["schema"]) == schema  # the flight log's own schema (swarmgcs/flightlog/schemas.py)
         for m in got[topic]:
             _check_schema(schema, m)
     assert channels[scene]["schemaName"] == "foxglove.SceneUpdate" and all(m["bytes"] > 100 for m in got[scene])
