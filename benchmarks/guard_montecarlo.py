@@ -4,8 +4,9 @@ the paper's MRS gains (alpha = 11.57, beta = 10, gamma = 1, 2.5 kg), random boun
 Each scenario is a bundled F450 mission with its distancing circle replaced by an ellipse of
 semi-axes ``--axes`` (default 8 x 6 m; c = 1.5 as bundled), flown by ``swarmgcs sim``'s quadrotor
 model (``[sim] model = "quadrotor"``: the stub's F450 airframe and PX4-like cascade, the ground
-station's own controller and judge) for ``--seeds`` seeds (spawn points and error realisation)
-and every guard candidate of ``--guards`` (``closing_rate_s:closing_margin_m``). Prints one JSON
+station's own controller and judge) for ``--seeds`` seeds (spawn points and error realisation;
+the seeds of one scenario fly side by side in one vectorised fleet, each seed's agents on their
+own) and every guard candidate of ``--guards`` (``closing_rate_s:closing_margin_m``). Prints one JSON
 line per run and a markdown table per guard (min s over every seed, violations, settle time).
 
     python benchmarks/guard_montecarlo.py --seeds 20 --guards 1.0:0.3,2.0:0.0 --jobs 2
@@ -22,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from swarmgcs.config import load_mission, mission_from_dict
+from swarmgcs.config import bundled_mission_dir, load_mission, mission_from_dict
 
 SCENARIOS = {
     # name: (bundled mission, what moves)
@@ -36,7 +37,7 @@ SCENARIOS = {
 @dataclass(frozen=True)
 class Job:
     scenario: str
-    seed: int
+    seeds: tuple[int, ...]
     rate_s: float
     margin_m: float
     axes_m: tuple[float, float]
@@ -44,32 +45,37 @@ class Job:
 
 
 def _mission(job: Job) -> Any:
-    path = f"config/missions/{SCENARIOS[job.scenario][0]}.toml"
-    data = load_mission(path).model_dump()
+    path = bundled_mission_dir() / f"{SCENARIOS[job.scenario][0]}.toml"
+    data = load_mission(str(path)).model_dump()
     a, b = job.axes_m
     data["capture"].update(P=[[1.0 / a**2, 0.0], [0.0, 1.0 / b**2]], closing_rate_s=job.rate_s,
                            closing_margin_m=job.margin_m)  # fmt: skip
     data["sim"].update(model="quadrotor", airframe="f450", duration_s=job.duration_s)
-    data["fleet"]["seed"] = job.seed
     return mission_from_dict(data)
 
 
-def run(job: Job) -> dict[str, Any]:
-    from swarmgcs.sim import run_mission_quadrotor
+def run(job: Job) -> list[dict[str, Any]]:
+    """Every seed of one scenario and guard, flown side by side (swarmgcs.sim.run_mission_quadrotor_seeds)."""
+    from swarmgcs.sim import run_mission_quadrotor_seeds
 
-    r = run_mission_quadrotor(_mission(job), seed=job.seed)
-    return {
-        "scenario": job.scenario, "seed": job.seed, "closing_rate_s": job.rate_s,
-        "closing_margin_m": job.margin_m, "captured": r.captured, "min_s": r.min_ellipsoidal_distance,
-        "violations": r.distancing_violations, "settle_s": r.settle_time_s,
-        "min_separation_m": r.min_separation_m, "guard_active_s": r.guard_active_s,
-    }  # fmt: skip
+    r = run_mission_quadrotor_seeds(_mission(job), job.seeds)
+    return [
+        {
+            "scenario": job.scenario, "seed": seed, "closing_rate_s": job.rate_s, "closing_margin_m": job.margin_m,
+            "captured": bool(r.captured[k]), "min_s": float(r.min_s[k]),
+            "violations": int(r.distancing_violations[k]),
+            "settle_s": None if not np.isfinite(r.settle_time_s[k]) else float(r.settle_time_s[k]),
+            "min_separation_m": float(r.min_separation_m[k]), "flight_min_s": float(r.flight_min_s[k]),
+            "guard_active_s": float(r.guard_active_s[k]),
+        }
+        for k, seed in enumerate(job.seeds)
+    ]  # fmt: skip
 
 
 def _table(rows: list[dict[str, Any]]) -> str:
     out = ["| scenario | target | seeds | captured | violations | min s | 5th pct of per-seed min s "
-           "| settle s median / max | min separation m |",
-           "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+           "| settle s median / max | min separation m | guard active, agent·s median |",
+           "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for name, (_, what) in SCENARIOS.items():
         rs = [r for r in rows if r["scenario"] == name]
         if not rs:
@@ -79,7 +85,8 @@ def _table(rows: list[dict[str, Any]]) -> str:
         st = f"{np.median(settle):.1f} / {max(settle):.1f}" if settle else "-"
         out.append(f"| {name} | {what} | {len(rs)} | {sum(r['captured'] for r in rs)} | "
                    f"{sum(r['violations'] for r in rs)} | {mins.min():.3f} | {np.percentile(mins, 5):.3f} | "
-                   f"{st} | {min(r['min_separation_m'] for r in rs):.2f} |")  # fmt: skip
+                   f"{st} | {min(r['min_separation_m'] for r in rs):.2f} | "
+                   f"{np.median([r['guard_active_s'] for r in rs]):.0f} |")  # fmt: skip
     return "\n".join(out)
 
 
@@ -95,13 +102,14 @@ def main() -> None:
     args = ap.parse_args()
     a, b = (float(x) for x in args.axes.split(","))
     guards = [tuple(float(x) for x in g.split(":")) for g in args.guards.split(",")]
-    jobs = [Job(s, seed, g[0], g[1], (a, b), args.duration) for g in guards for s in args.scenarios.split(",")
-            for seed in range(args.first_seed, args.first_seed + args.seeds)]  # fmt: skip
+    seeds = tuple(range(args.first_seed, args.first_seed + args.seeds))
+    jobs = [Job(s, seeds, g[0], g[1], (a, b), args.duration) for g in guards for s in args.scenarios.split(",")]
     rows: list[dict[str, Any]] = []
     with ProcessPoolExecutor(max_workers=args.jobs) as ex:
-        for row in ex.map(run, jobs):
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+        for batch in ex.map(run, jobs):
+            for row in batch:
+                rows.append(row)
+                print(json.dumps(row), flush=True)
     for rate, margin in guards:
         sel = [r for r in rows if r["closing_rate_s"] == rate and r["closing_margin_m"] == margin]
         print(f"\nguard closing_rate_s = {rate}, closing_margin_m = {margin}, ellipse {a} x {b} m, "

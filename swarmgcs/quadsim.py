@@ -60,11 +60,13 @@ from swarmgcs.scenario.fleet import Fleet, FleetEvent, FleetEventKind
 TargetFn = Callable[[float], tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]]
 
 __all__ = [
+    "QuadBatchResult",
     "QuadCaptureResult",
     "double_integrator_settle_s",
     "enu_to_ned",
     "ned_to_enu",
     "paper_matlab_spawn",
+    "run_quadrotor_batch",
     "run_quadrotor_capture",
 ]
 
@@ -176,16 +178,130 @@ def run_quadrotor_capture(
         altitude_enu_m: the capture altitude (required with a planar law, P 2x2, whose vehicles
             hold it with a z position setpoint as the ground station does; default: the target's).
     """
-    af = load_airframe(airframe) if isinstance(airframe, str) else airframe
     spawn = np.atleast_2d(np.asarray(spawn_enu_m, dtype=float))
     if spawn.ndim != 2 or spawn.shape[1] != 3:
         raise ValueError(f"spawn_enu_m must be (N, 3), got {spawn.shape}")
+    fl = _fly(spawn[None], target_pos_enu_m, params, airframe=airframe, use_pd_eq20=use_pd_eq20,
+              duration_s=duration_s, control_rate_hz=control_rate_hz, physics_rate_hz=physics_rate_hz,
+              target_vel_enu_m_s=target_vel_enu_m_s, start_on_ground=start_on_ground, hover_tol_m=hover_tol_m,
+              hover_timeout_s=hover_timeout_s, settle_hold_s=settle_hold_s, controller=controller,
+              target_fn=target_fn, error_rng=error_rng, altitude_enu_m=altitude_enu_m)  # fmt: skip
+    pos = fl.pos_enu_m[:, 0]
+    s = ellipsoidal_distance(pos[..., : fl.dim] - fl.target_enu_m[:, None, : fl.dim], params.P)
+    captured = bool(fl.judge.captured[0])
+    settle = float(fl.judge.settle_time_s[0])
+    return QuadCaptureResult(
+        t_s=fl.t_s,
+        pos_enu_m=pos,
+        vel_enu_m_s=fl.vel_enu_m_s[:, 0],
+        s=s,
+        target_enu_m=fl.target_enu_m,
+        capture_start_s=fl.capture_start_s,
+        captured=captured,
+        settle_time_s=settle if captured else None,
+        min_s=float(fl.judge.min_s[0]),
+        distancing_violations=int(fl.judge.violations[0]),
+        min_separation_m=float(fl.judge.min_separation_m[0]),
+        final_s=[float(q) for q in s[-1]],
+        containment_c=params.c,
+        use_pd_eq20=use_pd_eq20,
+        airframe=fl.airframe,
+        hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in fl.events),
+        flight_min_s=float(fl.flight.min_s[0]),
+        flight_violations=int(fl.flight.violations[0]),
+        guard_active_s=float(fl.guard_active_s[0]),
+        events=fl.events,
+    )
+
+
+@dataclass
+class QuadBatchResult:
+    """Per-run figures of R independent runs flown side by side (:func:`run_quadrotor_batch`)."""
+
+    captured: npt.NDArray[np.bool_]  # (R,)
+    settle_time_s: Array  # (R,) from capture start; NaN where not captured
+    min_s: Array  # (R,) over agents and the capture phase
+    distancing_violations: npt.NDArray[np.int_]  # (R,)
+    min_separation_m: Array  # (R,)
+    flight_min_s: Array  # (R,) over every airborne sample, take-off included
+    flight_violations: npt.NDArray[np.int_]  # (R,)
+    guard_active_s: Array  # (R,) agent-seconds of the capture phase with the guard acting
+    hard_landings: int
+    capture_start_s: float
+
+
+def run_quadrotor_batch(
+    spawn_enu_m: npt.ArrayLike, target_pos_enu_m: npt.ArrayLike, params: CaptureParams, **kwargs: Any
+) -> QuadBatchResult:
+    """R independent runs of :func:`run_quadrotor_capture` in one vectorised fleet: ``spawn_enu_m``
+    is (R, N, 3); the runs share the target and the keyword arguments, each run's agents see only
+    each other (the controller's neighbour term is per run), each is judged on its own. The capture
+    phase starts for all runs once every run has reached its hover (a run that got there first
+    keeps hovering). For Monte-Carlo studies (benchmarks/guard_montecarlo.py)."""
+    spawn = np.asarray(spawn_enu_m, dtype=float)
+    if spawn.ndim != 3 or spawn.shape[2] != 3:
+        raise ValueError(f"spawn_enu_m must be (R, N, 3), got {spawn.shape}")
+    fl = _fly(spawn, target_pos_enu_m, params, **kwargs)
+    captured = np.asarray(fl.judge.captured, dtype=bool)
+    return QuadBatchResult(
+        captured=captured,
+        settle_time_s=np.where(captured, fl.judge.settle_time_s, np.nan),
+        min_s=np.asarray(fl.judge.min_s, dtype=float),
+        distancing_violations=np.asarray(fl.judge.violations),
+        min_separation_m=np.asarray(fl.judge.min_separation_m, dtype=float),
+        flight_min_s=np.asarray(fl.flight.min_s, dtype=float),
+        flight_violations=np.asarray(fl.flight.violations),
+        guard_active_s=fl.guard_active_s,
+        hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in fl.events),
+        capture_start_s=fl.capture_start_s,
+    )
+
+
+@dataclass
+class _Flight:
+    t_s: Array  # (K,)
+    pos_enu_m: Array  # (K, R, N, 3)
+    vel_enu_m_s: Array  # (K, R, N, 3)
+    target_enu_m: Array  # (K, 3)
+    capture_start_s: float
+    judge: BatchMonitor
+    flight: BatchMonitor
+    guard_active_s: Array  # (R,)
+    events: list[FleetEvent]
+    airframe: str
+    dim: int
+
+
+def _fly(
+    spawn: Array,
+    target_pos_enu_m: npt.ArrayLike,
+    params: CaptureParams,
+    *,
+    airframe: Airframe | str = "crazyflie2",
+    use_pd_eq20: bool = True,
+    duration_s: float = 40.0,
+    control_rate_hz: float = 50.0,
+    physics_rate_hz: float | None = None,
+    target_vel_enu_m_s: npt.ArrayLike | None = None,
+    start_on_ground: bool = True,
+    hover_tol_m: float = 0.1,
+    hover_timeout_s: float = 30.0,
+    settle_hold_s: float = 5.0,
+    controller: ControllerConfig | None = None,
+    target_fn: TargetFn | None = None,
+    error_rng: np.random.Generator | None = None,
+    altitude_enu_m: float | None = None,
+) -> _Flight:
+    """The two phases for R runs × N agents (``spawn`` (R, N, 3)); the fleet holds R·N vehicles."""
+    af = load_airframe(airframe) if isinstance(airframe, str) else airframe
     d = params.dim
     if d == 2 and altitude_enu_m is None:
         raise ValueError("a planar law (P 2x2) needs altitude_enu_m (the capture altitude)")
     if not (control_rate_hz > 0 and duration_s > 0):
         raise ValueError("control_rate_hz and duration_s must be > 0")
-    n = spawn.shape[0]
+    runs, n = spawn.shape[0], spawn.shape[1]
+    m = runs * n
+    flat = spawn.reshape(m, 3)
     xT0 = np.asarray(target_pos_enu_m, dtype=float).reshape(3)
     vT0 = np.zeros(3) if target_vel_enu_m_s is None else np.asarray(target_vel_enu_m_s, dtype=float).reshape(3)
 
@@ -194,36 +310,38 @@ def run_quadrotor_capture(
 
     tfn = target_fn if target_fn is not None else line
     ctl = Controller(controller if controller is not None else default_controller(params))
-    state = ctl.initial_state((n, params.dim), error_rng if error_rng is not None else np.random.default_rng(0))
+    rng = error_rng if error_rng is not None else np.random.default_rng(0)
+    shape = (runs, n, params.dim) if runs > 1 else (n, params.dim)
+    state = ctl.initial_state(shape, rng)
     P = params.P
     dt = 1.0 / control_rate_hz
 
-    start = spawn.copy()
+    start = flat.copy()
     if start_on_ground:
         start[:, 2] = 0.0
     fleet = Fleet(af, enu_to_ned(start), physics_rate_hz=physics_rate_hz, use_pd_eq20=use_pd_eq20)
     alt = xT0[2] if altitude_enu_m is None else float(altitude_enu_m)
-    hover_ned = enu_to_ned(np.column_stack([spawn[:, 0], spawn[:, 1], np.full(n, alt)]))
-    for i in range(n):
+    hover_ned = enu_to_ned(np.column_stack([flat[:, 0], flat[:, 1], np.full(m, alt)]))
+    for i in range(m):
         fleet.set_armed(i, True)
-    fleet.set_setpoints(pos_ned_m=hover_ned, yaw_rad=np.zeros(n))
+    fleet.set_setpoints(pos_ned_m=hover_ned, yaw_rad=np.zeros(m))
 
     ts: list[float] = []
     ps: list[Array] = []
     vs: list[Array] = []
     tg: list[Array] = []
     events: list[FleetEvent] = []
-    flight = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=d)  # take-off and capture
-    judge = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=d)  # the capture phase
+    flight = BatchMonitor(P, params.c, settle_hold_s, runs=runs, agents=n, dim=d)  # take-off and capture
+    judge = BatchMonitor(P, params.c, settle_hold_s, runs=runs, agents=n, dim=d)  # the capture phase
 
     def record(target: Array) -> None:
         ts.append(fleet.t_s)
-        pos = ned_to_enu(fleet.pos_ned_m)
+        pos = ned_to_enu(fleet.pos_ned_m).reshape(runs, n, 3)
         ps.append(pos)
-        vs.append(ned_to_enu(fleet.vel_ned_m_s))
+        vs.append(ned_to_enu(fleet.vel_ned_m_s).reshape(runs, n, 3))
         tg.append(target.copy())
-        airborne = ~fleet.on_ground[None, :]
-        flight.update(fleet.t_s, pos[None], target, airborne)
+        airborne = ~fleet.on_ground.reshape(runs, n)
+        flight.update(fleet.t_s, pos, target, airborne)
 
     # Phase 1: hover to the target's altitude (the target waits at its capture start position)
     record(tfn(0.0)[0])
@@ -237,67 +355,43 @@ def run_quadrotor_capture(
         if fleet.t_s > hover_timeout_s:
             raise RuntimeError(f"hover phase did not converge in {hover_timeout_s} s (max error {err.max():.3f} m)")
     t0 = fleet.t_s
-    judge.update(0.0, ps[-1][None], tg[-1])
+    judge.update(0.0, ps[-1], tg[-1])
 
     # Phase 2: capture, the ground station's controller on the measured state; the vehicles track
     # its velocity setpoints with its acceleration feed-forward (PX4 offboard velocity control)
     steps = round(duration_s * control_rate_hz)
-    guard_ticks = 0
+    guard_ticks = np.zeros(runs)
     for _ in range(steps):
         tc = fleet.t_s - t0
         pT, vT, aT = tfn(tc)
-        x = ned_to_enu(fleet.pos_ned_m)
-        v = ned_to_enu(fleet.vel_ned_m_s)
+        x = ned_to_enu(fleet.pos_ned_m).reshape(*shape[:-1], 3)
+        v = ned_to_enu(fleet.vel_ned_m_s).reshape(*shape[:-1], 3)
         sp, flags, state = ctl.step(
-            state, Measured(x[:, :d], v[:, :d]), TargetEstimate(pT[:d], vT[:d], aT[:d]), None, dt
+            state, Measured(x[..., :d], v[..., :d]), TargetEstimate(pT[:d], vT[:d], aT[:d]), None, dt
         )
-        guard_ticks += int(np.count_nonzero(flags.guard))
+        guard_ticks += np.count_nonzero(flags.guard.reshape(runs, n), axis=1)
+        vel = sp.vel_m_s.reshape(m, d)
+        acc = sp.acc_m_s2.reshape(m, d)
         if d == 3:
-            fleet.set_setpoints(
-                vel_ned_m_s=enu_to_ned(sp.vel_m_s), acc_ned_m_s2=enu_to_ned(sp.acc_m_s2), yaw_rad=np.zeros(n)
-            )
+            fleet.set_setpoints(vel_ned_m_s=enu_to_ned(vel), acc_ned_m_s2=enu_to_ned(acc), yaw_rad=np.zeros(m))
         else:  # planar: x-y velocity and feed-forward, altitude held by a z position setpoint (as live)
-            vel3 = np.column_stack([sp.vel_m_s, np.full(n, np.nan)])
-            acc3 = np.column_stack([sp.acc_m_s2, np.full(n, np.nan)])
-            pos3 = np.column_stack([np.full((n, 2), np.nan), np.full(n, alt)])
+            vel3 = np.column_stack([vel, np.full(m, np.nan)])
+            acc3 = np.column_stack([acc, np.full(m, np.nan)])
+            pos3 = np.column_stack([np.full((m, 2), np.nan), np.full(m, alt)])
             fleet.set_setpoints(
                 pos_ned_m=enu_to_ned(pos3), vel_ned_m_s=enu_to_ned(vel3), acc_ned_m_s2=enu_to_ned(acc3),
-                yaw_rad=np.zeros(n),
+                yaw_rad=np.zeros(m),
             )
         events += fleet.step(dt)
         tgt = tfn(fleet.t_s - t0)[0]
         record(tgt)
-        judge.update(fleet.t_s - t0, ps[-1][None], tgt)
+        judge.update(fleet.t_s - t0, ps[-1], tgt)
 
-    t = np.asarray(ts)
-    pos = np.asarray(ps)
-    vel = np.asarray(vs)
-    targ = np.asarray(tg)
-    s = ellipsoidal_distance(pos[..., :d] - targ[:, None, :d], P)
-    settle = float(judge.settle_time_s[0])
-    captured = bool(judge.captured[0])
-    return QuadCaptureResult(
-        t_s=t,
-        pos_enu_m=pos,
-        vel_enu_m_s=vel,
-        s=s,
-        target_enu_m=targ,
-        capture_start_s=t0,
-        captured=captured,
-        settle_time_s=settle if captured else None,
-        min_s=float(judge.min_s[0]),
-        distancing_violations=int(judge.violations[0]),
-        min_separation_m=float(judge.min_separation_m[0]),
-        final_s=[float(q) for q in s[-1]],
-        containment_c=params.c,
-        use_pd_eq20=use_pd_eq20,
-        airframe=af.name,
-        hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in events),
-        flight_min_s=float(flight.min_s[0]),
-        flight_violations=int(flight.violations[0]),
-        guard_active_s=guard_ticks * dt,
-        events=events,
-    )
+    return _Flight(
+        t_s=np.asarray(ts), pos_enu_m=np.asarray(ps), vel_enu_m_s=np.asarray(vs), target_enu_m=np.asarray(tg),
+        capture_start_s=t0, judge=judge, flight=flight, guard_active_s=guard_ticks * dt, events=events,
+        airframe=af.name, dim=d,
+    )  # fmt: skip
 
 
 def default_controller(params: CaptureParams) -> ControllerConfig:

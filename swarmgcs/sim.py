@@ -19,8 +19,9 @@ The summary keys are the ground station's (swarmgcs.monitor) and are computed fr
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -29,6 +30,9 @@ from swarmgcs.capture.reference import limit_norm
 from swarmgcs.config import Mission, spawn_positions_enu_m
 from swarmgcs.monitor import BatchMonitor
 from swarmgcs.scenario.targets import target_state
+
+if TYPE_CHECKING:
+    from swarmgcs.quadsim import QuadBatchResult
 
 __all__ = ["SimResult", "predict_flight", "run_batch", "run_mission_quadrotor", "summarize_runs"]
 
@@ -202,6 +206,27 @@ def summarize_runs(mission: Mission, results: list[SimResult], errors: str) -> d
     }
 
 
+def _quadrotor_kwargs(
+    mission: Mission, errors: str | None, target_t0_s: float
+) -> tuple[ControllerConfig, dict[str, Any]]:
+    """The controller and the keyword arguments of the quadrotor runner for ``mission``."""
+    cfg = ControllerConfig.from_mission(mission, errors=errors or mission.estimation.errors)
+
+    def target(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return target_state(mission.target, target_t0_s + t)
+
+    altitude = None
+    if cfg.params.dim == 2:
+        ctl_alt = mission.control.altitude_m
+        altitude = ctl_alt if ctl_alt is not None else float(target(0.0)[0][2])
+    kwargs = dict(
+        airframe=mission.sim.airframe, use_pd_eq20=mission.sim.pd_eq20, duration_s=mission.sim.duration_s,
+        control_rate_hz=mission.control.rate_hz, settle_hold_s=mission.sim.settle_hold_s, controller=cfg,
+        target_fn=target, altitude_enu_m=altitude,
+    )  # fmt: skip
+    return cfg, kwargs
+
+
 def run_mission_quadrotor(
     mission: Mission, seed: int, errors: str | None = None, target_t0_s: float = 0.0
 ) -> SimResult:
@@ -211,30 +236,10 @@ def run_mission_quadrotor(
     target where it is at mission time ``target_t0_s`` (a live flight's capture start)."""
     from swarmgcs.quadsim import run_quadrotor_capture
 
-    cfg = ControllerConfig.from_mission(mission, errors=errors or mission.estimation.errors)
+    cfg, kwargs = _quadrotor_kwargs(mission, errors, target_t0_s)
     spawn = spawn_positions_enu_m(mission, np.random.default_rng(seed))
-
-    def target(t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return target_state(mission.target, target_t0_s + t)
-
-    altitude = None
-    if cfg.params.dim == 2:
-        ctl_alt = mission.control.altitude_m
-        altitude = ctl_alt if ctl_alt is not None else float(target(0.0)[0][2])
-
     res = run_quadrotor_capture(
-        spawn,
-        target(0.0)[0],
-        cfg.params,
-        airframe=mission.sim.airframe,
-        use_pd_eq20=mission.sim.pd_eq20,
-        duration_s=mission.sim.duration_s,
-        control_rate_hz=mission.control.rate_hz,
-        settle_hold_s=mission.sim.settle_hold_s,
-        controller=cfg,
-        target_fn=target,
-        error_rng=np.random.default_rng([seed, 7919]),
-        altitude_enu_m=altitude,
+        spawn, kwargs["target_fn"](0.0)[0], cfg.params, error_rng=np.random.default_rng([seed, 7919]), **kwargs
     )
     k0 = int(np.searchsorted(res.t_s, res.capture_start_s))
     tail = res.s[k0:][-max(1, round(mission.sim.settle_hold_s * mission.control.rate_hz)) :]
@@ -250,6 +255,19 @@ def run_mission_quadrotor(
         min_separation_m=res.min_separation_m,
         max_settled_s=float(np.max(tail)) if len(tail) else None,
         guard_active_s=res.guard_active_s,
+    )
+
+
+def run_mission_quadrotor_seeds(mission: Mission, seeds: Sequence[int], errors: str | None = None) -> QuadBatchResult:
+    """The quadrotor model for many spawn seeds at once (one vectorised fleet, each seed's
+    agents on their own, swarmgcs.quadsim.run_quadrotor_batch); the error process is drawn for
+    all seeds from one generator seeded with ``seeds``."""
+    from swarmgcs.quadsim import run_quadrotor_batch
+
+    cfg, kwargs = _quadrotor_kwargs(mission, errors, 0.0)
+    spawn = np.stack([spawn_positions_enu_m(mission, np.random.default_rng(s)) for s in seeds])
+    return run_quadrotor_batch(
+        spawn, kwargs["target_fn"](0.0)[0], cfg.params, error_rng=np.random.default_rng([*seeds, 7919]), **kwargs
     )
 
 
