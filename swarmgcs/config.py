@@ -170,8 +170,8 @@ class Capture(_Strict):
     mass_kg: Annotated[float, Field(ge=0.01, le=1e4, allow_inf_nan=False)] = 1.0
     gain: Gain = 1.0
     barrier_eps: Annotated[float, Field(gt=0.0, lt=0.5)] = 1e-3
-    closing_rate_s: DurNN = 2.0
-    closing_margin_m: DistNN = 0.0
+    closing_rate_s: DurNN = 0.5  # s⁻¹; chosen by benchmarks/guard_montecarlo.py (docs/capture.md)
+    closing_margin_m: DistNN = 0.3
     repulsion: Repulsion = Field(default_factory=Repulsion)
 
     @field_validator("P")

@@ -65,6 +65,7 @@ __all__ = [
     "double_integrator_settle_s",
     "enu_to_ned",
     "ned_to_enu",
+    "paper_matlab_controller",
     "paper_matlab_spawn",
     "run_quadrotor_batch",
     "run_quadrotor_capture",
@@ -404,6 +405,12 @@ def default_controller(params: CaptureParams) -> ControllerConfig:
 # --------------------------------------------------------------------------------------------
 
 
+def paper_matlab_controller(params: CaptureParams) -> ControllerConfig:
+    """The controller of the §IV-A scenario: the defaults around ``params`` with the closing-speed
+    guard of config/missions/paper_matlab_static.toml (2 s⁻¹, no margin: with γ = 10 it never acts)."""
+    return ControllerConfig(params=params, closing_rate_s=2.0, closing_margin_m=0.0)
+
+
 def paper_matlab_spawn(n: int = 6, seed: int = 3) -> Array:
     """Start points of the §IV-A scenario: x-y uniform in [-12, 12]² m (as
     config/missions/paper_matlab_static.toml), ≥ 2 m apart, outside the distancing ellipse at
@@ -501,7 +508,8 @@ def _main() -> None:
             "double_integrator_settle_s": double_integrator_settle_s(hover, target, params, args.duration),
         }
         for pd in (True, False):
-            res = run_quadrotor_capture(spawn, target, params, use_pd_eq20=pd, duration_s=args.duration)
+            res = run_quadrotor_capture(spawn, target, params, use_pd_eq20=pd, duration_s=args.duration,
+                                        controller=paper_matlab_controller(params))  # fmt: skip
             row["pd" if pd else "nopd"] = res.summary()
             if j == 0:
                 name = "pd" if pd else "nopd"

@@ -30,7 +30,7 @@ STATIC = TargetEstimate(ZERO, ZERO, ZERO)
 
 
 def _ctl(params: CaptureParams = PARAMS, **kw: object) -> Controller:
-    base = ControllerConfig(params=params, closing_rate_s=0.0)
+    base = ControllerConfig(params=params, closing_rate_s=0.0, closing_margin_m=0.0)
     return Controller(replace(base, **kw))  # type: ignore[arg-type]
 
 

@@ -87,7 +87,8 @@ def test_the_compared_missions_are_the_bundled_f450_truth_missions() -> None:
 
 @pytest.mark.parametrize(
     "name",
-    [n if n in DEFAULT_SUITE else pytest.param(n, marks=pytest.mark.soak) for n in _f450_truth_missions()],
+    [n if n in DEFAULT_SUITE else pytest.param(n, marks=pytest.mark.soak)
+     for n in _f450_truth_missions() if n != "quickstart"],  # the quickstart: the fixture flight above
 )
 def test_offline_run_predicts_every_bundled_f450_mission(tmp_path: Path, name: str) -> None:
     """The bundled mission on the stub (speed ``SPEED``, ends once captured and held ``HOLD_S``),

@@ -10,6 +10,7 @@ from swarmgcs.quadsim import (
     QuadCaptureResult,
     enu_to_ned,
     ned_to_enu,
+    paper_matlab_controller,
     paper_matlab_spawn,
     run_quadrotor_capture,
 )
@@ -25,7 +26,8 @@ DURATION_S = 25.0
 @pytest.fixture(scope="module", params=[True, False], ids=["pd", "no-pd"])
 def run(request: pytest.FixtureRequest) -> QuadCaptureResult:
     return run_quadrotor_capture(
-        paper_matlab_spawn(), TARGET, PARAMS, airframe="crazyflie2", use_pd_eq20=request.param, duration_s=DURATION_S
+        paper_matlab_spawn(), TARGET, PARAMS, airframe="crazyflie2", use_pd_eq20=request.param, duration_s=DURATION_S,
+        controller=paper_matlab_controller(PARAMS),
     )
 
 

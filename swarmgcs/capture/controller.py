@@ -81,8 +81,8 @@ class ControllerConfig:
     max_accel_m_s2: float = 4.0
     feedback_tau_s: float = 0.3
     reanchor_gain: float = 0.5
-    closing_rate_s: float = 2.0
-    closing_margin_m: float = 0.0
+    closing_rate_s: float = 0.5  # the mission default (swarmgcs.config.Capture)
+    closing_margin_m: float = 0.3
     b_v: float = 0.0
     b_a: float = 0.0
     errors: str = "none"
