@@ -46,7 +46,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import numpy as np
 import numpy.typing as npt
@@ -133,25 +133,30 @@ class QuadCaptureResult:
         }
 
 
+class FlightOptions(TypedDict, total=False):
+    """Keyword options of :func:`run_quadrotor_capture` and :func:`run_quadrotor_batch`."""
+
+    airframe: Airframe | str  # an Airframe or a name for load_airframe ["crazyflie2"]
+    use_pd_eq20: bool  # fly the reference with the PD of eq. 20, else the acceleration into eq. 19 [True]
+    duration_s: float  # length of the capture phase [40 s]
+    control_rate_hz: float  # rate of the controller and the setpoints [50 Hz]
+    physics_rate_hz: float | None  # Fleet substep rate [None: the simulator's 500 Hz]
+    target_vel_enu_m_s: npt.ArrayLike | None  # constant target velocity [None: static]
+    start_on_ground: bool  # start on the ground below the spawn points, else hovering there [True]
+    hover_tol_m: float  # position tolerance that ends the hover phase [0.1 m]
+    hover_timeout_s: float  # RuntimeError if the hover phase takes longer [30 s]
+    settle_hold_s: float  # how long the fleet must stay contained to count as captured [5 s]
+    controller: ControllerConfig | None  # [None: default_controller(params)]
+    target_fn: TargetFn | None  # the target's (pos, vel, acc) ENU at capture time t [None: a line]
+    error_rng: np.random.Generator | None  # the error process's generator [None: seed 0]
+    altitude_enu_m: float | None  # capture altitude, required with a planar law [None: the target's]
+
+
 def run_quadrotor_capture(
     spawn_enu_m: npt.ArrayLike,
     target_pos_enu_m: npt.ArrayLike,
     params: CaptureParams,
-    *,
-    airframe: Airframe | str = "crazyflie2",
-    use_pd_eq20: bool = True,
-    duration_s: float = 40.0,
-    control_rate_hz: float = 50.0,
-    physics_rate_hz: float | None = None,
-    target_vel_enu_m_s: npt.ArrayLike | None = None,
-    start_on_ground: bool = True,
-    hover_tol_m: float = 0.1,
-    hover_timeout_s: float = 30.0,
-    settle_hold_s: float = 5.0,
-    controller: ControllerConfig | None = None,
-    target_fn: TargetFn | None = None,
-    error_rng: np.random.Generator | None = None,
-    altitude_enu_m: float | None = None,
+    **options: Unpack[FlightOptions],
 ) -> QuadCaptureResult:
     """Fly the capture law on N quadrotors (see the module docstring).
 
@@ -160,33 +165,12 @@ def run_quadrotor_capture(
             are used (the agent rests on the ground below).
         target_pos_enu_m: (3,) target position at the start of the capture phase, ENU [m].
         params: the law's parameters (P must be 3x3; ``params.c`` is the containment c).
-        airframe: an Airframe or an airframe name for ``load_airframe``.
-        use_pd_eq20: fly the reference with the PD of eq. 20 (True) or the law's acceleration
-            directly into eq. 19 (False).
-        duration_s: length of the capture phase [s].
-        control_rate_hz: rate at which the law is evaluated and setpoints are sent [Hz].
-        physics_rate_hz: Fleet substep rate (None: the simulator default, 500 Hz).
-        target_vel_enu_m_s: constant target velocity during capture (None: static target).
-        start_on_ground: start resting on the ground (True) or hovering at ``spawn_enu_m``.
-        hover_tol_m: position tolerance that ends the hover phase [m].
-        hover_timeout_s: RuntimeError if the hover phase takes longer [s].
-        settle_hold_s: how long the fleet must have been contained at the end to count as
-            captured [s].
-        controller: the controller's configuration (None: :func:`default_controller` of ``params``).
-        target_fn: the target's (pos, vel, acc) ENU at capture time t (None: from
-            ``target_pos_enu_m`` and ``target_vel_enu_m_s``).
-        error_rng: the generator of the controller's error process (None: seed 0).
-        altitude_enu_m: the capture altitude (required with a planar law, P 2x2, whose vehicles
-            hold it with a z position setpoint as the ground station does; default: the target's).
+        options: the keyword options of :class:`FlightOptions` (defaults there, in brackets).
     """
     spawn = np.atleast_2d(np.asarray(spawn_enu_m, dtype=float))
     if spawn.ndim != 2 or spawn.shape[1] != 3:
         raise ValueError(f"spawn_enu_m must be (N, 3), got {spawn.shape}")
-    fl = _fly(spawn[None], target_pos_enu_m, params, airframe=airframe, use_pd_eq20=use_pd_eq20,
-              duration_s=duration_s, control_rate_hz=control_rate_hz, physics_rate_hz=physics_rate_hz,
-              target_vel_enu_m_s=target_vel_enu_m_s, start_on_ground=start_on_ground, hover_tol_m=hover_tol_m,
-              hover_timeout_s=hover_timeout_s, settle_hold_s=settle_hold_s, controller=controller,
-              target_fn=target_fn, error_rng=error_rng, altitude_enu_m=altitude_enu_m)  # fmt: skip
+    fl = _fly(spawn[None], target_pos_enu_m, params, options)
     pos = fl.pos_enu_m[:, 0]
     s = ellipsoidal_distance(pos[..., : fl.dim] - fl.target_enu_m[:, None, : fl.dim], params.P)
     captured = bool(fl.judge.captured[0])
@@ -205,7 +189,7 @@ def run_quadrotor_capture(
         min_separation_m=float(fl.judge.min_separation_m[0]),
         final_s=[float(q) for q in s[-1]],
         containment_c=params.c,
-        use_pd_eq20=use_pd_eq20,
+        use_pd_eq20=options.get("use_pd_eq20", True),
         airframe=fl.airframe,
         hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in fl.events),
         flight_min_s=float(fl.flight.min_s[0]),
@@ -232,7 +216,8 @@ class QuadBatchResult:
 
 
 def run_quadrotor_batch(
-    spawn_enu_m: npt.ArrayLike, target_pos_enu_m: npt.ArrayLike, params: CaptureParams, **kwargs: Any
+    spawn_enu_m: npt.ArrayLike, target_pos_enu_m: npt.ArrayLike, params: CaptureParams,
+    **options: Unpack[FlightOptions],
 ) -> QuadBatchResult:
     """R independent runs of :func:`run_quadrotor_capture` in one vectorised fleet: ``spawn_enu_m``
     is (R, N, 3); the runs share the target and the keyword arguments, each run's agents see only
@@ -242,7 +227,7 @@ def run_quadrotor_batch(
     spawn = np.asarray(spawn_enu_m, dtype=float)
     if spawn.ndim != 3 or spawn.shape[2] != 3:
         raise ValueError(f"spawn_enu_m must be (R, N, 3), got {spawn.shape}")
-    fl = _fly(spawn, target_pos_enu_m, params, **kwargs)
+    fl = _fly(spawn, target_pos_enu_m, params, options)
     captured = np.asarray(fl.judge.captured, dtype=bool)
     return QuadBatchResult(
         captured=captured,
@@ -277,23 +262,17 @@ def _fly(
     spawn: Array,
     target_pos_enu_m: npt.ArrayLike,
     params: CaptureParams,
-    *,
-    airframe: Airframe | str = "crazyflie2",
-    use_pd_eq20: bool = True,
-    duration_s: float = 40.0,
-    control_rate_hz: float = 50.0,
-    physics_rate_hz: float | None = None,
-    target_vel_enu_m_s: npt.ArrayLike | None = None,
-    start_on_ground: bool = True,
-    hover_tol_m: float = 0.1,
-    hover_timeout_s: float = 30.0,
-    settle_hold_s: float = 5.0,
-    controller: ControllerConfig | None = None,
-    target_fn: TargetFn | None = None,
-    error_rng: np.random.Generator | None = None,
-    altitude_enu_m: float | None = None,
+    options: FlightOptions,
 ) -> _Flight:
     """The two phases for R runs × N agents (``spawn`` (R, N, 3)); the fleet holds R·N vehicles."""
+    o = options
+    airframe = o.get("airframe", "crazyflie2")
+    use_pd_eq20, duration_s = o.get("use_pd_eq20", True), o.get("duration_s", 40.0)
+    control_rate_hz, physics_rate_hz = o.get("control_rate_hz", 50.0), o.get("physics_rate_hz")
+    target_vel_enu_m_s, start_on_ground = o.get("target_vel_enu_m_s"), o.get("start_on_ground", True)
+    hover_tol_m, hover_timeout_s = o.get("hover_tol_m", 0.1), o.get("hover_timeout_s", 30.0)
+    settle_hold_s, controller, target_fn = o.get("settle_hold_s", 5.0), o.get("controller"), o.get("target_fn")
+    error_rng, altitude_enu_m = o.get("error_rng"), o.get("altitude_enu_m")
     af = load_airframe(airframe) if isinstance(airframe, str) else airframe
     d = params.dim
     if d == 2 and altitude_enu_m is None:
