@@ -9,7 +9,8 @@ the seeds of one scenario fly side by side in one vectorised fleet, each seed's 
 own) and every guard candidate of ``--guards`` (``closing_rate_s:closing_margin_m``). Prints one JSON
 line per run and a markdown table per guard (min s over every seed, violations, settle time).
 
-    python benchmarks/guard_montecarlo.py --seeds 20 --guards 1.0:0.3,2.0:0.0 --jobs 2
+    python benchmarks/guard_montecarlo.py --seeds 20 --jobs 2 \
+        --guards 1.0:0.3,2.0:0.0,1.0:0.0,0.5:0.3,0.0:0.0,0.5:0.6,0.3:0.3
 """
 
 from __future__ import annotations
@@ -95,7 +96,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=1)
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
-    ap.add_argument("--guards", default="1.0:0.3", help="closing_rate_s:closing_margin_m,...")
+    ap.add_argument("--guards", default="0.5:0.3", help="closing_rate_s:closing_margin_m,... (default: the chosen one)")
     ap.add_argument("--axes", default="8,6", help="semi-axes of the distancing ellipse, m")
     ap.add_argument("--duration", type=float, default=30.0, help="capture phase, s")
     ap.add_argument("--jobs", type=int, default=1)
