@@ -11,10 +11,11 @@ Tolerances (capture phase): min s within 0.15, settle time within 5 s, min separ
 times, and the link's and the loop's latency.
 
 Every bundled F450 mission whose estimate is the target's truth is compared
-(``test_offline_run_predicts_every_bundled_f450_mission``): the short ones in the default suite,
-all of them with ``-m soak``. The sensing missions are not: their estimate comes from the stub's
-simulated sensing, which the offline run does not simulate. Each flight ends once captured and
-held (``control.end_on_capture``, hold ``HOLD_S``); the figures go to docs/results.md.
+(``test_offline_run_predicts_every_bundled_f450_mission``): the short ones (3 vehicles) in the
+default suite, all of them with ``-m "soak or not soak"``. The sensing missions are not: their
+estimate comes from the stub's simulated sensing, which the offline run does not simulate. Each
+flight ends once captured and held (``control.end_on_capture``, hold ``HOLD_S``); the figures go
+to docs/results.md.
 """
 
 from __future__ import annotations
@@ -40,10 +41,10 @@ MIN_S_TOL = 0.15
 SETTLE_TOL_S = 5.0
 SEPARATION_TOL_M = 1.5
 
-SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "2"))
+SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
 HOLD_S = 10.0  # sim seconds every vehicle stays contained before the capture counts (and ends)
-FLIGHT_TIMEOUT_S = 420.0  # wall; the longest (circle6_split) takes ~90 s at 2x
-DEFAULT_SUITE = ("compare_static6",)  # short in the default suite (quickstart flies in the fixture above)
+FLIGHT_TIMEOUT_S = 420.0  # wall; the longest (circle6_split) takes ~60 s at 3x
+DEFAULT_SUITE = ("quickstart_signed",)  # short (3 vehicles) in the default suite; the quickstart is the fixture above
 
 
 def _f450_truth_missions() -> list[str]:
