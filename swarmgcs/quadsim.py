@@ -2,7 +2,7 @@
 
 No MAVLink and no sockets: the law is evaluated at the control rate on the vehicles' measured
 (true) state by the ground station's controller and its setpoints go straight into
-``sitl_stub.fleet.Fleet`` as offboard setpoints; the Fleet flies them through the full cascade
+``swarmgcs.scenario.fleet.Fleet`` as offboard setpoints; the Fleet flies them through the full cascade
 (eq. 15-21) and rigid-body model (eq. 8-14). The offline counterpart of a stub flight, and the
 paper's §IV-A MATLAB experiment (Crazyflie 2.0, static target) with and without the PD of eq. 20.
 
@@ -46,25 +46,28 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypedDict, Unpack
 
 import numpy as np
 import numpy.typing as npt
 
-from sitl_stub.airframe import Airframe, load_airframe
-from sitl_stub.fleet import Fleet, FleetEvent, FleetEventKind
 from swarmgcs.capture import CaptureParams, ellipsoidal_distance
 from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
 from swarmgcs.monitor import BatchMonitor
+from swarmgcs.scenario.airframe import Airframe, load_airframe
+from swarmgcs.scenario.fleet import Fleet, FleetEvent, FleetEventKind
 
 TargetFn = Callable[[float], tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.float64]]]
 
 __all__ = [
+    "QuadBatchResult",
     "QuadCaptureResult",
     "double_integrator_settle_s",
     "enu_to_ned",
     "ned_to_enu",
+    "paper_matlab_controller",
     "paper_matlab_spawn",
+    "run_quadrotor_batch",
     "run_quadrotor_capture",
 ]
 
@@ -104,6 +107,7 @@ class QuadCaptureResult:
     hard_landings: int
     flight_min_s: float = math.inf  # over every airborne sample, take-off included
     flight_violations: int = 0
+    guard_active_s: float = 0.0  # agent-seconds of the capture phase with the closing-speed guard acting
     events: list[FleetEvent] = field(default_factory=list, repr=False)
 
     @property
@@ -129,25 +133,30 @@ class QuadCaptureResult:
         }
 
 
+class FlightOptions(TypedDict, total=False):
+    """Keyword options of :func:`run_quadrotor_capture` and :func:`run_quadrotor_batch`."""
+
+    airframe: Airframe | str  # an Airframe or a name for load_airframe ["crazyflie2"]
+    use_pd_eq20: bool  # fly the reference with the PD of eq. 20, else the acceleration into eq. 19 [True]
+    duration_s: float  # length of the capture phase [40 s]
+    control_rate_hz: float  # rate of the controller and the setpoints [50 Hz]
+    physics_rate_hz: float | None  # Fleet substep rate [None: the simulator's 500 Hz]
+    target_vel_enu_m_s: npt.ArrayLike | None  # constant target velocity [None: static]
+    start_on_ground: bool  # start on the ground below the spawn points, else hovering there [True]
+    hover_tol_m: float  # position tolerance that ends the hover phase [0.1 m]
+    hover_timeout_s: float  # RuntimeError if the hover phase takes longer [30 s]
+    settle_hold_s: float  # how long the fleet must stay contained to count as captured [5 s]
+    controller: ControllerConfig | None  # [None: default_controller(params)]
+    target_fn: TargetFn | None  # the target's (pos, vel, acc) ENU at capture time t [None: a line]
+    error_rng: np.random.Generator | None  # the error process's generator [None: seed 0]
+    altitude_enu_m: float | None  # capture altitude, required with a planar law [None: the target's]
+
+
 def run_quadrotor_capture(
     spawn_enu_m: npt.ArrayLike,
     target_pos_enu_m: npt.ArrayLike,
     params: CaptureParams,
-    *,
-    airframe: Airframe | str = "crazyflie2",
-    use_pd_eq20: bool = True,
-    duration_s: float = 40.0,
-    control_rate_hz: float = 50.0,
-    physics_rate_hz: float | None = None,
-    target_vel_enu_m_s: npt.ArrayLike | None = None,
-    start_on_ground: bool = True,
-    hover_tol_m: float = 0.1,
-    hover_timeout_s: float = 30.0,
-    settle_hold_s: float = 5.0,
-    controller: ControllerConfig | None = None,
-    target_fn: TargetFn | None = None,
-    error_rng: np.random.Generator | None = None,
-    altitude_enu_m: float | None = None,
+    **options: Unpack[FlightOptions],
 ) -> QuadCaptureResult:
     """Fly the capture law on N quadrotors (see the module docstring).
 
@@ -156,35 +165,123 @@ def run_quadrotor_capture(
             are used (the agent rests on the ground below).
         target_pos_enu_m: (3,) target position at the start of the capture phase, ENU [m].
         params: the law's parameters (P must be 3x3; ``params.c`` is the containment c).
-        airframe: an Airframe or an airframe name for ``load_airframe``.
-        use_pd_eq20: fly the reference with the PD of eq. 20 (True) or the law's acceleration
-            directly into eq. 19 (False).
-        duration_s: length of the capture phase [s].
-        control_rate_hz: rate at which the law is evaluated and setpoints are sent [Hz].
-        physics_rate_hz: Fleet substep rate (None: the simulator default, 500 Hz).
-        target_vel_enu_m_s: constant target velocity during capture (None: static target).
-        start_on_ground: start resting on the ground (True) or hovering at ``spawn_enu_m``.
-        hover_tol_m: position tolerance that ends the hover phase [m].
-        hover_timeout_s: RuntimeError if the hover phase takes longer [s].
-        settle_hold_s: how long the fleet must have been contained at the end to count as
-            captured [s].
-        controller: the controller's configuration (None: :func:`default_controller` of ``params``).
-        target_fn: the target's (pos, vel, acc) ENU at capture time t (None: from
-            ``target_pos_enu_m`` and ``target_vel_enu_m_s``).
-        error_rng: the generator of the controller's error process (None: seed 0).
-        altitude_enu_m: the capture altitude (required with a planar law, P 2x2, whose vehicles
-            hold it with a z position setpoint as the ground station does; default: the target's).
+        options: the keyword options of :class:`FlightOptions` (defaults there, in brackets).
     """
-    af = load_airframe(airframe) if isinstance(airframe, str) else airframe
     spawn = np.atleast_2d(np.asarray(spawn_enu_m, dtype=float))
     if spawn.ndim != 2 or spawn.shape[1] != 3:
         raise ValueError(f"spawn_enu_m must be (N, 3), got {spawn.shape}")
+    fl = _fly(spawn[None], target_pos_enu_m, params, options)
+    pos = fl.pos_enu_m[:, 0]
+    s = ellipsoidal_distance(pos[..., : fl.dim] - fl.target_enu_m[:, None, : fl.dim], params.P)
+    captured = bool(fl.judge.captured[0])
+    settle = float(fl.judge.settle_time_s[0])
+    return QuadCaptureResult(
+        t_s=fl.t_s,
+        pos_enu_m=pos,
+        vel_enu_m_s=fl.vel_enu_m_s[:, 0],
+        s=s,
+        target_enu_m=fl.target_enu_m,
+        capture_start_s=fl.capture_start_s,
+        captured=captured,
+        settle_time_s=settle if captured else None,
+        min_s=float(fl.judge.min_s[0]),
+        distancing_violations=int(fl.judge.violations[0]),
+        min_separation_m=float(fl.judge.min_separation_m[0]),
+        final_s=[float(q) for q in s[-1]],
+        containment_c=params.c,
+        use_pd_eq20=options.get("use_pd_eq20", True),
+        airframe=fl.airframe,
+        hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in fl.events),
+        flight_min_s=float(fl.flight.min_s[0]),
+        flight_violations=int(fl.flight.violations[0]),
+        guard_active_s=float(fl.guard_active_s[0]),
+        events=fl.events,
+    )
+
+
+@dataclass
+class QuadBatchResult:
+    """Per-run figures of R independent runs flown side by side (:func:`run_quadrotor_batch`)."""
+
+    captured: npt.NDArray[np.bool_]  # (R,)
+    settle_time_s: Array  # (R,) from capture start; NaN where not captured
+    min_s: Array  # (R,) over agents and the capture phase
+    distancing_violations: npt.NDArray[np.int_]  # (R,)
+    min_separation_m: Array  # (R,)
+    flight_min_s: Array  # (R,) over every airborne sample, take-off included
+    flight_violations: npt.NDArray[np.int_]  # (R,)
+    guard_active_s: Array  # (R,) agent-seconds of the capture phase with the guard acting
+    hard_landings: int
+    capture_start_s: float
+
+
+def run_quadrotor_batch(
+    spawn_enu_m: npt.ArrayLike, target_pos_enu_m: npt.ArrayLike, params: CaptureParams,
+    **options: Unpack[FlightOptions],
+) -> QuadBatchResult:
+    """R independent runs of :func:`run_quadrotor_capture` in one vectorised fleet: ``spawn_enu_m``
+    is (R, N, 3); the runs share the target and the keyword arguments, each run's agents see only
+    each other (the controller's neighbour term is per run), each is judged on its own. The capture
+    phase starts for all runs once every run has reached its hover (a run that got there first
+    keeps hovering). For Monte-Carlo studies (benchmarks/guard_montecarlo.py)."""
+    spawn = np.asarray(spawn_enu_m, dtype=float)
+    if spawn.ndim != 3 or spawn.shape[2] != 3:
+        raise ValueError(f"spawn_enu_m must be (R, N, 3), got {spawn.shape}")
+    fl = _fly(spawn, target_pos_enu_m, params, options)
+    captured = np.asarray(fl.judge.captured, dtype=bool)
+    return QuadBatchResult(
+        captured=captured,
+        settle_time_s=np.where(captured, fl.judge.settle_time_s, np.nan),
+        min_s=np.asarray(fl.judge.min_s, dtype=float),
+        distancing_violations=np.asarray(fl.judge.violations),
+        min_separation_m=np.asarray(fl.judge.min_separation_m, dtype=float),
+        flight_min_s=np.asarray(fl.flight.min_s, dtype=float),
+        flight_violations=np.asarray(fl.flight.violations),
+        guard_active_s=fl.guard_active_s,
+        hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in fl.events),
+        capture_start_s=fl.capture_start_s,
+    )
+
+
+@dataclass
+class _Flight:
+    t_s: Array  # (K,)
+    pos_enu_m: Array  # (K, R, N, 3)
+    vel_enu_m_s: Array  # (K, R, N, 3)
+    target_enu_m: Array  # (K, 3)
+    capture_start_s: float
+    judge: BatchMonitor
+    flight: BatchMonitor
+    guard_active_s: Array  # (R,)
+    events: list[FleetEvent]
+    airframe: str
+    dim: int
+
+
+def _fly(
+    spawn: Array,
+    target_pos_enu_m: npt.ArrayLike,
+    params: CaptureParams,
+    options: FlightOptions,
+) -> _Flight:
+    """The two phases for R runs × N agents (``spawn`` (R, N, 3)); the fleet holds R·N vehicles."""
+    o = options
+    airframe = o.get("airframe", "crazyflie2")
+    use_pd_eq20, duration_s = o.get("use_pd_eq20", True), o.get("duration_s", 40.0)
+    control_rate_hz, physics_rate_hz = o.get("control_rate_hz", 50.0), o.get("physics_rate_hz")
+    target_vel_enu_m_s, start_on_ground = o.get("target_vel_enu_m_s"), o.get("start_on_ground", True)
+    hover_tol_m, hover_timeout_s = o.get("hover_tol_m", 0.1), o.get("hover_timeout_s", 30.0)
+    settle_hold_s, controller, target_fn = o.get("settle_hold_s", 5.0), o.get("controller"), o.get("target_fn")
+    error_rng, altitude_enu_m = o.get("error_rng"), o.get("altitude_enu_m")
+    af = load_airframe(airframe) if isinstance(airframe, str) else airframe
     d = params.dim
     if d == 2 and altitude_enu_m is None:
         raise ValueError("a planar law (P 2x2) needs altitude_enu_m (the capture altitude)")
     if not (control_rate_hz > 0 and duration_s > 0):
         raise ValueError("control_rate_hz and duration_s must be > 0")
-    n = spawn.shape[0]
+    runs, n = spawn.shape[0], spawn.shape[1]
+    m = runs * n
+    flat = spawn.reshape(m, 3)
     xT0 = np.asarray(target_pos_enu_m, dtype=float).reshape(3)
     vT0 = np.zeros(3) if target_vel_enu_m_s is None else np.asarray(target_vel_enu_m_s, dtype=float).reshape(3)
 
@@ -193,36 +290,38 @@ def run_quadrotor_capture(
 
     tfn = target_fn if target_fn is not None else line
     ctl = Controller(controller if controller is not None else default_controller(params))
-    state = ctl.initial_state((n, params.dim), error_rng if error_rng is not None else np.random.default_rng(0))
+    rng = error_rng if error_rng is not None else np.random.default_rng(0)
+    shape = (runs, n, params.dim) if runs > 1 else (n, params.dim)
+    state = ctl.initial_state(shape, rng)
     P = params.P
     dt = 1.0 / control_rate_hz
 
-    start = spawn.copy()
+    start = flat.copy()
     if start_on_ground:
         start[:, 2] = 0.0
     fleet = Fleet(af, enu_to_ned(start), physics_rate_hz=physics_rate_hz, use_pd_eq20=use_pd_eq20)
     alt = xT0[2] if altitude_enu_m is None else float(altitude_enu_m)
-    hover_ned = enu_to_ned(np.column_stack([spawn[:, 0], spawn[:, 1], np.full(n, alt)]))
-    for i in range(n):
+    hover_ned = enu_to_ned(np.column_stack([flat[:, 0], flat[:, 1], np.full(m, alt)]))
+    for i in range(m):
         fleet.set_armed(i, True)
-    fleet.set_setpoints(pos_ned_m=hover_ned, yaw_rad=np.zeros(n))
+    fleet.set_setpoints(pos_ned_m=hover_ned, yaw_rad=np.zeros(m))
 
     ts: list[float] = []
     ps: list[Array] = []
     vs: list[Array] = []
     tg: list[Array] = []
     events: list[FleetEvent] = []
-    flight = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=d)  # take-off and capture
-    judge = BatchMonitor(P, params.c, settle_hold_s, runs=1, agents=n, dim=d)  # the capture phase
+    flight = BatchMonitor(P, params.c, settle_hold_s, runs=runs, agents=n, dim=d)  # take-off and capture
+    judge = BatchMonitor(P, params.c, settle_hold_s, runs=runs, agents=n, dim=d)  # the capture phase
 
     def record(target: Array) -> None:
         ts.append(fleet.t_s)
-        pos = ned_to_enu(fleet.pos_ned_m)
+        pos = ned_to_enu(fleet.pos_ned_m).reshape(runs, n, 3)
         ps.append(pos)
-        vs.append(ned_to_enu(fleet.vel_ned_m_s))
+        vs.append(ned_to_enu(fleet.vel_ned_m_s).reshape(runs, n, 3))
         tg.append(target.copy())
-        airborne = ~fleet.on_ground[None, :]
-        flight.update(fleet.t_s, pos[None], target, airborne)
+        airborne = ~fleet.on_ground.reshape(runs, n)
+        flight.update(fleet.t_s, pos, target, airborne)
 
     # Phase 1: hover to the target's altitude (the target waits at its capture start position)
     record(tfn(0.0)[0])
@@ -236,64 +335,43 @@ def run_quadrotor_capture(
         if fleet.t_s > hover_timeout_s:
             raise RuntimeError(f"hover phase did not converge in {hover_timeout_s} s (max error {err.max():.3f} m)")
     t0 = fleet.t_s
-    judge.update(0.0, ps[-1][None], tg[-1])
+    judge.update(0.0, ps[-1], tg[-1])
 
     # Phase 2: capture, the ground station's controller on the measured state; the vehicles track
     # its velocity setpoints with its acceleration feed-forward (PX4 offboard velocity control)
     steps = round(duration_s * control_rate_hz)
+    guard_ticks = np.zeros(runs)
     for _ in range(steps):
         tc = fleet.t_s - t0
         pT, vT, aT = tfn(tc)
-        x = ned_to_enu(fleet.pos_ned_m)
-        v = ned_to_enu(fleet.vel_ned_m_s)
-        sp, _, state = ctl.step(
-            state, Measured(x[:, :d], v[:, :d]), TargetEstimate(pT[:d], vT[:d], aT[:d]), None, dt
+        x = ned_to_enu(fleet.pos_ned_m).reshape(*shape[:-1], 3)
+        v = ned_to_enu(fleet.vel_ned_m_s).reshape(*shape[:-1], 3)
+        sp, flags, state = ctl.step(
+            state, Measured(x[..., :d], v[..., :d]), TargetEstimate(pT[:d], vT[:d], aT[:d]), None, dt
         )
+        guard_ticks += np.count_nonzero(flags.guard.reshape(runs, n), axis=1)
+        vel = sp.vel_m_s.reshape(m, d)
+        acc = sp.acc_m_s2.reshape(m, d)
         if d == 3:
-            fleet.set_setpoints(
-                vel_ned_m_s=enu_to_ned(sp.vel_m_s), acc_ned_m_s2=enu_to_ned(sp.acc_m_s2), yaw_rad=np.zeros(n)
-            )
+            fleet.set_setpoints(vel_ned_m_s=enu_to_ned(vel), acc_ned_m_s2=enu_to_ned(acc), yaw_rad=np.zeros(m))
         else:  # planar: x-y velocity and feed-forward, altitude held by a z position setpoint (as live)
-            vel3 = np.column_stack([sp.vel_m_s, np.full(n, np.nan)])
-            acc3 = np.column_stack([sp.acc_m_s2, np.full(n, np.nan)])
-            pos3 = np.column_stack([np.full((n, 2), np.nan), np.full(n, alt)])
+            vel3 = np.column_stack([vel, np.full(m, np.nan)])
+            acc3 = np.column_stack([acc, np.full(m, np.nan)])
+            pos3 = np.column_stack([np.full((m, 2), np.nan), np.full(m, alt)])
             fleet.set_setpoints(
                 pos_ned_m=enu_to_ned(pos3), vel_ned_m_s=enu_to_ned(vel3), acc_ned_m_s2=enu_to_ned(acc3),
-                yaw_rad=np.zeros(n),
+                yaw_rad=np.zeros(m),
             )
         events += fleet.step(dt)
         tgt = tfn(fleet.t_s - t0)[0]
         record(tgt)
-        judge.update(fleet.t_s - t0, ps[-1][None], tgt)
+        judge.update(fleet.t_s - t0, ps[-1], tgt)
 
-    t = np.asarray(ts)
-    pos = np.asarray(ps)
-    vel = np.asarray(vs)
-    targ = np.asarray(tg)
-    s = ellipsoidal_distance(pos[..., :d] - targ[:, None, :d], P)
-    settle = float(judge.settle_time_s[0])
-    captured = bool(judge.captured[0])
-    return QuadCaptureResult(
-        t_s=t,
-        pos_enu_m=pos,
-        vel_enu_m_s=vel,
-        s=s,
-        target_enu_m=targ,
-        capture_start_s=t0,
-        captured=captured,
-        settle_time_s=settle if captured else None,
-        min_s=float(judge.min_s[0]),
-        distancing_violations=int(judge.violations[0]),
-        min_separation_m=float(judge.min_separation_m[0]),
-        final_s=[float(q) for q in s[-1]],
-        containment_c=params.c,
-        use_pd_eq20=use_pd_eq20,
-        airframe=af.name,
-        hard_landings=sum(e.kind == FleetEventKind.HARD_LANDING for e in events),
-        flight_min_s=float(flight.min_s[0]),
-        flight_violations=int(flight.violations[0]),
-        events=events,
-    )
+    return _Flight(
+        t_s=np.asarray(ts), pos_enu_m=np.asarray(ps), vel_enu_m_s=np.asarray(vs), target_enu_m=np.asarray(tg),
+        capture_start_s=t0, judge=judge, flight=flight, guard_active_s=guard_ticks * dt, events=events,
+        airframe=af.name, dim=d,
+    )  # fmt: skip
 
 
 def default_controller(params: CaptureParams) -> ControllerConfig:
@@ -304,6 +382,12 @@ def default_controller(params: CaptureParams) -> ControllerConfig:
 # --------------------------------------------------------------------------------------------
 # Reproduction of the paper's Fig. 5-6 (docs/results.md, "Quadrotor model (issue 3)")
 # --------------------------------------------------------------------------------------------
+
+
+def paper_matlab_controller(params: CaptureParams) -> ControllerConfig:
+    """The controller of the §IV-A scenario: the defaults around ``params`` with the closing-speed
+    guard of config/missions/paper_matlab_static.toml (2 s⁻¹, no margin: with γ = 10 it never acts)."""
+    return ControllerConfig(params=params, closing_rate_s=2.0, closing_margin_m=0.0)
 
 
 def paper_matlab_spawn(n: int = 6, seed: int = 3) -> Array:
@@ -403,7 +487,8 @@ def _main() -> None:
             "double_integrator_settle_s": double_integrator_settle_s(hover, target, params, args.duration),
         }
         for pd in (True, False):
-            res = run_quadrotor_capture(spawn, target, params, use_pd_eq20=pd, duration_s=args.duration)
+            res = run_quadrotor_capture(spawn, target, params, use_pd_eq20=pd, duration_s=args.duration,
+                                        controller=paper_matlab_controller(params))  # fmt: skip
             row["pd" if pd else "nopd"] = res.summary()
             if j == 0:
                 name = "pd" if pd else "nopd"

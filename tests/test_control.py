@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from sitl_stub.airframe import STANDARD_GRAVITY_M_S2, load_airframe
-from sitl_stub.control import (
+from swarmgcs.scenario.airframe import STANDARD_GRAVITY_M_S2, load_airframe
+from swarmgcs.scenario.control import (
     ControlGains,
     Setpoints,
     TrackingLimits,
@@ -34,8 +34,8 @@ from sitl_stub.control import (
     limit_thrust_vector,
     mix,
 )
-from sitl_stub.dynamics import STATE_SIZE, QuadParams, derivative_packed, euler_rates
-from sitl_stub.fleet import Fleet
+from swarmgcs.scenario.dynamics import STATE_SIZE, QuadParams, derivative_packed, euler_rates
+from swarmgcs.scenario.fleet import Fleet
 
 AIRFRAMES = ["crazyflie2", "f450"]
 NAN = float("nan")
@@ -257,3 +257,20 @@ def test_thrust_vector_limits_priorities() -> None:
 def test_setpoints_empty_is_all_nan() -> None:
     sp = Setpoints.empty(3)
     assert np.isnan(sp.pos_ned_m).all() and np.isnan(sp.yaw_rate_rad_s).all()
+
+
+@pytest.mark.parametrize("airframe", AIRFRAMES)
+def test_velocity_step_2m_s_reaches_half_when_px4_sih_does(airframe: str) -> None:
+    """PX4 v1.16 SIH, a velocity-only offboard setpoint of 2 m/s from hover: 50 % in about 0.55 s
+    (docs/px4.md). The stub's cascade has PX4's gains: the same within 0.1 s of sim time
+    (``python benchmarks/velocity_step.py`` prints the whole response beside SIH's)."""
+    fleet = Fleet(load_airframe(airframe), np.array([[0.0, 0.0, -10.0]]))
+    t_half = None
+    for _ in range(200):
+        fleet.set_setpoint(0, vel_ned_m_s=[2.0, 0.0, 0.0])
+        fleet.step(0.01)
+        if fleet.vel_ned_m_s[0, 0] >= 1.0:
+            t_half = fleet.t_s
+            break
+    assert t_half is not None
+    assert abs(t_half - 0.55) <= 0.1, t_half
