@@ -20,7 +20,6 @@ import getpass
 import itertools
 import json
 import os
-import random
 import shutil
 import signal
 import socket
@@ -44,14 +43,14 @@ from gcs_e2e_util import (
     SWARMGCS,
     Child,
     ClockMeter,
+    PortReservation,
     bundled,
     child_pids,
     machine_too_slow,
     pid_alive,
+    reserve_port_offset,
     speed_sources_mark,
-    stub_ports,
     stub_zenoh_from_ready,
-    udp_free,
     write_mission,
 )
 
@@ -68,6 +67,8 @@ GCS_USER, GCS_PASS = "gcs", "gcs-secret"
 OP_USER, OP_PASS = "operator", "op-secret"
 DASH_USER, DASH_PASS = "dashboard", "dash-secret"
 PREFIX = "swarmgcs-test"
+
+collect_ignore = ["data"]  # tests/data/plugin_project is a user's test project, run by tests/test_pytest_plugin.py
 
 
 def _free_port() -> int:
@@ -325,18 +326,16 @@ N_VEHICLES = 4
 _flight_ids = itertools.count()
 
 
-def free_port_offset(n_vehicles: int = N_VEHICLES) -> int:
-    """A MAVLink port offset in 1100..1900 whose stub ports are all free (others fly concurrently).
+_reservations: list[PortReservation] = []  # held until the session ends (a finished flight's ports stay its own)
 
-    Offsets are 20 apart so the 10-port onboard block of one never overlaps the GCS port of another.
-    """
-    rng = random.Random(os.getpid() ^ time.monotonic_ns())
-    candidates = list(range(1100, 1900, 20))
-    rng.shuffle(candidates)
-    for k in candidates:
-        if all(udp_free(p) for p in stub_ports(k, n_vehicles)):
-            return k
-    raise RuntimeError("no free MAVLink port offset in 1100..1900")
+
+def free_port_offset(n_vehicles: int = N_VEHICLES) -> int:
+    """A MAVLink port offset whose stub ports are free and reserved for this test process
+    (swarmgcs.testing.reserve_port_offset, as the swarm_flight fixture does): no other flight of
+    this machine, in this process or another (pytest-xdist workers), gets it."""
+    res = reserve_port_offset(n_vehicles)
+    _reservations.append(res)
+    return res.offset
 
 
 def unique_prefix() -> str:
@@ -783,6 +782,23 @@ def check_figures_show_the_flight(run_dir: Path, *, captured: bool) -> dict[str,
                 dz = pos[phase, 2] - tgt_at[phase, 2]
                 assert abs(float(np.median(dz))) < 0.5, (vid, float(np.median(dz)))
     return figs
+
+
+# ------------------------------------------------------------------- parallel runs (pytest -n 2)
+_SESSION_FLIGHTS = frozenset({"quickstart_flight", "killed_flight"})
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """With pytest-xdist (``-n 2 --dist loadgroup``, the README's test command) a test file runs on
+    one worker, so its module-scoped flights fly once; the files that judge the session's recorded
+    flights (quickstart_flight, killed_flight) share one worker, so those fly once too. Port
+    offsets are reserved per flight (free_port_offset) or fixed and distinct per file."""
+    if not config.pluginmanager.hasplugin("xdist"):
+        return
+    shared = {str(item.path) for item in items if _SESSION_FLIGHTS & set(getattr(item, "fixturenames", ()))}
+    for item in items:
+        group = "recorded-flights" if str(item.path) in shared else item.path.name
+        item.add_marker(pytest.mark.xdist_group(group))
 
 
 # ------------------------------------------------------------------ machine too slow: a skip

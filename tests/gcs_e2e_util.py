@@ -33,6 +33,21 @@ from typing import Any
 from swarmgcs import schema
 from swarmgcs.config import bundled_mission_dir
 
+# the mission-test machinery of the pytest plugin (swarmgcs/testing.py): TOML writer, port
+# reservation and ports, the simulator's account of its speed
+from swarmgcs.testing import (  # noqa: F401 - re-exported to the test files
+    _SPEED_RE,
+    SLOW_RTF_FRACTION,
+    PortReservation,
+    StubSpeed,
+    dump_toml,
+    parse_stub_speed,
+    reserve_port_offset,
+    run_dir_speed,
+    stub_ports,
+    udp_free,
+)
+
 # F450 body size used by the separation assertions: the prop-tip span of the stub's F450, i.e.
 # 2 × (arm 0.225 m × 1.55) = 0.70 m (sitl_stub/app.py::_body_radius_m: arm + 10-inch prop). It is
 # stricter than the 0.45 m motor-to-motor diagonal of the DJI F450 frame.
@@ -44,34 +59,6 @@ SITL_STUB = [sys.executable, "-c", "from sitl_stub.cli import main; main()"]
 
 
 # ------------------------------------------------------------------------------------ missions
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if not math.isfinite(v):
-            raise ValueError(f"non-finite value {v!r} in a mission")
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list | tuple):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{ " + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + " }"
-    raise TypeError(f"cannot write {type(v).__name__} as TOML")
-
-
-def dump_toml(data: dict[str, Any]) -> str:
-    """TOML text of a mission dict: top-level scalars, then one [table] per dict (nested dicts inline)."""
-    head = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
-    out = ["\n".join(head)]
-    for k, v in data.items():
-        if isinstance(v, dict):
-            out.append(f"[{k}]\n" + "\n".join(f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()))
-    return "\n\n".join(out) + "\n"
-
-
 def bundled(name: str) -> dict[str, Any]:
     """A bundled mission (config/missions/<name>.toml) as a dict."""
     return tomllib.loads((bundled_mission_dir() / f"{name}.toml").read_text())
@@ -100,21 +87,6 @@ def vehicle_urls_px4(n: int, port_offset: int) -> list[dict[str, Any]]:
 
 
 # ---------------------------------------------------------------------------------- ports
-def udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
-def stub_ports(port_offset: int, n: int) -> list[int]:
-    k = port_offset
-    return sorted({14540 + k + min(i, 9) for i in range(n)} | {14550 + k}
-                  | {14580 + k + i for i in range(n)} | {18570 + k + i for i in range(n)})
-
-
 def wait_ports_free(ports: Sequence[int], timeout_s: float) -> bool:
     """True once every UDP port can be bound (another run may still hold them)."""
     deadline = time.monotonic() + timeout_s
@@ -550,61 +522,6 @@ def gcs_mission_for(stub: ExternalStub, path: Path, base: dict[str, Any], n: int
 # sitl.log when swarmgcs started it); a slip is a stall of > 0.25 s of wall time it gave up catching
 # up. tests/conftest.py turns the failure of a flight test during which a stub was too slow into a
 # skip that says so (machine_too_slow below), so a load-dependent test never gives a wrong verdict.
-SLOW_RTF_FRACTION = 0.9  # achieved below 90 % of the declared speed: too slow to judge the flight
-_STOPPED_RE = re.compile(r"stopped at t=(\S+) s \(rtf ([\d.]+), (\d+) slips\)")
-_SPEED_RE = re.compile(r"\bspeed ([\d.]+)x\b")
-
-
-@dataclass(frozen=True)
-class StubSpeed:
-    """One simulator run's account of its speed."""
-
-    source: str  # where it was read (a sitl.log, a sitl-stub child)
-    speed: float | None  # declared sim seconds per wall second (None: not known to the reader)
-    rtf: float  # achieved real-time factor, averaged over the run
-    slips: int  # stalls of > 0.25 s wall the stub gave up catching up
-    sim_s: float  # sim time reached
-    live: bool = False  # measured by a subscriber of its clock topic, not the stub's own account
-
-    @property
-    def too_slow(self) -> bool:
-        """Stalled at least once, or below SLOW_RTF_FRACTION of its speed on average over a run of
-        at least 2 s of wall time (a shorter run's average is start-up noise)."""
-        if self.slips > 0:
-            return True
-        long_enough = self.rtf > 0 and self.sim_s / self.rtf >= 2.0
-        return self.speed is not None and long_enough and self.rtf < SLOW_RTF_FRACTION * self.speed
-
-    def describe(self) -> str:
-        of = f"{self.speed:g}×" if self.speed is not None else "its speed"
-        return (f"stub achieved {self.rtf:.2f}× of {of} ({self.slips} stalls > 0.25 s, "
-                f"{self.sim_s:.0f} sim s; {self.source})")
-
-
-def parse_stub_speed(text: str, source: str, speed: float | None = None) -> StubSpeed | None:
-    """The stub's last "stopped at ..." line in ``text`` (None if it did not stop normally)."""
-    m = _STOPPED_RE.findall(text)
-    if not m:
-        return None
-    t_s, rtf, slips = m[-1]
-    if speed is None:
-        sp = _SPEED_RE.findall(text)
-        speed = float(sp[-1]) if sp else None
-    return StubSpeed(source, speed, float(rtf), int(slips), float(t_s))
-
-
-def run_dir_speed(run_dir: Path, speed: float | None = None) -> StubSpeed | None:
-    """The account in a run folder's sitl.log; the declared speed from ``speed`` or summary.json."""
-    try:
-        text = (run_dir / "sitl.log").read_text(errors="replace")
-    except OSError:
-        return None
-    if speed is None:
-        with suppress(OSError, ValueError, TypeError, KeyError):
-            speed = float(json.loads((run_dir / "summary.json").read_text())["speed"])
-    return parse_stub_speed(text, str(run_dir / "sitl.log"), speed)
-
-
 # Every child that flies a simulator registers here (Child.__init__, stub_util.run_stub); the
 # conftest hook looks at those started during a test, and at the run folders of its fixtures.
 _speed_sources: list[Callable[[], list[StubSpeed]]] = []

@@ -7,8 +7,6 @@ from __future__ import annotations
 
 import collections
 import math
-import os
-import random
 import signal
 import socket
 import subprocess
@@ -26,27 +24,12 @@ NAN = math.nan
 REPLY_TYPES = frozenset({"AUTOPILOT_VERSION", "MESSAGE_INTERVAL", "PARAM_VALUE", "GPS_GLOBAL_ORIGIN"})
 
 
-def free_port_offset(n_vehicles: int, *, tries: int = 50) -> int:
-    """A port offset K whose PX4-scheme ports (14540+K.., 14580+K.., 18570+K..) are all free on loopback."""
-    rng = random.Random(os.getpid() ^ time.monotonic_ns())
-    for _ in range(tries):
-        k = rng.randrange(1000, 20000, 10)
-        ports = [14540 + k + i for i in range(10)] + [14550 + k] + [14580 + k + i for i in range(n_vehicles)] + [
-            18570 + k + i for i in range(n_vehicles)]
-        if all(_udp_free(p) for p in ports):
-            return k
-    raise RuntimeError("no free port offset found")
+def free_port_offset(n_vehicles: int) -> int:
+    """A port offset K whose PX4-scheme ports (14540+K.., 14580+K.., 18570+K..) are free on loopback,
+    reserved for this test process (tests/conftest.py::free_port_offset)."""
+    from conftest import free_port_offset as reserve
 
-
-def _udp_free(port: int) -> bool:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    try:
-        s.bind(("0.0.0.0", port))
-        return True
-    except OSError:
-        return False
-    finally:
-        s.close()
+    return reserve(n_vehicles)
 
 
 @dataclass

@@ -126,7 +126,7 @@ def _assert_failed_safe(track: list[schema.VehicleTruth], t_loss: float, what: s
 def test_link_cut_mid_capture_others_stay_captured(tmp_path: Path) -> None:
     """Vehicle 1's link is cut mid-capture: it is LOST and fails safe; the other three stay captured;
     heard again after the cut, it is re-attached (landed, disarmed)."""
-    offset, n, cut = 500, 4, 1
+    offset, n, cut = 1550, 4, 1  # fixed offsets are distinct across the test files (pytest -n 2)
     # Sim timeline: ready at 11 s, CAPTURE from ~19 s; the link of vehicle 1 dies at 40 s for 20 s
     # (LOST at ~43 s, landed by its failsafe by ~55 s, heard again at 60 s: inside the re-attach
     # window of swarmgcs/mission.py, 30 s after LOST). settle_hold_s keeps the capture phase
@@ -209,7 +209,7 @@ def test_sigkill_mid_capture_vehicles_fail_safe(tmp_path: Path) -> None:
 # ----------------------------------------------------------------------------------- SIGTERM
 def test_sigterm_mid_capture_lands_and_disarms_all(tmp_path: Path) -> None:
     """SIGTERM mid-capture: every vehicle lands and disarms, the GCS exits within 30 s, its stub is gone."""
-    offset, n = 700, 3
+    offset, n = 1600, 3
     mission = _base("fault_sigterm", n)
     mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset}
     path = write_mission(tmp_path / "sigterm.toml", mission)
