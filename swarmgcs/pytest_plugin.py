@@ -96,13 +96,17 @@ def _safe(nodeid: str) -> str:
 
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) -> Generator[None, Any, None]:
+    flights = item.stash.get(_FLIGHTS, None)
+    exc = call.excinfo.value if call.excinfo is not None else None
+    if flights and isinstance(exc, AssertionError) and call.when == "call":
+        # the assertion message names the run folders (pytest shortens a long repr of the result)
+        kept = ", ".join(str(d / "runs") for d in flights)
+        exc.args = (f"{exc.args[0] if exc.args else ''}\nswarm_flight run folder kept: {kept}", *exc.args[1:])
     outcome = yield
     rep = outcome.get_result()
-    flights = item.stash.get(_FLIGHTS, None)
     if not flights or rep.when not in ("setup", "call"):
         return
     if rep.failed:
         item.stash[_FAILED] = True
         kept = [str(d / "runs") for d in flights if d.exists()]
         rep.sections.append(("swarm_flight", "run folders kept: " + ", ".join(kept)))
-

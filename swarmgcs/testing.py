@@ -71,8 +71,8 @@ def _toml_value(v: Any) -> str:
 
 
 def dump_toml(data: Mapping[str, Any]) -> str:
-    """TOML text of a mission dict: top-level scalars, then one [table] per dict (nested dicts
-    inline), then ``[[vehicles]]``-style arrays of tables as inline arrays."""
+    """TOML text of a mission dict: top-level scalars and arrays (an array of tables, e.g.
+    ``vehicles``, inline), then one [table] per dict (nested dicts inline)."""
     head = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict)]
     out = ["\n".join(head)]
     for k, v in data.items():

@@ -100,14 +100,16 @@ def _no_flight(monkeypatch):
 """
 
 
-@pytest.mark.parametrize("rtf, option, outcome", [
-    (4.1, None, "skipped"),  # 4.1x of 10x: too slow, a skip that says so
-    (4.1, "--swarm-too-slow=fail", "failed"),
-    (9.7, None, "passed"),  # held its speed: the verdict stands
+@pytest.mark.parametrize("rtf, option, captured, outcome", [
+    (4.1, None, True, "skipped"),  # 4.1x of 10x: too slow, a skip that says so
+    (4.1, "--swarm-too-slow=fail", True, "failed"),
+    (9.7, None, True, "passed"),  # held its speed: the verdict stands
+    (9.7, None, False, "failed"),  # ... and fails the test on the verdict, naming the run folder
 ])
 def test_a_flight_whose_simulator_did_not_hold_its_speed_gives_no_verdict(
-        pytester: pytest.Pytester, rtf: float, option: str | None, outcome: str) -> None:
-    pytester.makeconftest(_SLOW_CONFTEST.replace("{SUMMARY}", repr(_summary())).replace("{RTF}", f"{rtf:.2f}"))
+        pytester: pytest.Pytester, rtf: float, option: str | None, captured: bool, outcome: str) -> None:
+    summary = repr(_summary(captured=captured))
+    pytester.makeconftest(_SLOW_CONFTEST.replace("{SUMMARY}", summary).replace("{RTF}", f"{rtf:.2f}"))
     shutil.copytree(PROJECT / "missions", pytester.path / "missions")
     pytester.makepyfile(test_fast="""
         def test_fast_ring(swarm_flight):
@@ -116,8 +118,11 @@ def test_a_flight_whose_simulator_did_not_hold_its_speed_gives_no_verdict(
     """)
     res = pytester.runpytest_inprocess("-p", "no:cacheprovider", "-rs", *([option] if option else []))
     res.assert_outcomes(**{outcome: 1})
-    if outcome != "passed":
+    if rtf < 5:
         res.stdout.fnmatch_lines(["*machine too slow: stub achieved 4.10× of 10×*run folder*"])
+    elif outcome == "failed":
+        res.stdout.fnmatch_lines(["E  *swarm_flight run folder kept: *flight0-ring/runs",
+                                  "*- swarm_flight -*", "run folders kept: *flight0-ring/runs"])
 
 
 @pytest.mark.e2e
@@ -144,7 +149,9 @@ def test_the_plugin_project_passes_and_fails_on_the_verdict_two_flights_in_paral
     assert max(a["started"], b["started"]) < min(a["ended"], b["ended"]), rec
     assert not set(stub_ports(a["port_offset"], 3)) & set(stub_ports(b["port_offset"], 3)), rec
     # the failed test's run folder is kept and named in its assertion message; the passed one's is gone
-    failure = out[out.index("test_ring_captured_in_three_seconds"):]
-    assert f"run folder {b['run_dir']}" in failure, failure[:3000]
+    failure = out[out.index("_ test_ring_captured_in_three_seconds _"):]
+    kept = Path(b["run_dir"]).parent
+    assert any(line.startswith("E ") and f"swarm_flight run folder kept: {kept}" in line
+               for line in failure.splitlines()), failure[:3000]
     assert (Path(b["run_dir"]) / "summary.json").is_file() and (Path(b["run_dir"]) / "flight.mcap").is_file()
     assert not Path(a["run_dir"]).exists()
