@@ -100,8 +100,8 @@ def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]) ->
     exc = call.excinfo.value if call.excinfo is not None else None
     if flights and isinstance(exc, AssertionError) and call.when == "call":
         # the assertion message names the run folders (pytest shortens a long repr of the result)
-        kept = ", ".join(str(d / "runs") for d in flights)
-        exc.args = (f"{exc.args[0] if exc.args else ''}\nswarm_flight run folder kept: {kept}", *exc.args[1:])
+        named = ", ".join(str(d / "runs") for d in flights)
+        exc.args = (f"{exc.args[0] if exc.args else ''}\nswarm_flight run folder kept: {named}", *exc.args[1:])
     outcome = yield
     rep = outcome.get_result()
     if not flights or rep.when not in ("setup", "call"):
