@@ -630,9 +630,52 @@ def check_flight(mission: Mission, source: str, duration_s: float | None = None)
     if errs:
         raise ConfigError("\n".join(f"{source}: {key}: {msg}" for key, msg in errs))
     try:
-        spawn_positions_enu_m(mission)
+        spots = spawn_positions_enu_m(mission)
     except ConfigError as err:
         raise ConfigError(f"{source}: {err}") from None
+    gate = takeoff_gate_error(mission, spots)
+    if gate is not None:
+        raise ConfigError(f"{source}: {gate[0]}: {gate[1]}")
+
+
+def takeoff_gate_error(mission: Mission, spots_enu_m: np.ndarray) -> tuple[str, str] | None:
+    """(key path, message) when the take-off gate (docs/capture.md) could never release a fleet
+    flown on the bundled simulator: sampled along the mission's own target path over the first
+    2 × ``control.ready_timeout_s`` (the longest the ground station waits there), the target is
+    within reach of some take-off spot during every climb, or open for less than two polls of the
+    gate at a stretch. None when it opens, or when the spots are not known (real vehicles)."""
+    from swarmgcs.capture.controller import takeoff_clear, takeoff_horizon_s
+    from swarmgcs.capture.targets import target_state
+
+    m, ctl = mission, mission.control
+    if m.sitl is None or m.vehicles:
+        return None
+    d = m.capture.dim
+    spots = np.asarray(spots_enu_m, dtype=float)
+    alt = ctl.altitude_m if ctl.altitude_m is not None else float(target_state(m.target, 0.0)[0][2])
+    climb = np.maximum(alt - spots[:, 2], 1.0)
+    horizon = takeoff_horizon_s(climb)
+    window_s = 2.0 * ctl.ready_timeout_s
+    t = np.linspace(0.0, window_s, max(int(window_s / 0.1), 2) + 1)
+    pos, vel, acc = target_state(m.target, t)
+    is_open = takeoff_clear(m.capture.P_array, spots[:, :d], pos[:, :d], vel[:, :d], acc[:, :d], m.capture.b_v,
+                            horizon)  # fmt: skip
+    # the gate is polled every 0.2 s of wall time (sitl.speed × 0.2 s of sim time): an opening must
+    # last two polls to be seen for sure
+    need = max(1, math.ceil(0.4 * m.sitl.speed / float(t[1] - t[0])))
+    run = 0
+    for ok in is_open:
+        run = run + 1 if ok else 0
+        if run >= need:
+            return None
+    key = ("fleet.positions_enu_m" if m.fleet.positions_enu_m is not None
+           else "fleet.groups" if m.fleet.groups else "fleet.box_min_enu_m")  # fmt: skip
+    return key, (
+        f"the take-off gate (docs/capture.md) would never release the fleet: within "
+        f"2 × control.ready_timeout_s = {window_s:g} s the target's path comes within reach of a take-off spot "
+        f"during every climb to the capture altitude ({alt:g} m, {float(horizon.max()):.3g} s from arming to "
+        f"capturing); lower control.altitude_m or place the fleet farther from the target's path"
+    )
 
 
 def _extent_m(P: np.ndarray, level: float) -> np.ndarray:

@@ -44,6 +44,7 @@ from swarmgcs.capture.controller import (
     TargetEstimate,
     egress_step,
     reach_m,
+    takeoff_horizon_s,
 )
 from swarmgcs.config import ConfigError, Mission, vehicle_urls
 from swarmgcs.console import SafeFileHandler, say, verdict
@@ -526,7 +527,7 @@ class Supervisor:
             return True
         d = self.d
         climb_m = self._takeoff_alt(v.frame)
-        horizon = climb_m / TAKEOFF_SPEED_M_S + TAKEOFF_OVERHEAD_S
+        horizon = float(takeoff_horizon_s(climb_m))
         cap = self.mission.capture
         pT, vT, aT = (np.asarray(a, dtype=float).reshape(-1, d)[0] for a in (target.pos_m, target.vel_m_s,
                                                                               target.acc_m_s2))  # fmt: skip
@@ -1388,9 +1389,7 @@ def _exit_at_once(sup: Supervisor, now: float) -> bool:
     return any(v.phase is Phase.END or v.phase in TERMINAL for v in sup.vehicles) or not sup.vehicles
 
 
-# PX4 defaults the take-off gate and the egress clearance are sized with (docs/capture.md)
-TAKEOFF_SPEED_M_S = 1.5  # MPC_TKO_SPEED
-TAKEOFF_OVERHEAD_S = 4.0  # arming, pre-stream (1.2 s), OFFBOARD switch, with margin
+# PX4 defaults the egress clearance is sized with (the take-off gate's: controller.takeoff_horizon_s)
 LAND_SPEED_M_S = 0.7  # MPC_LAND_SPEED
 LAND_OVERHEAD_S = 5.0  # mode switch, land detection, COM_DISARM_LAND (2 s), with margin
 EGRESS_SPEED_M_S = 3.0  # relative to the target, along the outward normal

@@ -17,6 +17,7 @@ from swarmgcs.config import (
     load_mission,
     mission_from_dict,
     spawn_positions_enu_m,
+    takeoff_gate_error,
     vehicle_urls,
 )
 
@@ -294,3 +295,27 @@ def test_spawn_positions_vectorised_still_seeded(tmp_path: Path) -> None:
     assert np.all((a[:, :2] >= -15.0) & (a[:, :2] <= 15.0))
     d = np.hypot(*(a[:, None, :2] - a[None, :, :2]).transpose(2, 0, 1))
     assert np.min(d[np.triu_indices(1000, 1)]) > 0.0
+
+
+def test_a_mission_whose_take_off_gate_could_never_open_is_refused(tmp_path: Path) -> None:
+    """A climb so long that the circling target is always within reach of a take-off spot: check
+    and start refuse it (exit 2, the fleet key named) before any simulator; the quickstart climb,
+    16.4 m (the target is far enough on the other side of its circle), and real vehicles (spots
+    not known) pass."""
+    data = tomllib.loads(QUICK)
+    never = mission_from_dict({**data, "control": {**data["control"], "altitude_m": 100.0}})
+    err = takeoff_gate_error(never, spawn_positions_enu_m(never))
+    assert err is not None and err[0] == "fleet.positions_enu_m" and "control.altitude_m" in err[1], err
+    for alt in (5.0, 16.4):
+        m = mission_from_dict({**data, "control": {**data["control"], "altitude_m": alt}})
+        assert takeoff_gate_error(m, spawn_positions_enu_m(m)) is None, alt
+    real = {k: v for k, v in data.items() if k != "sitl"}
+    real["vehicles"] = [{"url": f"udpin://127.0.0.1:{14540 + i}"} for i in range(4)]
+    m = mission_from_dict({**real, "control": {**data["control"], "altitude_m": 100.0}})
+    assert takeoff_gate_error(m, spawn_positions_enu_m(m)) is None
+    f = tmp_path / "m.toml"
+    f.write_text(_sub("altitude_m = 5.0", "altitude_m = 100.0"))
+    for cmd in ("check", "start"):
+        r = run_cli(cmd, str(f), *(["--runs-dir", str(tmp_path / "runs")] if cmd == "start" else []))
+        assert r.returncode == 2 and "fleet.positions_enu_m: the take-off gate" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr and not (tmp_path / "runs").exists()

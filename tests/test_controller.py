@@ -20,6 +20,8 @@ from swarmgcs.capture.controller import (
     TargetEstimate,
     egress_step,
     reach_m,
+    takeoff_clear,
+    takeoff_horizon_s,
 )
 
 P = np.diag([1 / 16, 1 / 9])
@@ -202,22 +204,56 @@ def test_non_finite_inputs_never_give_a_non_finite_setpoint(
 
 
 def test_reach_bounds_where_the_target_can_be() -> None:
-    """A point farther than reach_m stays outside the distancing ellipsoid of a target that keeps
-    its estimated acceleration with its speed within b_v of the estimate (sampled worst cases);
-    a target estimated at rest is predicted to stay."""
+    """A point farther than reach_m stays outside the distancing ellipsoid of a target whose speed
+    grows no faster than its estimated along-track acceleration and stays within b_v of that,
+    whatever way it turns (sampled worst cases); the normal part of the acceleration (a circle's)
+    adds nothing; a target estimated at rest is predicted to stay but for its acceleration."""
     P3 = np.diag([1 / 16, 1 / 9, 1 / 4])
     vT, aT = np.array([2.0, 0.0, 0.0]), np.array([0.0, 0.1, 0.0])
     r = float(reach_m(P3, vT, aT, 0.3, 6.0))
-    assert r == pytest.approx(4.0 + 2.3 * 6.0 + 0.5 * 0.1 * 36.0)
+    assert r == pytest.approx(4.0 + 2.3 * 6.0)  # a turn, not a speed-up
+    assert float(reach_m(P3, vT, np.array([0.5, 0.1, 0.0]), 0.3, 6.0)) == pytest.approx(4.0 + 2.3 * 6.0 + 0.25 * 36)
+    assert float(reach_m(P3, vT, np.array([-0.5, 0.0, 0.0]), 0.3, 6.0)) == pytest.approx(r)  # slowing: no credit
     assert float(reach_m(P3, np.array([0.2, 0.0, 0.0]), np.zeros(3), 0.3, 6.0)) == pytest.approx(4.0 + 1.2)
+    assert float(reach_m(P3, np.zeros(3), np.array([0.0, 0.2, 0.0]), 0.3, 6.0)) == pytest.approx(4.0 + 3.6)
     rng = np.random.default_rng(0)
-    t = np.linspace(0.0, 6.0, 61)[:, None]
-    for _ in range(200):
-        u = rng.normal(size=3)
-        x = r * u / np.linalg.norm(u)  # a point at the reach, target starting at the origin
-        d = rng.normal(size=3)
-        path = (vT + 0.3 * d / np.linalg.norm(d)) * t + 0.5 * aT * t * t
-        assert np.all(ellipsoidal_distance(x - path, P3) > 1.0)
+    dt = 0.05
+    for a_along in (0.0, 0.4):
+        acc = np.array([a_along, 0.1, 0.0])
+        r = float(reach_m(P3, vT, acc, 0.3, 6.0))
+        for _ in range(200):
+            u = rng.normal(size=3)
+            x = r * u / np.linalg.norm(u)  # a point at the reach, target starting at the origin
+            # a path that turns at random, its speed anywhere up to the bound
+            heading = rng.normal(size=3)
+            p, path = np.zeros(3), []
+            for k in range(int(6.0 / dt)):
+                heading += rng.normal(size=3) * 0.5
+                speed = (2.3 + a_along * k * dt) * rng.uniform(0.8, 1.0)
+                p = p + speed * dt * heading / np.linalg.norm(heading)
+                path.append(p.copy())
+            assert np.all(ellipsoidal_distance(x - np.array(path), P3) > 1.0)
+
+
+def test_takeoff_gate_opens_for_a_circling_target_once_it_is_on_the_far_side() -> None:
+    """The quickstart geometry with a 16 m climb (15 s): a target on a 15 m circle at 1.5 m/s
+    passes 7 m from the spots; the gate is closed while it is near them and opens on the far side
+    (the old bound, with the circle's centripetal acceleration taken as a speed-up, never did)."""
+    P2 = np.eye(2) * 0.04
+    spots = np.array([[-6.0, -22.0], [-2.0, -22.0], [2.0, -22.0], [6.0, -22.0]])
+    horizon = takeoff_horizon_s(np.full(4, 16.4))
+    th = np.linspace(0.0, 2 * np.pi, 361)
+    pos = 15.0 * np.stack([np.cos(th), np.sin(th)], axis=-1)
+    vel = 1.5 * np.stack([-np.sin(th), np.cos(th)], axis=-1)
+    acc = -0.01 * pos  # centripetal: -ω² x
+    clear = takeoff_clear(P2, spots, pos, vel, acc, 0.2, horizon)
+    assert clear.any() and not clear.all()
+    assert not clear[np.argmin(np.abs(th - 1.5 * np.pi))]  # nearest the spots: closed
+    assert clear[np.argmin(np.abs(th - 0.5 * np.pi))]  # the far side: open
+    # and it matches reach_m spot by spot
+    k = 90
+    d = np.linalg.norm(spots - pos[k], axis=-1)
+    assert clear[k] == bool(np.all(d >= reach_m(P2, vel[k], acc[k], 0.2, horizon)))
 
 
 def test_egress_moves_away_from_the_target_until_it_cannot_reach_the_landing_spot() -> None:

@@ -64,6 +64,8 @@ __all__ = [
     "TargetEstimate",
     "egress_step",
     "reach_m",
+    "takeoff_clear",
+    "takeoff_horizon_s",
     "trim_feedforward",
 ]
 
@@ -318,17 +320,48 @@ def reach_m(P: np.ndarray, vel_m_s: np.ndarray, acc_m_s2: np.ndarray, b_v: float
             horizon_s: float | np.ndarray) -> np.ndarray:  # fmt: skip
     """How far the target can get from its estimated position within ``horizon_s``, plus the
     distancing ellipsoid's largest semi-axis a_max: a point farther than this (Euclidean) from the
-    target stays outside E(P, x_T) over the horizon if the target keeps its estimated
-    acceleration and its speed stays within b_v of the estimate. A target estimated at rest
-    (‖v̂‖ ≤ b_v) is predicted to stay there (no b_v allowance: the paper's precondition, every
+    target stays outside E(P, x_T) over the horizon if the target's speed grows no faster than its
+    estimated along-track acceleration a_∥ = â·v̂/‖v̂‖ and stays within b_v of that
+    (‖v(t)‖ ≤ ‖v̂‖ + b_v + max(a_∥, 0)·t). The part of â normal to v̂ turns the path (a circle's
+    centripetal acceleration) without speeding the target up, so it cannot carry it farther than
+    its speed does: reach = a_max + (‖v̂‖ + b_v)·T + ½·max(a_∥, 0)·T².
+
+    A target estimated at rest (‖v̂‖ ≤ b_v) is predicted to stay there but for its estimated
+    acceleration, all of it taken as along-track (no b_v allowance: the paper's precondition, every
     agent starts outside E, is what protects it), or every spot within a_max + b_v·T of a static
     target would wait for ever. Shapes (..., d) -> (...); see docs/capture.md."""
     a_max = float(np.sqrt(1.0 / np.linalg.eigvalsh(P).min()))
     T = np.asarray(horizon_s, dtype=float)
-    speed = np.linalg.norm(np.nan_to_num(vel_m_s), axis=-1)
-    acc = np.linalg.norm(np.nan_to_num(acc_m_s2), axis=-1)
-    allowance = np.where(speed > b_v, b_v, 0.0)
-    return a_max + (speed + allowance) * T + 0.5 * acc * T * T
+    v = np.nan_to_num(np.asarray(vel_m_s, dtype=float))
+    a = np.nan_to_num(np.asarray(acc_m_s2, dtype=float))
+    speed = np.linalg.norm(v, axis=-1)
+    moving = speed > b_v
+    along = np.sum(a * v, axis=-1) / np.maximum(speed, 1e-12)
+    grow = np.where(moving, np.maximum(along, 0.0), np.linalg.norm(a, axis=-1))
+    allowance = np.where(moving, b_v, 0.0)
+    return a_max + (speed + allowance) * T + 0.5 * grow * T * T
+
+
+TAKEOFF_SPEED_M_S = 1.5  # PX4's MPC_TKO_SPEED: the take-off climb the gate is sized with
+TAKEOFF_OVERHEAD_S = 4.0  # arming, pre-stream (1.2 s), OFFBOARD switch, with margin
+
+
+def takeoff_horizon_s(climb_m: float | np.ndarray) -> np.ndarray:
+    """Time from arming to capturing for a climb of ``climb_m`` (the take-off gate's horizon)."""
+    return np.asarray(climb_m, dtype=float) / TAKEOFF_SPEED_M_S + TAKEOFF_OVERHEAD_S
+
+
+def takeoff_clear(P: np.ndarray, spots_m: np.ndarray, pos_m: np.ndarray, vel_m_s: np.ndarray, acc_m_s2: np.ndarray,
+                  b_v: float, horizon_s: np.ndarray) -> np.ndarray:  # fmt: skip
+    """The take-off gate's test (docs/capture.md), for target states (..., d) and take-off spots
+    (N, d) with their climb horizons (N,): True (...) where every spot is farther from the target
+    than :func:`reach_m` over its horizon, i.e. the target cannot come within the distancing
+    ellipsoid of any spot before its vehicle is capturing."""
+    pT = np.asarray(pos_m, dtype=float)[..., None, :]
+    reach = reach_m(P, np.asarray(vel_m_s, dtype=float)[..., None, :], np.asarray(acc_m_s2, dtype=float)[..., None, :],
+                    b_v, np.asarray(horizon_s, dtype=float))  # fmt: skip
+    dist = np.linalg.norm(np.asarray(spots_m, dtype=float) - pT, axis=-1)
+    return np.all(dist >= reach, axis=-1)
 
 
 def egress_step(

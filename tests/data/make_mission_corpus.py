@@ -10,8 +10,8 @@ Every bundled mission (config/missions) is mutated. Each file's label says, by c
   number; an unknown key; a table replaced by a scalar; the name removed; and the hostile values of
   issue 14 (altitude -50 m or 1e9 m, a 5000-character name, an empty or wildcard Zenoh prefix,
   2000 vehicles, P = 1e-300·I, a settle hold as long as the mission, 5000 nested brackets,
-  bytes that are not UTF-8).
-- ``ok``: a benign change of a bundled mission (altitude, fleet seed, description, simulator speed,
+  bytes that are not UTF-8), and a climb so long that the take-off gate could never open.
+- ``ok``: a benign change of a bundled mission (altitude up to 10 m, fleet seed, description, simulator speed,
   durations, α within a few tens of per cent) re-serialised: ``check`` must accept it.
 - ``any``: a mutation whose validity depends on where it lands (a truncated file, flipped bytes,
   a deleted or duplicated line, a removed key that has a default): ``check`` must answer 0 or 2,
@@ -160,7 +160,9 @@ def mutate_seed(name: str, text: str, rng: random.Random) -> list[tuple[str, str
         what = []
         ctl = d.setdefault("control", {})
         if "altitude_m" in ctl:
-            ctl["altitude_m"] = round(rng.uniform(4.0, 20.0), 2)
+            # up to 10 m: a higher climb can keep the take-off gate closed for good on the
+            # missions whose target circles near the fleet (then check refuses it, exit 2)
+            ctl["altitude_m"] = round(rng.uniform(4.0, 10.0), 2)
             what.append("altitude_m")
         d.setdefault("fleet", {})["seed"] = rng.randrange(0, 10_000)
         d["description"] = rng.choice(["", "Fuzz: ünïcödé ✓", "x" * 200, 'quote " and \\ backslash'])
@@ -227,6 +229,9 @@ def hostile(quick: str) -> list[tuple[str, str | bytes, str]]:
         ("a NUL byte", quick.replace("description", "descr\x00iption", 1), "bad"),
         ("empty file", "", "bad"),
         ("binary noise", bytes(range(256)) * 4, "bad"),
+        # a 67 s climb at 1.5 m/s while the circling target passes 7 m from the spots every 63 s:
+        # the take-off gate could never release the fleet (docs/capture.md)
+        ("take-off gate never opens: altitude_m = 100", sub("altitude_m = 5.0", "altitude_m = 100.0"), "bad"),
     ]
 
 
