@@ -337,6 +337,9 @@ class Control(_Strict):
     settle_hold_s: DurNN = 5.0  # shorter than duration_s (checked at load)
     end_on_capture: bool = False  # end the capture phase early, once captured and held for settle_hold_s
     end_action: Literal["hold", "land"] = "land"
+    # a vehicle LOST during the capture and heard again within the re-attach window (still armed, in
+    # the air, the capture phase not over): "land" it, or "resume" its capture (docs/safety.md)
+    on_reattach: Literal["land", "resume"] = "land"
     ready_timeout_s: Annotated[float, Field(gt=0.0, le=3600.0, allow_inf_nan=False)] = 60.0
     # PX4 sends HEARTBEAT at 1 Hz: 3 s (MAVSDK's heartbeat timeout) lets one heartbeat
     # be lost or late without ending that vehicle's mission; 2 s did not (a stub stall of ~1 s

@@ -4,7 +4,8 @@ WAIT_LINK → PREFLIGHT → ARM → TAKEOFF → PRESTREAM → OFFBOARD → CAPTU
 (heartbeat older than control.link_timeout_s), FAILSAFE (PX4 left OFFBOARD by itself) and FAILED
 (a command was refused or a wait ran out). A vehicle that is already armed and in the air when the
 ground station starts is re-attached: it skips ARM and TAKEOFF. A LOST vehicle heard again within
-``REATTACH_WINDOW_S`` is re-attached too, and landed (END → DONE).
+``REATTACH_WINDOW_S`` is re-attached too, and landed (END → DONE), or, where the mission says
+``control.on_reattach = "resume"`` and it was lost in the capture, flown back into it.
 
 Every wait has a deadline in *sim* seconds (scaled by the simulator's speed factor when one is
 known) and races the fleet's stop request, so Ctrl-C/SIGTERM lands every vehicle from wherever it
@@ -94,6 +95,7 @@ class MissionContext:
     ready_timeout_s: float
     link_timeout_s: float
     end_action: str
+    on_reattach: str = "land"  # control.on_reattach: a vehicle LOST in capture and heard again lands or resumes
     # take-off gate: True once the vehicle's spawn point is clear of the target (polled before ARM)
     clear_for_takeoff: Callable[[VehicleMission], bool] = lambda v: True
     egress_timeout_s: float = 60.0  # sim s: EGRESS ends in a landing after this, cleared or not
@@ -152,6 +154,8 @@ class VehicleMission:
     last_setpoint_t: float | None = None
     link_losses: int = 0  # times the vehicle was LOST (and possibly heard again)
     cancelled_in: str | None = None  # the phase its mission was in when cancelled from outside
+    lost_in_capture: bool = False  # the last LOST came during CAPTURE (or an operator hold)
+    resuming: bool = False  # on_reattach = "resume": LOST in capture, waiting to be heard again or re-entering it
     _enu_cache: tuple[object, LocalFrame, tuple[np.ndarray, np.ndarray]] | None = field(
         default=None, init=False, repr=False
     )
@@ -165,6 +169,8 @@ class VehicleMission:
             log.info("%s: %s -> %s %s", self.name, self.phase, phase, detail or "")
             self.ctx.on_event("phase", self.index, {"from": str(self.phase), "to": str(phase), **detail})
             self.phase = phase
+            if phase is Phase.CAPTURE or phase in (Phase.DONE, Phase.FAILED, Phase.FAILSAFE, Phase.END):
+                self.resuming = False
 
     # ------------------------------------------------------------------ telemetry in mission ENU
     def measured_enu(self, max_age_s: float) -> tuple[np.ndarray, np.ndarray] | None:
@@ -231,8 +237,8 @@ class VehicleMission:
         ``internal_error`` event (the supervisor then brings every vehicle down)."""
         try:
             await self._fly()
-            if self.phase is Phase.LOST:
-                await self._reattach()
+            while self.phase is Phase.LOST and await self._reattach():
+                pass  # resumed capture and LOST again: wait for it again (each wait bounded)
         except StopRequested:
             pass
         except (CommandError, WaitTimeout, LinkClosed, VehicleNotReady, OSError, ValueError) as err:
@@ -271,12 +277,17 @@ class VehicleMission:
             if self.phase not in TERMINAL:
                 self.set_phase(Phase.FAILED, error="end: internal error")
 
-    async def _reattach(self) -> None:
+    async def _reattach(self) -> bool:
         """LOST: wait (bounded by ``reattach_window_s``) to hear the vehicle again. Heard: it is
-        re-attached (phase END) and :meth:`_end` lands it (or sees it already landed, disarmed)."""
+        re-attached and, when the mission says ``control.on_reattach = "resume"`` and it was lost in
+        the capture, is still armed in the air and the capture phase is not over, it re-enters the
+        capture (pre-stream, OFFBOARD, CAPTURE: returns True once that ends); otherwise it is put in
+        END and :meth:`_end` lands it (or sees it already landed, disarmed): returns False."""
         assert self.link is not None
         ctx = self.ctx
         self.link_losses += 1
+        resume = ctx.on_reattach == "resume" and self.lost_in_capture
+        self.resuming = resume and not (ctx.capture_over.is_set() or ctx.stop.is_set() or self.land_requested.is_set())
         try:
             st = await self._race(
                 self.link.wait_for(
@@ -286,15 +297,31 @@ class VehicleMission:
                 )
             )
         except WaitTimeout:
+            self.resuming = False
             log.warning("%s: not heard again within %.0f s of sim time: stays LOST", self.name, ctx.reattach_window_s)
-            return
+            return False
+        except BaseException:
+            self.resuming = False
+            raise
         self.reattached = True
         mode = st.heartbeat.mode_name if st.heartbeat else "?"
-        ctx.on_event("reattached", self.index, {"after": "LOST", "mode": mode, "armed": st.armed})
+        go_on = (resume and st.armed and st.in_air and not ctx.capture_over.is_set() and not ctx.stop.is_set()
+                 and not self.land_requested.is_set())  # fmt: skip
+        ctx.on_event("reattached", self.index, {"after": "LOST", "mode": mode, "armed": st.armed,
+                                                "action": "resume" if go_on else "land"})  # fmt: skip
+        if go_on:
+            self.lost_in_capture = False
+            try:
+                await self._capture_in_stream(reattached=True)
+            finally:
+                self.resuming = False
+            return True
+        self.resuming = False
         self.set_phase(Phase.END, reattached=True, armed=st.armed)
         if st.armed:  # still flying (PX4's failsafe may be bringing it down): land it; _end waits for disarm
             self.land_requested.set()
             await self.link.land(policy=self._policy())
+        return False
 
     async def _fly(self) -> None:
         ctx = self.ctx
@@ -345,7 +372,15 @@ class VehicleMission:
                 60.0,
                 f"takeoff to {alt:.1f} m",
             )
-        self.set_phase(Phase.PRESTREAM)
+        await self._capture_in_stream()
+
+    async def _capture_in_stream(self, **detail: Any) -> None:
+        """Pre-stream, OFFBOARD, CAPTURE (then egress and the end action) inside one setpoint
+        stream: from the take-off, or again after a re-attach (``on_reattach = "resume"``)."""
+        ctx = self.ctx
+        link = self.link
+        assert link is not None
+        self.set_phase(Phase.PRESTREAM, **detail)
         rate = ctx.control_rate_hz * ctx.speed
         async with link.setpoint_stream(rate_hz=rate, max_age_s=max(3.0 / rate, ctx.wall(0.1))) as stream:
             stream.update(self._hold_setpoint())
@@ -418,6 +453,7 @@ class VehicleMission:
                     await ctx.capture_over.wait()
             st = self.link.state
             if not st.link_ok(ctx.link_timeout_wall_s()):
+                self.lost_in_capture = True
                 self.set_phase(Phase.LOST, heartbeat_age_s=round(st.heartbeat_age_s * ctx.speed, 2))
                 return
             if self.phase is Phase.HOLD:

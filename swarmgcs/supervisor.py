@@ -143,6 +143,7 @@ class Supervisor:
             ready_timeout_s=mission.control.ready_timeout_s,
             link_timeout_s=mission.control.link_timeout_s,
             end_action=mission.control.end_action,
+            on_reattach=mission.control.on_reattach,
             clear_for_takeoff=self._clear_for_takeoff,
             on_event=self._event,
         )
@@ -706,14 +707,14 @@ class Supervisor:
             if self.capture_started is not None and not self.ctx.capture_over.is_set():
                 elapsed = self.sim_now() - self.capture_started
                 judge = self.mon_truth if self.truth is not None and self.mon_truth.last_s else self.mon_est
-                in_phase = any(v.phase is Phase.CAPTURE for v in self.vehicles)
+                in_phase = any(v.phase is Phase.CAPTURE or v.resuming for v in self.vehicles)
                 self._own_captured = bool(judge.captured and elapsed >= hold)
                 early = self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
                 if elapsed >= duration or early or not in_phase:
                     self.capture_end_s = self.sim_now()
                     self._event("capture_over", -1, {"elapsed_s": round(elapsed, 2), "captured": judge.captured})
                     self.ctx.capture_over.set()
-            if all(v.phase in TERMINAL for v in self.vehicles):
+            if all(v.phase in TERMINAL and not v.resuming for v in self.vehicles):
                 self.ctx.capture_over.set()
                 return
 

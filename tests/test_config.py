@@ -207,6 +207,8 @@ UNSAFE = [
      "sim.dt_s: 100000 s in steps of 1e-05 s is 1e+10 steps"),
     ("spawn_deep", _sub("[-6.0, -22.0, 0.0]", "[-6.0, -22.0, -5000.0]"), "fleet.positions_enu_m[0]: spawn point"),
     ("P_default_dim2", _sub("P = [[0.04, 0.0], [0.0, 0.04]]", ""), "capture.P: P must be a 2x2 matrix for dim = 2"),
+    ("on_reattach", _sub('end_action = "land"', 'end_action = "land"\non_reattach = "carry_on"'),
+     "control.on_reattach: Input should be 'land' or 'resume'"),
 ]
 
 

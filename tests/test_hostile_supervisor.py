@@ -347,6 +347,41 @@ def test_simulator_stalled_3_s_vehicles_reattach_and_land(tmp_path: Path) -> Non
     assert r.code == 1, ctx  # flown, vehicles lost for a while: not a success, no ground-station failure
 
 
+def test_simulator_stalled_3_s_vehicles_resume_capture_when_the_mission_says_so(tmp_path: Path) -> None:
+    """``control.on_reattach = "resume"``: the same 3 s stall mid-capture; every vehicle LOST, heard
+    again and flown back into the capture (LOST → PRESTREAM → OFFBOARD → CAPTURE, event
+    ``reattached`` with action resume), the capture phase runs on to its end, then every vehicle
+    lands; truth: on the ground, disarmed."""
+    path = _mission(tmp_path, "resume", link_timeout_s=2.0, on_reattach="resume", duration_s=40.0)
+    with gcs_with_truth(path, tmp_path) as (ch, rec):
+        pid = _sitl_pid(ch)
+        assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
+        os.kill(pid, signal.SIGSTOP)
+        try:
+            assert ch.wait_line(r"uav\d:LOST", 3.0), ch.tail()
+        finally:
+            os.kill(pid, signal.SIGCONT)
+        assert ch.wait_line(_all_capture(N), 60.0), ch.tail()  # back in capture, all of them
+        r = finish_run(ch, tmp_path, 150.0)
+        assert rec.wait_for(_landed_disarmed, 5.0), rec.latest()
+    s = r.summary
+    events = [e for e in s["events"] if e["kind"] != "phase"]
+    ctx = f"exit {r.code}; {s['vehicles']}; stderr {r.stderr[-8:]}; events {events}"
+    for i in range(N):
+        v = s["vehicles"][f"uav{i}"]
+        assert v["final_phase"] == "DONE" and v["reattached"] is True, ctx
+        mine = [e for e in s["events"] if e["vehicle"] == i and e["kind"] == "phase"]
+        to = [e["to"] for e in mine]
+        k = to.index("LOST")
+        assert to[k + 1 : k + 4] == ["PRESTREAM", "OFFBOARD", "CAPTURE"], (to, ctx)
+        assert any(e["kind"] == "reattached" and e["vehicle"] == i and e["action"] == "resume" for e in events), ctx
+    over = [e for e in events if e["kind"] == "capture_over"]
+    assert len(over) == 1 and over[0]["elapsed_s"] >= 40.0 - 1.0, ctx  # the phase ran to its end
+    assert s["link_losses"] == {f"uav{i}": 1 for i in range(N)} and s["vehicles_reattached"] == N, ctx
+    assert "Traceback" not in "\n".join(r.stderr), ctx
+    assert r.code in (0, 1), ctx
+
+
 def test_simulator_killed_is_named_and_the_verdict_written(tmp_path: Path) -> None:
     """SIGKILL of the simulator child mid-capture: `swarmgcs: simulator exited (signal 9) at t = … s:
     vehicles lost`, every vehicle LOST, summary.json states it, exit status 3, within a bounded time."""
