@@ -159,7 +159,27 @@ def test_valid_file_flies_and_lands(name: str, tmp_path: Path) -> None:
     _flies_and_lands(name, tmp_path)
 
 
-FLY_ALL = sorted(k for k, v in INDEX.items() if v["expect"] == "ok" and k not in FLY and k.endswith(".toml"))
+def _table(name: str, key: str) -> bool:
+    return key in tomllib.loads((CORPUS / name).read_text())
+
+
+OK = sorted(k for k, v in INDEX.items() if v["expect"] == "ok")
+# the files `start` flies on the bundled simulator; the others name real vehicles ([[vehicles]],
+# e.g. px4_sitl: not flown here) or none at all (offline `swarmgcs sim` missions)
+FLY_ALL = [k for k in OK if k not in FLY and _table(k, "sitl")]
+OFFLINE = [k for k in OK if not _table(k, "sitl") and not _table(k, "vehicles")]
+
+
+@pytest.mark.parametrize("name", OFFLINE)
+def test_start_refuses_an_offline_mission_it_has_nothing_to_fly_with(name: str, tmp_path: Path) -> None:
+    """An ``ok`` file with neither [sitl] nor [[vehicles]] (a `swarmgcs sim` mission): `start`
+    says there is nothing to fly, exit 2, no traceback, no run folder, no simulator."""
+    r = subprocess.run([*SWARMGCS, "start", str(CORPUS / name), "--duration", "5", "--no-live",
+                        "--runs-dir", str(tmp_path / "runs")], capture_output=True, text=True, timeout=HANG_S,
+                       check=False)  # fmt: skip
+    assert r.returncode == 2 and "nothing to fly" in r.stderr, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr and r.stderr.startswith("swarmgcs: error: "), r.stderr
+    assert not (tmp_path / "runs").exists()
 
 
 @pytest.mark.soak
