@@ -45,6 +45,7 @@ from swarmgcs.capture.controller import (
     TargetEstimate,
     egress_step,
     reach_m,
+    takeoff_horizon_s,
 )
 from swarmgcs.config import ConfigError, Mission, vehicle_key_files, vehicle_urls
 from swarmgcs.console import SafeFileHandler, say, verdict
@@ -144,6 +145,7 @@ class Supervisor:
             ready_timeout_s=mission.control.ready_timeout_s,
             link_timeout_s=mission.control.link_timeout_s,
             end_action=mission.control.end_action,
+            on_reattach=mission.control.on_reattach,
             clear_for_takeoff=self._clear_for_takeoff,
             on_event=self._event,
         )
@@ -529,7 +531,7 @@ class Supervisor:
             return True
         d = self.d
         climb_m = self._takeoff_alt(v.frame)
-        horizon = climb_m / TAKEOFF_SPEED_M_S + TAKEOFF_OVERHEAD_S
+        horizon = float(takeoff_horizon_s(climb_m))
         cap = self.mission.capture
         pT, vT, aT = (np.asarray(a, dtype=float).reshape(-1, d)[0] for a in (target.pos_m, target.vel_m_s,
                                                                               target.acc_m_s2))  # fmt: skip
@@ -708,14 +710,14 @@ class Supervisor:
             if self.capture_started is not None and not self.ctx.capture_over.is_set():
                 elapsed = self.sim_now() - self.capture_started
                 judge = self.mon_truth if self.truth is not None and self.mon_truth.last_s else self.mon_est
-                in_phase = any(v.phase is Phase.CAPTURE for v in self.vehicles)
+                in_phase = any(v.phase is Phase.CAPTURE or v.resuming for v in self.vehicles)
                 self._own_captured = bool(judge.captured and elapsed >= hold)
                 early = self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
                 if elapsed >= duration or early or not in_phase:
                     self.capture_end_s = self.sim_now()
                     self._event("capture_over", -1, {"elapsed_s": round(elapsed, 2), "captured": judge.captured})
                     self.ctx.capture_over.set()
-            if all(v.phase in TERMINAL for v in self.vehicles):
+            if all(v.phase in TERMINAL and not v.resuming for v in self.vehicles):
                 self.ctx.capture_over.set()
                 return
 
@@ -1413,9 +1415,7 @@ def _exit_at_once(sup: Supervisor, now: float) -> bool:
     return any(v.phase is Phase.END or v.phase in TERMINAL for v in sup.vehicles) or not sup.vehicles
 
 
-# PX4 defaults the take-off gate and the egress clearance are sized with (docs/capture.md)
-TAKEOFF_SPEED_M_S = 1.5  # MPC_TKO_SPEED
-TAKEOFF_OVERHEAD_S = 4.0  # arming, pre-stream (1.2 s), OFFBOARD switch, with margin
+# PX4 defaults the egress clearance is sized with (the take-off gate's: controller.takeoff_horizon_s)
 LAND_SPEED_M_S = 0.7  # MPC_LAND_SPEED
 LAND_OVERHEAD_S = 5.0  # mode switch, land detection, COM_DISARM_LAND (2 s), with margin
 EGRESS_SPEED_M_S = 3.0  # relative to the target, along the outward normal
