@@ -653,7 +653,7 @@ def takeoff_gate_error(mission: Mission, spots_enu_m: np.ndarray) -> tuple[str, 
     within reach of some take-off spot during every climb, or open for less than two polls of the
     gate at a stretch. None when it opens, or when the spots are not known (real vehicles)."""
     from swarmgcs.capture.controller import takeoff_clear, takeoff_horizon_s
-    from swarmgcs.capture.targets import target_state
+    from swarmgcs.scenario.targets import target_state
 
     m, ctl = mission, mission.control
     if m.sitl is None or m.vehicles:
