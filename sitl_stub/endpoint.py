@@ -49,7 +49,13 @@ from sitl_stub.commander import (
     Setpoint,
 )
 from sitl_stub.ftp import FtpServer, VirtualFs
-from sitl_stub.rootfs import GENERAL_URI, ComponentMetadataMessage, component_general, px4_sitl_rootfs
+from sitl_stub.rootfs import (
+    GENERAL_URI,
+    ComponentInformationMessage,
+    ComponentMetadataMessage,
+    component_general,
+    px4_sitl_rootfs,
+)
 
 if TYPE_CHECKING:
     from sitl_stub.commander import Commander
@@ -599,9 +605,10 @@ class VehicleEndpoint:
         if not math.isfinite(msg_id_f):
             return MAV_RESULT_DENIED
         msg_id = round(msg_id_f)
-        if msg_id == ComponentMetadataMessage.id:
-            link.send(ComponentMetadataMessage(int(self.hub.t_s * 1000) & 0xFFFFFFFF, component_general()[1],
-                                               GENERAL_URI.encode()))
+        if msg_id in (ComponentMetadataMessage.id, ComponentInformationMessage.id):
+            # PX4's streams/COMPONENT_METADATA.hpp and COMPONENT_INFORMATION.hpp: the same uri and CRC
+            cls = ComponentMetadataMessage if msg_id == ComponentMetadataMessage.id else ComponentInformationMessage
+            link.send(cls(int(self.hub.t_s * 1000) & 0xFFFFFFFF, component_general()[1], GENERAL_URI.encode()))
             return MAV_RESULT_ACCEPTED
         m = streams.build_message(msg_id, self.hub.snapshot(), self.index, self.sysid)
         if m is None:

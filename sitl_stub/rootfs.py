@@ -17,7 +17,10 @@ metadata, ``init.d`` scripts and logs are not provided (empty directories, files
 
 REQUEST_MESSAGE(COMPONENT_METADATA, 397) is answered as PX4's ``streams/COMPONENT_METADATA.hpp`` does:
 uri ``mftp://etc/extras/component_general.json.xz`` and file_crc = CRC32 (PX4's) of the uncompressed
-general JSON.
+general JSON; REQUEST_MESSAGE(COMPONENT_INFORMATION, 395, deprecated by MAVLink but still served by
+PX4 v1.16, ``streams/COMPONENT_INFORMATION.hpp``) with the same uri and CRC as its general metadata and
+no peripherals metadata. pymavlink's dialects define neither message, so both are built here (crc_extra
+182 and 0, as in PX4's generated ``mavlink_msg_component_metadata.h`` / ``_information.h``).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 from sitl_stub.ftp import VirtualFs, crc32_px4
 from sitl_stub.params import ParamStore, ParamType, param_table
 
-__all__ = ["ComponentMetadataMessage", "component_general", "px4_sitl_rootfs"]
+__all__ = ["ComponentInformationMessage", "ComponentMetadataMessage", "component_general", "px4_sitl_rootfs"]
 
 _DATAMAN_BYTES = 1208528
 GENERAL_URI = "mftp://etc/extras/component_general.json.xz"
@@ -124,4 +127,40 @@ class ComponentMetadataMessage(mavlink2.MAVLink_message):
 
     def pack(self, mav: mavlink2.MAVLink, force_mavlink1: bool = False) -> bytes:
         payload = self.unpacker.pack(self.time_boot_ms, self.file_crc, self.uri)
+        return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
+
+
+class ComponentInformationMessage(mavlink2.MAVLink_message):
+    """COMPONENT_INFORMATION (395), deprecated by COMPONENT_METADATA, not in pymavlink's dialects (crc_extra 0).
+
+    Wire order (fields by size): time_boot_ms, general_metadata_file_crc, peripherals_metadata_file_crc,
+    general_metadata_uri[100], peripherals_metadata_uri[100].
+    """
+
+    id = 395
+    msgname = "COMPONENT_INFORMATION"
+    fieldnames: ClassVar[list[str]] = ["time_boot_ms", "general_metadata_file_crc", "general_metadata_uri",
+                                       "peripherals_metadata_file_crc", "peripherals_metadata_uri"]
+    ordered_fieldnames: ClassVar[list[str]] = ["time_boot_ms", "general_metadata_file_crc",
+                                               "peripherals_metadata_file_crc", "general_metadata_uri",
+                                               "peripherals_metadata_uri"]
+    crc_extra = 0
+    unpacker = struct.Struct("<III100s100s")
+
+    def __init__(self, time_boot_ms: int, general_metadata_file_crc: int, general_metadata_uri: bytes,
+                 peripherals_metadata_file_crc: int = 0, peripherals_metadata_uri: bytes = b"") -> None:
+        mavlink2.MAVLink_message.__init__(self, ComponentInformationMessage.id, ComponentInformationMessage.msgname)
+        self._fieldnames = ComponentInformationMessage.fieldnames
+        self._instance_field = None
+        self._instance_offset = -1
+        self.time_boot_ms = time_boot_ms
+        self.general_metadata_file_crc = general_metadata_file_crc
+        self.general_metadata_uri = general_metadata_uri
+        self.peripherals_metadata_file_crc = peripherals_metadata_file_crc
+        self.peripherals_metadata_uri = peripherals_metadata_uri
+
+    def pack(self, mav: mavlink2.MAVLink, force_mavlink1: bool = False) -> bytes:
+        payload = self.unpacker.pack(self.time_boot_ms, self.general_metadata_file_crc,
+                                     self.peripherals_metadata_file_crc, self.general_metadata_uri,
+                                     self.peripherals_metadata_uri)
         return self._pack(mav, self.crc_extra, payload, force_mavlink1=force_mavlink1)
