@@ -301,69 +301,67 @@ def _malformed(rng: random.Random, seq: int) -> tuple[bytes, int | None, int | N
     return _HDR.pack(seq, 0, 0, 0, 0, 0, 0, 0)[: rng.randrange(2, 12)], ACK, None
 
 
-@pytest.mark.xfail(reason="open: after some hundreds of requests the replies stop arriving over UDP (the same "
-                          "requests fed to sitl_stub.ftp.FtpServer directly are all answered): under investigation",
-                   strict=False)
 def test_fuzz_ten_thousand_malformed_requests(stub: StubProcess) -> None:
+    """10 000 malformed requests in batches of 50: every one answered with PX4's NAK (or ACK), requests
+    addressed to another system ignored, then 1000 payloads of random bytes, and the vehicle still serves."""
     rng = random.Random(19)
     c = _Raw(stub.onboard_port(0))
     try:
         until = time.monotonic() + 10
         while not any(m.get_type() == "HEARTBEAT" for m in c.recv(until)):
             assert time.monotonic() < until, "no heartbeat"
-        c.send_ftp(bytes(_HDR.pack(0, 0, 2, 0, 0, 0, 0, 0)))  # ResetSessions
+        c.send_ftp(bytes(_HDR.pack(0, 0, 2, 0, 0, 0, 0, 0)))  # ResetSessions (its reply is read with batch 1)
         n, batch = 10_000, 50
         seq = 10
-        checked = naks = missing = 0
+        checked = naks = ignored = 0
         for start in range(0, n, batch):
-            expect: dict[int, tuple[int | None, int | None]] = {}
+            expect: dict[int, tuple[int, int | None]] = {}
+            foreign: set[int] = set()
             for _ in range(min(batch, n - start)):
                 payload, opcode, err = _malformed(rng, seq)
+                reply_seq = (struct.unpack_from("<H", payload.ljust(2, b"\x00"))[0] + 1) & 0xFFFF
                 if len(payload) >= 2 and err is not None and rng.random() < 0.01:
                     # an occasional request with a foreign target: PX4 ignores it
                     c.send_ftp(payload, (rng.randrange(2, 255), 1))
-                    seq += 2
-                    continue
-                reply_seq = (struct.unpack_from("<H", payload.ljust(2, b"\x00"))[0] + 1) & 0xFFFF
-                expect[reply_seq] = (opcode, err)
-                c.send_ftp(payload)
+                    foreign.add(reply_seq)
+                else:
+                    expect[reply_seq] = (opcode, err)
+                    c.send_ftp(payload)
                 seq += 2  # never seq+1 of the previous reply: no resend of a cached reply
+            # a burst started by random bytes is ended, so the next batch is not flooded
+            c.send_ftp(bytes(_HDR.pack(seq, 0, 2, 0, 0, 0, 0, 0)))
+            expect[seq + 1] = (ACK, None)
+            seq += 2
+            # read until every reply of this batch is in: replies of an earlier batch never count here
             got: dict[int, tuple[int, int]] = {}
             deadline = time.monotonic() + 10
-            while len(got) < len(expect) and time.monotonic() < deadline:
+            while not expect.keys() <= got.keys() and time.monotonic() < deadline:
                 for m in c.recv(deadline):
                     if m.get_type() == "FILE_TRANSFER_PROTOCOL" and m.get_srcSystem() == 1:
                         p = bytes(m.payload)
                         s, _, op, size, _, _, _, _ = _HDR.unpack_from(p)
                         got[s] = (op, p[12] if size else 0)
+            missing = sorted(expect.keys() - got.keys())
+            assert not missing, f"batch {start // batch}: no reply to {len(missing)} requests (seq + 1 = {missing[:5]})"
+            assert not foreign & got.keys(), "a request addressed to another system was answered"
+            ignored += len(foreign)
             for s, (opcode, err) in expect.items():
-                if opcode is None:
-                    continue
-                if s not in got:
-                    missing += 1
-                    continue
                 assert got[s][0] == opcode, (s, got[s], opcode, err)
                 if err is not None:
                     assert got[s][1] == err, (s, got[s], err)
                 checked += 1
                 naks += opcode == NAK
-            # a burst started by random bytes is ended, so the next batch is not flooded
-            c.send_ftp(bytes(_HDR.pack(seq, 0, 2, 0, 0, 0, 0, 0)))
-            seq += 2
-        # every reply is PX4's; a few requests in a run went unanswered (under investigation, see docs/px4.md)
-        assert missing <= 0.01 * n, missing
-        assert checked > 9000 and naks > 7000
+        assert checked == n - ignored + n // batch and naks > 7000 and ignored > 0
         # then 1000 payloads of random bytes (any opcode, session, offset; bursts started at random):
         # answered somehow, never a crash
         for _ in range(1000):
             c.send_ftp(bytes(rng.randrange(256) for _ in range(251)))
-        c.recv(time.monotonic() + 1.0)
         c.send_ftp(bytes(_HDR.pack(seq, 0, 2, 0, 0, 0, 0, 0)))
         seq += 2
         # the vehicle still answers: a valid list of "/"
         path = b"/"
         c.send_ftp(_HDR.pack(seq, 0, 3, len(path), 0, 0, 0, 0) + path)
-        deadline = time.monotonic() + 5
+        deadline = time.monotonic() + 10
         ok = False
         while not ok and time.monotonic() < deadline:
             for m in c.recv(deadline):
