@@ -356,18 +356,21 @@ def test_fuzz_ten_thousand_malformed_requests(stub: StubProcess) -> None:
         # answered somehow, never a crash
         for _ in range(1000):
             c.send_ftp(bytes(rng.randrange(256) for _ in range(251)))
-        c.send_ftp(bytes(_HDR.pack(seq, 0, 2, 0, 0, 0, 0, 0)))
-        seq += 2
-        # the vehicle still answers: a valid list of "/"
+        # the vehicle still answers: a valid list of "/" (resent, as a ground station resends, while the
+        # replies to the random payloads drain: a request can be dropped by a full socket queue)
         path = b"/"
-        c.send_ftp(_HDR.pack(seq, 0, 3, len(path), 0, 0, 0, 0) + path)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 20
         ok = False
         while not ok and time.monotonic() < deadline:
-            for m in c.recv(deadline):
-                if m.get_type() == "FILE_TRANSFER_PROTOCOL":
-                    s, _, op, _, req, _, _, _ = _HDR.unpack_from(bytes(m.payload))
-                    ok = ok or (s == seq + 1 and op == ACK and req == 3)
+            c.send_ftp(bytes(_HDR.pack(seq, 0, 2, 0, 0, 0, 0, 0)))  # ResetSessions ends any burst
+            c.send_ftp(_HDR.pack(seq + 2, 0, 3, len(path), 0, 0, 0, 0) + path)
+            retry_at = min(deadline, time.monotonic() + 1.0)
+            while not ok and time.monotonic() < retry_at:
+                for m in c.recv(retry_at):
+                    if m.get_type() == "FILE_TRANSFER_PROTOCOL":
+                        s, _, op, _, req, _, _, _ = _HDR.unpack_from(bytes(m.payload))
+                        ok = ok or (s == seq + 3 and op == ACK and req == 3)
+            seq += 4
         assert ok
         assert stub.alive()
     finally:
