@@ -277,8 +277,8 @@ class _Raw:
         self.mav.seq = (self.mav.seq + 1) % 256
 
 
-def _malformed(rng: random.Random, seq: int) -> tuple[bytes, int | None, int | None]:
-    """A malformed request and the NAK error code PX4 answers it with (None: no NAK expected)."""
+def _malformed(rng: random.Random, seq: int) -> tuple[bytes, int, int | None]:
+    """A malformed request, the opcode PX4 answers it with (ACK or NAK) and the NAK's error code (None: an ACK)."""
     kind = rng.randrange(6)
     data = bytes(rng.randrange(256) for _ in range(rng.randrange(0, 239)))
     if kind == 0:  # size beyond the 239-byte data area
