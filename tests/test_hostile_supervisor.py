@@ -320,18 +320,24 @@ def _all_capture(n: int) -> str:
     return r"^\[\s*[\d.]+ s\] " + " ".join(rf"uav{i}:CAPTURE" for i in range(n)) + r"\s*$"
 
 
+def _stall_mid_capture(ch: Any) -> None:
+    """Once every vehicle is in capture, stop the simulator (SIGSTOP) until the ground station's own
+    progress line says a vehicle is LOST, then let it go on (SIGCONT)."""
+    pid = _sitl_pid(ch)
+    assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        assert ch.wait_line(r"uav\d:LOST", 3.0), ch.tail()
+    finally:
+        os.kill(pid, signal.SIGCONT)
+
+
 def test_simulator_stalled_3_s_vehicles_reattach_and_land(tmp_path: Path) -> None:
     """SIGSTOP of the simulator for 3 s mid-capture, then SIGCONT: every vehicle is LOST, heard again,
     re-attached and landed; truth: on the ground, disarmed; the simulator was never stopped under them."""
     path = _mission(tmp_path, "stall", link_timeout_s=2.0)
     with gcs_with_truth(path, tmp_path) as (ch, rec):
-        pid = _sitl_pid(ch)
-        assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
-        os.kill(pid, signal.SIGSTOP)
-        try:
-            assert ch.wait_line(r"uav\d:LOST", 3.0), ch.tail()  # the ground station's own progress line
-        finally:
-            os.kill(pid, signal.SIGCONT)
+        _stall_mid_capture(ch)
         r = finish_run(ch, tmp_path, 120.0)
         assert rec.wait_for(_landed_disarmed, 5.0), rec.latest()
     s = r.summary
@@ -354,13 +360,7 @@ def test_simulator_stalled_3_s_vehicles_resume_capture_when_the_mission_says_so(
     capturing vehicles), then every vehicle lands; truth: on the ground, disarmed."""
     path = _mission(tmp_path, "resume", link_timeout_s=2.0, on_reattach="resume", duration_s=40.0)
     with gcs_with_truth(path, tmp_path) as (ch, rec):
-        pid = _sitl_pid(ch)
-        assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
-        os.kill(pid, signal.SIGSTOP)
-        try:
-            assert ch.wait_line(r"uav\d:LOST", 3.0), ch.tail()
-        finally:
-            os.kill(pid, signal.SIGCONT)
+        _stall_mid_capture(ch)
         assert ch.wait_line(_all_capture(N), 60.0), ch.tail()  # back in capture, all of them
         r = finish_run(ch, tmp_path, 150.0)
         assert rec.wait_for(_landed_disarmed, 5.0), rec.latest()
