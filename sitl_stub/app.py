@@ -75,6 +75,8 @@ class StubConfig:
     """UVDAR-like relative sensing published on Zenoh (``uav/<id>/sense/*``); None: off."""
     sensing_seed: int = 0
     zenoh_security: Any = None  # a mission's [zenoh] (TLS, user/password) for the Zenoh session
+    ready_delay_by_vehicle_s: dict[int, float] = field(default_factory=dict)  # index -> s (inf: never ready)
+    target_vehicle_sysid: int | None = None  # fly the target as a MAVLink system (sitl_stub/target_vehicle.py)
 
     @property
     def zenoh_enabled(self) -> bool:
@@ -160,6 +162,11 @@ class Stub:
         ]
         if cfg.gcs_link:
             parts.append(f"gcs udp {rng(plan.gcs_local(0), plan.gcs_local(last))} -> 127.0.0.1:{plan.gcs_remote(0)}")
+        if cfg.target_vehicle_sysid is not None:
+            from sitl_stub.target_vehicle import TARGET_PORT
+
+            port = TARGET_PORT + cfg.port_offset
+            parts.append(f"target vehicle sysid {cfg.target_vehicle_sysid} -> 127.0.0.1:{port}")
         parts.append(f"speed {cfg.speed:g}x")
         parts.append("signing on" if cfg.signing_key else "signing off")
         if cfg.zenoh_enabled:
@@ -222,7 +229,8 @@ class Stub:
             return emit
 
         self.commanders = [
-            Commander(i, self.fleet, self.params[i], mass_kg=self.airframe.mass_kg, ready_delay_s=cfg.ready_delay_s,
+            Commander(i, self.fleet, self.params[i], mass_kg=self.airframe.mass_kg,
+                      ready_delay_s=cfg.ready_delay_by_vehicle_s.get(i, cfg.ready_delay_s),
                       home_alt_amsl_m=float(self.frames.spawn_geodetic[i, 2]), text=text(i),
                       geodetic_to_world=self.frames.geodetic_to_world)
             for i in range(cfg.vehicles)
@@ -233,8 +241,17 @@ class Stub:
         hub_holder.append(hub)
         self.endpoints = hub
         self.world.hooks[:] = [self._tick_commanders, hub.on_tick, self._tick_truth, self._tick_sensing]
+        tv = None
+        if cfg.target_vehicle_sysid is not None and cfg.target is not None:
+            from sitl_stub.target_vehicle import TargetVehicle
+
+            tv = TargetVehicle(cfg.target, cfg.target_vehicle_sysid, cfg.origin, port_offset=cfg.port_offset,
+                               rate_hz=cfg.rate_hz)
+            self.world.hooks.append(tv.on_tick)
         try:
             await hub.open()
+            if tv is not None:
+                tv.open()
             if cfg.zenoh_enabled:
                 from sitl_stub.zenoh_bridge import TruthPublisher
 
@@ -254,6 +271,8 @@ class Stub:
                 tg.create_task(self.world.run(), name="world.clock")
         finally:
             hub.close()
+            if tv is not None:
+                tv.close()
             if self.sensing is not None:
                 self.sensing.close()
                 self.sensing = None

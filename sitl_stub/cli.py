@@ -73,6 +73,29 @@ def parse_link_fault(spec: str, n: int) -> dict[int, LinkFaultSpec]:
     return dict.fromkeys(vehicles, f)
 
 
+def parse_ready_delays(specs: Sequence[str], n: int) -> tuple[float, dict[int, float]]:
+    """``--ready-delay`` values: ``S`` for every vehicle, ``VEH:S`` for vehicle index VEH; S a
+    number of sim seconds >= 0 or ``never`` (that vehicle never gets GPS nor passes pre-arm)."""
+    default = 11.0
+    by: dict[int, float] = {}
+    for spec in specs:
+        veh, sep, val = spec.rpartition(":")
+        val = val.strip()
+        try:
+            s = math.inf if val == "never" else float(val)
+        except ValueError:
+            raise _ArgError(f"--ready-delay {spec!r}: expected [VEH:]SECONDS or [VEH:]never") from None
+        if math.isnan(s) or s < 0 or (math.isinf(s) and val != "never"):
+            raise _ArgError(f"--ready-delay {spec!r}: seconds must be >= 0 (or never)")
+        if not sep:
+            default = s
+            continue
+        if not veh.strip().isdigit() or not 0 <= int(veh) < n:
+            raise _ArgError(f"--ready-delay {spec!r}: vehicle index out of range 0..{n - 1}")
+        by[int(veh)] = s
+    return default, by
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sitl-stub",
@@ -91,8 +114,12 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--zenoh-auth-from-mission", action="store_true",
                    help="use the mission's [zenoh] TLS and user/password (the ground station passes this)")
     p.add_argument("--zenoh-prefix", default=None, help="key prefix (default <mission zenoh.prefix>/<mission name>)")
-    p.add_argument("--ready-delay", type=float, default=11.0, metavar="S",
-                   help="sim seconds from boot to GPS fix / pre-arm OK (PX4 SITL: ~11; default 11)")
+    p.add_argument("--ready-delay", action="append", default=[], metavar="[VEH:]S",
+                   help="sim seconds from boot to GPS fix / pre-arm OK (PX4 SITL: ~11; default 11); "
+                        "VEH:S for vehicle index VEH only, S = never: that vehicle never gets GPS (repeatable)")
+    p.add_argument("--target-vehicle", type=int, default=None, metavar="SYSID",
+                   help="also fly the mission's [target] as MAVLink system SYSID, sending to "
+                        "127.0.0.1:14560 + port offset (needs --mission)")
     p.add_argument("--rate-hz", type=float, default=250.0, help="world/physics rate in sim Hz (default 250)")
     p.add_argument("--no-gcs-link", action="store_true", help="no GCS link (18570+i -> 14550)")
     p.add_argument("--link-fault", action="append", default=[], metavar="SPEC",
@@ -204,8 +231,13 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
             raise _ArgError(f"bad Zenoh endpoint {ep!r} (expected e.g. tcp/127.0.0.1:7447)")
     if args.zenoh_prefix is not None:
         prefix = args.zenoh_prefix
-    if not (math.isfinite(args.ready_delay) and args.ready_delay >= 0):
-        raise _ArgError("--ready-delay must be >= 0")
+    ready_delay, by_vehicle = parse_ready_delays(args.ready_delay, n)
+    if args.target_vehicle is not None:
+        if mission is None:
+            raise _ArgError("--target-vehicle needs --mission (the target's path)")
+        if not 1 <= args.target_vehicle <= 255 or args.target_vehicle <= n:
+            raise _ArgError(f"--target-vehicle {args.target_vehicle}: a sysid in {n + 1}..255 "
+                            f"(1..{n} are the vehicles)")
     if not (math.isfinite(args.rate_hz) and 50 <= args.rate_hz <= 2000):
         raise _ArgError("--rate-hz must be in [50, 2000]")
     overrides: dict[str, float] = {}
@@ -230,7 +262,8 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
         vehicles=n, airframe=airframe, name=name, speed=speed, port_offset=offset, signing_key=key,
         spawn_enu_m=None if spawn is None else np.asarray(spawn, dtype=float), origin=origin, target=target,
         faults=faults, zenoh_listen=tuple(zl), zenoh_connect=tuple(zc), zenoh_mode=zmode, zenoh_prefix=prefix,
-        ready_delay_s=args.ready_delay, rate_hz=args.rate_hz, gcs_link=not args.no_gcs_link,
+        ready_delay_s=ready_delay, ready_delay_by_vehicle_s=by_vehicle,
+        target_vehicle_sysid=args.target_vehicle, rate_hz=args.rate_hz, gcs_link=not args.no_gcs_link,
         param_overrides=overrides, seed=args.seed, sensing=sensing,
         sensing_seed=(mission.fleet.seed + 303) if mission is not None else 0,
         zenoh_security=mission.zenoh if mission is not None and args.zenoh_auth_from_mission else None,

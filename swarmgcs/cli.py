@@ -32,9 +32,11 @@ def _err(msg: str) -> None:
 # --------------------------------------------------------------------------------------- check
 def cmd_check(args: argparse.Namespace) -> int:
     from swarmgcs.capture import balance_level, containment_margin, semi_axes_m
+    from swarmgcs.target_source import resolve_source
 
     mission = load_mission(args.mission)
     check_flight(mission, str(args.mission))
+    target_source = resolve_source(mission)
     cap = mission.capture
     P = cap.P_array
     n = mission.fleet.count
@@ -66,12 +68,14 @@ def cmd_check(args: argparse.Namespace) -> int:
         "c_required_with_neighbors": full.c_required,
         "margin_ok": est.ok,
         "margin_ok_with_neighbors": full.ok,
+        "target_source": target_source,
     }
     if args.json:
         print(json.dumps(jsonable(derived)))
         return EXIT_OK
     print(f"{mission.name}: OK ({args.mission})")
     print(f"  dimension d              {cap.dim}, {n} vehicles")
+    print(f"  target source            {target_source}" + ("" if mission.target.source != "auto" else " (auto)"))
     print(f"  distancing semi-axes     {', '.join(f'{a:.3f}' for a in axes)} m   (s = zᵀPz = 1)")
     print(f"  balance ellipsoid        s* = 1 + 1/α = {s_star:.4f}")
     print(f"  containment              c = {cap.c:g}  (s ≤ c² = {cap.c**2:.4f})")
@@ -196,6 +200,9 @@ def cmd_start(args: argparse.Namespace) -> int:
     path = resolve_mission_path(args.mission)
     mission = load_mission(path)
     check_flight(mission, str(path), args.duration)
+    from swarmgcs.target_source import resolve_source
+
+    resolve_source(mission)
     _ensure_key(mission)
     if args.agents:
         from swarmgcs.agents import run_agents

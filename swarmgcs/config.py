@@ -219,11 +219,30 @@ class Target(_Strict):
     start_time_s: DurNN = 0.0
     ramp_s: DurNN = 0.0  # ease-in of the motion after start_time_s (swarmgcs/capture/targets.py)
     body_radius_m: Annotated[float, Field(ge=0.0, le=100.0, allow_inf_nan=False)] = 0.3
+    # where the ground station takes the target from (swarmgcs/target_source.py, docs/targets.md):
+    # "mission" runs this trajectory itself, "zenoh" hears <prefix>/<name>/target/truth, "mavlink" a
+    # MAVLink system on ``url``, "sensing" each vehicle's relative sensing; "auto" picks one
+    source: Literal["auto", "mission", "zenoh", "mavlink", "sensing"] = "auto"
+    clock: Literal["capture", "start"] = "capture"  # "mission": t = 0 when the capture phase starts, or at start
+    url: Annotated[str, Field(max_length=300)] | None = None  # "mavlink": where the target's messages arrive
+    sysid: Annotated[int, Field(ge=1, le=255)] | None = None  # "mavlink": the sender's system id
+    message: Literal["position", "follow_target", "adsb"] = "position"
+    icao_address: Annotated[int, Field(ge=0, le=0xFFFFFF)] | None = None  # message = "adsb"
 
     @model_validator(mode="after")
     def _check(self) -> Target:
         if self.kind == "waypoints" and len(self.waypoints_enu_m) < 2:
             raise ValueError("kind = 'waypoints' needs at least 2 waypoints_enu_m")
+        if self.source == "mavlink":
+            if self.url is None:
+                raise ValueError("source = 'mavlink' needs url (e.g. udpin://0.0.0.0:14560)")
+            Vehicle._url(self.url)
+            if self.message == "position" and self.sysid is None:
+                raise ValueError("source = 'mavlink' with message = 'position' needs sysid (the target's system id)")
+            if self.message == "adsb" and self.icao_address is None:
+                raise ValueError("message = 'adsb' needs icao_address (the target's 24-bit ICAO address)")
+        elif self.url is not None or self.sysid is not None or self.icao_address is not None:
+            raise ValueError("url, sysid and icao_address are for source = 'mavlink' only")
         return self
 
 

@@ -63,9 +63,11 @@ from swarmgcs.mavlink.keys import KeyFileError, SigningTimestamp, read_key_file
 from swarmgcs.mavlink.plausibility import PlausibilityLimits
 from swarmgcs.mission import END_TIMEOUT_S, TERMINAL, MissionContext, Phase, VehicleMission
 from swarmgcs.monitor import CaptureMonitor
+from swarmgcs.preflight import readiness_loop, verdict_line
 from swarmgcs.rundir import open_run_dir
 from swarmgcs.sensing import SimClock
 from swarmgcs.sitlproc import SitlError, SitlProcess, exit_text
+from swarmgcs.target_source import MissionTarget, TargetSource, ZenohTarget, geofence_reason, resolve_source
 from swarmgcs.telemetry import OperatorCommand, Telemetry
 
 if TYPE_CHECKING:
@@ -171,6 +173,11 @@ class Supervisor:
         self.signal_t: float | None = None  # monotonic time of the first Ctrl-C / SIGTERM / SIGHUP
         self.final: dict[str, Any] = {}  # the summary with the safety keys (set at the end of the run)
         self._operator_lock = asyncio.Lock()  # operator commands (MQTT, live page) run one at a time
+        # the target (swarmgcs/target_source.py): set in _fly once the bus is open
+        self.target_kind = resolve_source(mission)
+        self.target_src: TargetSource | None = None
+        self._no_target_since: float | None = None  # monotonic: a vehicle asked to take off, no target
+        self.no_target: str | None = None  # why the fleet did not take off (preflight refused)
 
     @property
     def settle_hold_s(self) -> float:
@@ -225,7 +232,7 @@ class Supervisor:
             name = f"uav{vid}"
             where = f" in {detail['phase']}" if "phase" in detail else ""
             say(f"swarmgcs: {name} FAILED{where}: {detail.get('error')}")
-        line = _boundary_line(kind, vid, detail)
+        line = _boundary_line(kind, vid, detail) or verdict_line(kind, vid, detail)
         if line is not None and not self.opts.json_out:  # once per episode / source, never per frame
             say(f"swarmgcs: {line}")
 
@@ -373,14 +380,36 @@ class Supervisor:
 
     # ------------------------------------------------------------------------------- target
     def target_now(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-        """The target's position/velocity/acceleration (ENU) from Zenoh, None if stale."""
-        if self.truth is None:
+        """The target's position/velocity/acceleration (ENU) from its source (swarmgcs/target_source.py),
+        None if stale, absent, or outside the mission's flight volume."""
+        src = self.target_src
+        if src is None:
             return None
-        box = self.truth.target
-        if box.value is None or box.age_s() * self.speed > self.mission.sensing.coast_s:
+        tgt = src.now()
+        if tgt is None or geofence_reason(self.mission, tgt[0]) is not None:
             return None
-        m = box.value
-        return np.asarray(m.pos_enu_m), np.asarray(m.vel_enu_m_s), np.asarray(m.acc_enu_m_s2)
+        return tgt
+
+    def _truth_target(self) -> Any:
+        """The target's truth for the judges: the mission's own trajectory when the ground station
+        runs it, else the simulator's ``target/truth`` on Zenoh (None without one)."""
+        src = self.target_src
+        if src is not None and (t := src.truth()) is not None:
+            return t
+        return self.truth.target.value if self.truth is not None else None
+
+    def _target_problem(self) -> str | None:
+        """Why there is no target to capture now (one line naming the source), or None."""
+        src = self.target_src
+        if src is None:
+            return "no target source"
+        tgt = src.now()
+        if tgt is None:
+            return src.missing()
+        why = geofence_reason(self.mission, tgt[0])
+        if why is not None:
+            return f"target from source \"{src.kind}\" outside the flight volume: {why}"
+        return None
 
     # ------------------------------------------------------------------------------ capture loop
     async def capture_loop(self) -> None:
@@ -508,11 +537,33 @@ class Supervisor:
         ready timeout has passed)."""
         if self._takeoff_released:
             return True
+        if not self.target_from_sensing and not self._target_ready():
+            return False
         seen = [w for w in self.vehicles if w.frame is not None and w.measured_enu(max_age_s=math.inf) is not None]
         waited = time.monotonic() - self.t0 > 0.5 * self.ctx.deadline(self.ctx.ready_timeout_s)
         if v in seen and (len(seen) == len(self.vehicles) or waited) and all(self._spot_clear(w) for w in seen):
             self._takeoff_released = True
         return self._takeoff_released
+
+    def _target_ready(self) -> bool:
+        """Preflight: a fresh target inside the flight volume before anyone arms. Missing for
+        TARGET_WAIT_S (sim) after the first vehicle is ready: one console line naming the source,
+        key and endpoint, and the fleet stops on the ground (exit 1)."""
+        why = self._target_problem()
+        if why is None:
+            self._no_target_since = None
+            return True
+        now = time.monotonic()
+        if self._no_target_since is None:
+            self._no_target_since = now
+            log.warning("waiting for the target: %s", why)
+        if self.no_target is None and now - self._no_target_since > self.ctx.deadline(TARGET_WAIT_S):
+            self.no_target = why
+            self._event("no_target", -1, {"reason": why})
+            say(f"swarmgcs: {why}: not arming, every vehicle stays on the ground")
+            self.ctx.stop.set()
+            self.ctx.capture_over.set()
+        return False
 
     def _spot_clear(self, v: VehicleMission) -> bool:
         """The target cannot come within the distancing ellipsoid of this vehicle's spot before it
@@ -671,7 +722,7 @@ class Supervisor:
             frozen = self.ctx.capture_over.is_set()  # the run is judged on the capture phase only
             # one truth sample for both judges (the Zenoh callbacks replace it from their own thread)
             snap = None
-            if self.truth is not None and (tt := self.truth.target.value) is not None:
+            if self.truth is not None and (tt := self._truth_target()) is not None:
                 snap = (tt, [box.value for box in self.truth.vehicles])
             if tgt is not None and capturing and not frozen:
                 ids, pos = [], []
@@ -880,7 +931,7 @@ class Supervisor:
         if fl is None:
             return
         if self.truth is not None:
-            tv = self.truth.target.value
+            tv = self._truth_target()
             if tv is not None:
                 fl.write("/target/truth", t, {"pos_enu_m": list(tv.pos_enu_m), "vel_enu_m_s": list(tv.vel_enu_m_s)})
             for i, box in enumerate(self.truth.vehicles):
@@ -966,7 +1017,7 @@ class Supervisor:
         from rich.table import Table
 
         t = Table(title=f"swarmgcs — {self.mission.name}  t = {self.sim_now():.1f} s", expand=False)
-        for col in ("vehicle", "state", "mode", "armed", "link age s", "s = zᵀPz", "dist to target m"):
+        for col in ("vehicle", "state", "mode", "armed", "link age s", "home E,N m", "s = zᵀPz", "dist to target m"):
             t.add_column(col)
         tgt = self.target_now()
         for v in self.vehicles:
@@ -980,7 +1031,8 @@ class Supervisor:
                 z = m[0][: self.d] - tgt[0][: self.d]
                 s_txt = f"{float(ellipsoidal_distance(z, self.params.P)):.3f}"
                 dist_txt = f"{float(np.linalg.norm(m[0] - tgt[0])):.1f}"
-            t.add_row(v.name, str(v.phase), mode, armed, age, s_txt, dist_txt)
+            home = "-" if v.frame is None else f"{v.frame.t_enu_m[0]:.1f}, {v.frame.t_enu_m[1]:.1f}"
+            t.add_row(v.name, str(v.phase), mode, armed, age, home, s_txt, dist_txt)
         judge = self.mon_truth if self.mon_truth.last_s else self.mon_est
         c2 = self.params.c**2
         inside = sum(1 for s in judge.last_s.values() if 1.0 < s <= c2)
@@ -1022,6 +1074,9 @@ class Supervisor:
             },
             "telemetry_estimate": self.mon_est.summary(),
             "target_stale_ticks": self.stats.target_stale_ticks,
+            "target_source": self.target_kind,
+            "no_target": self.no_target,
+            "target": getattr(self.target_src, "summary", lambda: None)(),
             "estimation": self.sensed.summary()
             if self.sensed is not None
             else {"source": "truth", "errors": self.mission.estimation.errors},
@@ -1158,6 +1213,9 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
     with bus:
         sup.truth = TruthCache(bus, prefix, sup.n)
         async with contextlib.AsyncExitStack() as stack:
+            sup.target_src = await _target_source(sup, bus, prefix, zc, stack)
+            if not sup.opts.json_out:
+                say(f"swarmgcs: {sup.target_src.describe()}")
             conns: dict[str, MavlinkConnection] = {}
             # untrusted input (swarmgcs/mavlink/plausibility.py): only the mission's sysids become
             # vehicles; telemetry the airframe cannot produce is dropped, counted, one event per episode
@@ -1201,6 +1259,9 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
                         op = tg.create_task(sup.guard("fleet.operator", sup.operator_loop(sup.telemetry)),
                                             name="fleet.operator")
                     cap = tg.create_task(sup.guard("fleet.capture", sup.capture_loop()), name="fleet.capture")
+                    tsrc = tg.create_task(sup.guard("fleet.target", sup.target_src.run()), name="fleet.target")
+                    ready = tg.create_task(sup.guard("fleet.readiness", readiness_loop(sup, urls)),
+                                           name="fleet.readiness")
                     mon = tg.create_task(sup.guard("fleet.monitor", sup.monitor_loop()), name="fleet.monitor")
                     ui = tg.create_task(sup.guard("fleet.ui", sup.ui_loop(live)), name="fleet.ui")
                     view = None
@@ -1218,12 +1279,26 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
                     # every mission has ended (landed, held, lost or failed): stop the fleet loops
                     sup.missions_done.set()
                     sup.ctx.capture_over.set()
-                    for t in (cap, mon, op, simw, view):
+                    for t in (cap, mon, op, simw, view, tsrc, ready):
                         if t is not None:
                             t.cancel()
                     await ui
             finally:  # also when a task group failed: the simulator is never stopped under a vehicle
                 await asyncio.shield(sup.land_before_stopping_simulator())
+
+
+async def _target_source(sup: Supervisor, bus: ZenohBus, prefix: str, zc: list[str],
+                         stack: contextlib.AsyncExitStack) -> TargetSource:
+    """The mission's target source (swarmgcs/target_source.py), opened on ``stack``."""
+    kind = sup.target_kind
+    if kind == "mission":
+        return MissionTarget(sup.mission, sup.sim_now, lambda: sup.capture_started, bus, prefix)
+    if kind == "mavlink":
+        from swarmgcs.target_mavlink import MavlinkTarget
+
+        return await stack.enter_async_context(MavlinkTarget(sup.mission, speed=sup.speed, on_event=sup._event))
+    assert sup.truth is not None
+    return ZenohTarget(sup.mission, sup.truth, sup.speed, zc)
 
 
 async def _main(mission: Mission, opts: RunOptions) -> tuple[int, dict[str, Any]]:
@@ -1387,6 +1462,10 @@ def _exit_at_once(sup: Supervisor, now: float) -> bool:
         return False
     return any(v.phase is Phase.END or v.phase in TERMINAL for v in sup.vehicles) or not sup.vehicles
 
+
+TARGET_WAIT_S = 10.0
+"""Sim seconds the take-off gate waits for a target once a vehicle is ready, before the fleet is
+refused (preflight, docs/targets.md)."""
 
 # PX4 defaults the take-off gate and the egress clearance are sized with (docs/capture.md)
 TAKEOFF_SPEED_M_S = 1.5  # MPC_TKO_SPEED
