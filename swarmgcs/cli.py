@@ -76,6 +76,15 @@ def cmd_check(args: argparse.Namespace) -> int:
     print(f"{mission.name}: OK ({args.mission})")
     print(f"  dimension d              {cap.dim}, {n} vehicles")
     print(f"  target source            {target_source}" + ("" if mission.target.source != "auto" else " (auto)"))
+    if mission.fleet.positions_enu_m is not None:
+        import numpy as np
+
+        from swarmgcs.preflight import MIN_HOME_SPACING_M, close_homes
+
+        homes = {f"uav{i}": np.asarray(p, dtype=float) for i, p in enumerate(mission.fleet.positions_enu_m)}
+        for a, b, d in close_homes(homes):
+            print(f"  warning: {a} and {b} take off {d:.1f} m apart "
+                  f"(< {MIN_HOME_SPACING_M:g} m, fleet.positions_enu_m)")
     print(f"  distancing semi-axes     {', '.join(f'{a:.3f}' for a in axes)} m   (s = zᵀPz = 1)")
     print(f"  balance ellipsoid        s* = 1 + 1/α = {s_star:.4f}")
     print(f"  containment              c = {cap.c:g}  (s ≤ c² = {cap.c**2:.4f})")
