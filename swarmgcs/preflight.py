@@ -115,7 +115,7 @@ def close_homes(homes: dict[str, np.ndarray], min_m: float = MIN_HOME_SPACING_M)
 def _home_enu(v: VehicleMission) -> np.ndarray | None:
     """The vehicle's position on the ground in the mission frame (its mapped home)."""
     m = v.measured_enu(max_age_s=math.inf)
-    return None if m is None else np.asarray(m[0], dtype=float)
+    return None if m is None else np.round(np.asarray(m[0], dtype=float), 2) + 0.0  # no "-0.0"
 
 
 async def readiness_loop(sup: Supervisor, urls: list[str], period_s: float = 1.0) -> None:
