@@ -1370,7 +1370,11 @@ async def _fly_and_judge(sup: Supervisor, mission: Mission, opts: RunOptions) ->
     async with _signals(sup):
         try:
             if mission.sitl is not None and not sup.agent:  # an agent never starts a simulator
-                async with SitlProcess(opts.mission_path, run_dir / "sitl.log", zenoh=mission.zenoh) as sitl:
+                t = mission.target  # a MAVLink target: the simulator flies it too (docs/targets.md)
+                extra = (["--target-vehicle", str(t.sysid)] if t.source == "mavlink" and t.message == "position"
+                         and t.sysid is not None and t.sysid > mission.fleet.count else [])
+                async with SitlProcess(opts.mission_path, run_dir / "sitl.log", zenoh=mission.zenoh,
+                                       extra_args=extra) as sitl:
                     sup.sitl = sitl
                     if not opts.json_out:
                         say(f"swarmgcs: simulator up ({sitl.ready_line})")
