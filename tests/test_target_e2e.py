@@ -133,3 +133,47 @@ def test_no_target_and_a_vehicle_without_gps_stay_on_the_ground(tmp_path: Path) 
     assert never and "no EKF origin" in never[0] and "SYS_STATUS" in never[0], err[-3000:]
     assert truth and not any(t.armed or not t.on_ground for t in truth)  # nobody left the ground
     assert res.summary["no_target"] is not None and res.summary["captured"] is False
+
+
+def test_stub_target_vehicle_flies_the_missions_path(tmp_path: Path) -> None:
+    """``sitl-stub --target-vehicle 200``: what the ground station's MAVLink source hears is the
+    stub's own target truth on Zenoh (same path, same clock), within a few centimetres."""
+    import asyncio
+
+    import numpy as np
+
+    from swarmgcs.config import load_mission
+    from swarmgcs.target_mavlink import MavlinkTarget
+
+    off = 290
+    if not wait_ports_free([*stub_ports(off, 1), 14560 + off], 30.0):
+        pytest.skip("the stub's ports are taken on this machine")
+    stub_mission = write_mission(tmp_path / "stub.toml", bundled("px4_sitl"), zenoh={"connect": []},
+                                 fleet={"count": 1, "positions_enu_m": HOMES[:1]}, vehicles=[
+                                     {"url": f"udpin://127.0.0.1:{14540 + off}", "sysid": 1}])
+    gcs = write_mission(tmp_path / "gcs.toml", bundled("px4_sitl"), zenoh={"connect": []},
+                        fleet={"count": 1, "positions_enu_m": HOMES[:1]},
+                        vehicles=[{"url": f"udpin://127.0.0.1:{14540 + off}", "sysid": 1}],
+                        target={"source": "mavlink", "url": f"udpin://127.0.0.1:{14560 + off}", "sysid": 200})
+    mission = load_mission(gcs)
+
+    async def hear(rec: TruthRecorder) -> tuple[np.ndarray, np.ndarray]:
+        async with MavlinkTarget(mission) as src:
+            task = asyncio.create_task(src.run())
+            try:
+                for _ in range(250):  # up to 5 s for 3 s of samples (polling the counters, bounded)
+                    if src.accepted["GLOBAL_POSITION_INT"] >= 60:
+                        break
+                    await asyncio.sleep(0.02)
+                est = src.now()
+                truth = rec.target[-1]
+            finally:
+                task.cancel()
+        assert est is not None and not src.rejected, src.summary()
+        return est[0], np.asarray(truth.pos_enu_m)
+
+    with (external_stub(stub_mission, off, "--target-vehicle", "200") as stub,
+          TruthRecorder(prefix=stub.prefix, connect=stub.zenoh_endpoint) as rec):
+        heard, truth = asyncio.run(hear(rec))
+    # 1.5 m/s target, truth and MAVLink sampled up to ~0.1 s apart
+    assert float(np.linalg.norm(heard - truth)) < 0.5, (heard, truth)
