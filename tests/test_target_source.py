@@ -301,3 +301,55 @@ def test_stub_ready_delay_per_vehicle() -> None:
     for bad in (["5:3"], ["x"], ["-1"], ["inf"]):
         with pytest.raises(_ArgError):
             parse_ready_delays(bad, 3)
+
+
+class _State:
+    """The VehicleState fields vehicle_problem reads."""
+
+    def __init__(self, **kw: Any) -> None:
+        from types import SimpleNamespace
+
+        self.heartbeat = SimpleNamespace() if kw.get("heartbeat", True) else None
+        self.heartbeat_age_s = 0.2
+        self.local_position = kw.get("local_position")
+        self.gps_origin = kw.get("gps_origin")
+        self.home = None
+        self.gps = kw.get("gps")
+        self.sys_status = kw.get("sys_status")
+        self.is_armable = kw.get("armable", False)
+        self.has_3d_fix = self.gps is not None and self.gps.fix_type >= 3
+        self.last_statustext = kw.get("text")
+        self.t_s = 10.0
+
+    def link_ok(self, max_age_s: float) -> bool:
+        return self.heartbeat is not None
+
+
+def test_vehicle_problem_says_what_is_missing() -> None:
+    from types import SimpleNamespace
+
+    from swarmgcs.mission import Phase
+    from swarmgcs.preflight import vehicle_problem
+
+    def vehicle(state: _State | None, phase: Phase = Phase.PREFLIGHT) -> Any:
+        link = None if state is None else SimpleNamespace(state=state)
+        other = SimpleNamespace(state=SimpleNamespace(heartbeat=object()))
+        return SimpleNamespace(phase=phase, link=link, sysid=2, name="uav1",
+                               conn=SimpleNamespace(vehicles={5: other}))
+
+    url = "udpin://0.0.0.0:14541"
+    assert vehicle_problem(vehicle(None, Phase.WAIT_LINK), url, 3.0) == \
+        "no heartbeat from sysid 2 on udpin://0.0.0.0:14541 (heard sysid 5 there)"
+    ss = SimpleNamespace(sensors_present=0x300400F, sensors_enabled=0x301400F, sensors_health=0x320883F)
+    gps = SimpleNamespace(fix_type=1)
+    txt = SimpleNamespace(text="Preflight Fail: No valid data from Accel", rx_t_s=9.0)
+    why = vehicle_problem(vehicle(_State(local_position=object(), gps=gps, sys_status=ss, text=txt)), url, 3.0)
+    assert why == ("heartbeat but no position: no EKF origin (GPS_GLOBAL_ORIGIN / HOME_POSITION), no 3D GPS fix "
+                   "(fix_type 1); SYS_STATUS: unhealthy position control, RC receiver; pre-arm checks failing; "
+                   "PX4 says 'Preflight Fail: No valid data from Accel'")
+    ready = _State(local_position=object(), gps_origin=object(), gps=SimpleNamespace(fix_type=3), sys_status=ss)
+    assert vehicle_problem(vehicle(ready), url, 3.0) == (
+        "not armable: SYS_STATUS: unhealthy position control, RC receiver; pre-arm checks failing")
+    ready.is_armable = True
+    assert vehicle_problem(vehicle(ready), url, 3.0) is None
+    assert vehicle_problem(vehicle(ready, Phase.CAPTURE), url, 3.0) is None
