@@ -115,7 +115,7 @@ def close_homes(homes: dict[str, np.ndarray], min_m: float = MIN_HOME_SPACING_M)
 def _home_enu(v: VehicleMission) -> np.ndarray | None:
     """The vehicle's position on the ground in the mission frame (its mapped home)."""
     m = v.measured_enu(max_age_s=math.inf)
-    return None if m is None else np.round(np.asarray(m[0], dtype=float), 2) + 0.0  # no "-0.0"
+    return None if m is None else np.round(np.asarray(m[0], dtype=float), 1) + 0.0  # as printed, no "-0.0"
 
 
 async def readiness_loop(sup: Supervisor, urls: list[str], period_s: float = 1.0) -> None:
@@ -124,8 +124,8 @@ async def readiness_loop(sup: Supervisor, urls: list[str], period_s: float = 1.0
     from swarmgcs.mission import Phase
 
     quiet = sup.opts.json_out
-    shown: dict[int, str] = {}
-    since: dict[int, tuple[str, float]] = {}
+    shown: dict[int, tuple[str, float]] = {}  # the last line printed per vehicle, and when
+    since: dict[int, float] = {}  # since when each vehicle has not been ready
     homes_said = False
     timeout = sup.ctx.link_timeout_wall_s()
     while True:
@@ -137,12 +137,11 @@ async def readiness_loop(sup: Supervisor, urls: list[str], period_s: float = 1.0
                 since.pop(v.index, None)
                 continue
             waiting += 1
-            first = since.get(v.index)
-            if first is None or first[0] != why:
-                since[v.index] = (why, now)
-                first = since[v.index]
-            if now - first[1] >= REPORT_AFTER_S and shown.get(v.index) != why:
-                shown[v.index] = why
+            first = since.setdefault(v.index, now)
+            last = shown.get(v.index)
+            # once it has lasted REPORT_AFTER_S, then when it changes, at most every REPORT_AFTER_S
+            if now - first >= REPORT_AFTER_S and (last is None or (last[0] != why and now - last[1] >= REPORT_AFTER_S)):
+                shown[v.index] = (why, now)
                 sup._event("vehicle_not_ready", v.index, {"reason": why})
                 if not quiet:
                     say(f"swarmgcs: {v.name} waiting: {why}")

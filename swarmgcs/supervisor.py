@@ -723,7 +723,9 @@ class Supervisor:
             # one truth sample for both judges (the Zenoh callbacks replace it from their own thread)
             snap = None
             if self.truth is not None and (tt := self._truth_target()) is not None:
-                snap = (tt, [box.value for box in self.truth.vehicles])
+                vts = [box.value for box in self.truth.vehicles]
+                if any(vt is not None for vt in vts):  # truth needs the vehicles' too (a tracker alone is not)
+                    snap = (tt, vts)
             if tgt is not None and capturing and not frozen:
                 ids, pos = [], []
                 for v in capturing:
