@@ -404,8 +404,8 @@ def main(argv: list[str] | None = None) -> None:
             by_reason.update(v["rejected"])
     refused = sum(v["setpoints_refused"] for v in (rej.get("vehicles") or {}).values() if v)
     conn_totals: Counter[str] = Counter()
-    for c in (rej.get("connections") or {}).values():
-        conn_totals.update(c)
+    for c in (rej.get("connections") or {}).values():  # counters, and the signing ones by reason (dicts)
+        conn_totals.update({k: n for k, n in c.items() if isinstance(n, int)})
     crashes = int(code not in (0, 1)) + tracebacks + conn_totals.get("handler_errors", 0)
     unsafe = checks.get("implausible_telemetry_used", 1) + checks.get("non_finite_setpoints", 1) + refused
     # per message type: the reason of a live-valued sample can shift (a genuine sample that overtakes
