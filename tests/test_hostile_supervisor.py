@@ -320,6 +320,18 @@ def _all_capture(n: int) -> str:
     return r"^\[\s*[\d.]+ s\] " + " ".join(rf"uav{i}:CAPTURE" for i in range(n)) + r"\s*$"
 
 
+def _every_vehicle_reattached_and_done(r: Any) -> tuple[dict[str, Any], list[dict[str, Any]], str]:
+    """The run's summary, its events other than phase changes and a context line for assertions,
+    after checking that every vehicle was re-attached and ended DONE."""
+    s = r.summary
+    events = [e for e in s["events"] if e["kind"] != "phase"]
+    ctx = f"exit {r.code}; {s['vehicles']}; stderr {r.stderr[-8:]}; events {events}"
+    for i in range(N):
+        v = s["vehicles"][f"uav{i}"]
+        assert v["final_phase"] == "DONE" and v["reattached"] is True, ctx
+    return s, events, ctx
+
+
 def _stall_mid_capture(ch: Any) -> None:
     """Once every vehicle is in capture, stop the simulator (SIGSTOP) until the ground station's own
     progress line says a vehicle is LOST, then let it go on (SIGCONT)."""
@@ -340,12 +352,8 @@ def test_simulator_stalled_3_s_vehicles_reattach_and_land(tmp_path: Path) -> Non
         _stall_mid_capture(ch)
         r = finish_run(ch, tmp_path, 120.0)
         assert rec.wait_for(_landed_disarmed, 5.0), rec.latest()
-    s = r.summary
-    events = [e for e in s["events"] if e["kind"] != "phase"]
-    ctx = f"exit {r.code}; {s['vehicles']}; stderr {r.stderr[-8:]}; events {events}"
+    s, _, ctx = _every_vehicle_reattached_and_done(r)
     for i in range(N):
-        v = s["vehicles"][f"uav{i}"]
-        assert v["final_phase"] == "DONE" and v["reattached"] is True, ctx
         assert any(e["kind"] == "phase" and e["vehicle"] == i and e["to"] == "LOST" for e in s["events"]), ctx
     assert s["link_losses"] == {f"uav{i}": 1 for i in range(N)} and s["vehicles_reattached"] == N, ctx
     assert "Traceback" not in "\n".join(r.stderr), ctx
@@ -364,12 +372,8 @@ def test_simulator_stalled_3_s_vehicles_resume_capture_when_the_mission_says_so(
         assert ch.wait_line(_all_capture(N), 60.0), ch.tail()  # back in capture, all of them
         r = finish_run(ch, tmp_path, 150.0)
         assert rec.wait_for(_landed_disarmed, 5.0), rec.latest()
-    s = r.summary
-    events = [e for e in s["events"] if e["kind"] != "phase"]
-    ctx = f"exit {r.code}; {s['vehicles']}; stderr {r.stderr[-8:]}; events {events}"
+    s, events, ctx = _every_vehicle_reattached_and_done(r)
     for i in range(N):
-        v = s["vehicles"][f"uav{i}"]
-        assert v["final_phase"] == "DONE" and v["reattached"] is True, ctx
         mine = [e for e in s["events"] if e["vehicle"] == i and e["kind"] == "phase"]
         to = [e["to"] for e in mine]
         k = to.index("LOST")
