@@ -232,7 +232,7 @@ class MavClient:
         raise TimeoutError(f"{sim_s} sim s of sysid {sysid} not seen within {timeout_s} s")
 
     def collect_msgs(self, duration_s: float, mtype: str, sysid: int) -> list[mavlink2.MAVLink_message]:
-        out = []
+        out: list[mavlink2.MAVLink_message] = []
         deadline = time.monotonic() + duration_s
         while time.monotonic() < deadline:
             out.extend(m for m in self._recv(deadline) if m.get_type() == mtype and m.get_srcSystem() == sysid)

@@ -1,6 +1,7 @@
 """The REAL MAVSDK client (``mavsdk`` 4.x native) flying a 3-vehicle sitl_stub (issue 4, acceptance 1).
 
-Each vehicle has its own ``Mavsdk`` instance on udpin://0.0.0.0:14540+K+i, all three fly at once:
+Each vehicle has its own ``Mavsdk`` instance on udpin://127.0.0.1:14540+K+i, all three fly at once
+(in a process of their own, tests/isolated.py, so a MAVSDK abort cannot take the test run with it):
 health all OK and armable, arm, takeoff() (NaN altitude -> MIS_TAKEOFF_ALT = 2.5 m), offboard
 velocity NED, hold(), return_to_launch(), land(), auto-disarm. Judged on the stub's ground truth
 (Zenoh ``uav/<id>/truth``) and on what MAVSDK reports (flight mode, landed state, armed).
@@ -30,6 +31,7 @@ import pytest
 mavsdk = pytest.importorskip("mavsdk")
 zenoh = pytest.importorskip("zenoh")
 
+from isolated import run_isolated  # noqa: E402
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.action import ActionAsync  # noqa: E402
 from mavsdk.asyncio.plugins.offboard import OffboardAsync  # noqa: E402
@@ -145,7 +147,7 @@ async def _fly(i: int, port: int, truth: Truth) -> dict[str, Any]:
     error: str | None = None
     result: dict[str, Any] = {}
     async with Mavsdk(cfg) as m:
-        await m.add_any_connection(f"udpin://0.0.0.0:{port}")
+        await m.add_any_connection(f"udpin://127.0.0.1:{port}")
         try:
             result = await _fly_with(m, i, truth)
         except Exception as err:  # not BaseException: cancellation propagates
@@ -181,7 +183,7 @@ async def _mission(i: int, tel: TelemetryAsync, act: ActionAsync, off: OffboardA
                    modes: list[FlightMode], landed: list[LandedState], armed: list[bool]) -> None:
     async with asyncio.timeout(30):
         health_gen = tel.subscribe_health()
-        async with contextlib.aclosing(health_gen):  # type: ignore[type-var]
+        async with contextlib.aclosing(health_gen):
             async for h in health_gen:
                 if (h.is_gyrometer_calibration_ok and h.is_accelerometer_calibration_ok
                         and h.is_magnetometer_calibration_ok and h.is_local_position_ok
@@ -189,7 +191,7 @@ async def _mission(i: int, tel: TelemetryAsync, act: ActionAsync, off: OffboardA
                     break
     async with asyncio.timeout(10):
         all_ok_gen = tel.subscribe_health_all_ok()
-        async with contextlib.aclosing(all_ok_gen):  # type: ignore[type-var]
+        async with contextlib.aclosing(all_ok_gen):
             async for ok in all_ok_gen:
                 if ok:
                     break
@@ -237,6 +239,31 @@ async def _mission(i: int, tel: TelemetryAsync, act: ActionAsync, off: OffboardA
     await _until(lambda: modes[-1] == FlightMode.HOLD, 5, f"v{i} HOLD after disarm")
 
 
+def _client(ports: list[int], ep: str) -> tuple[list[dict[str, Any]], int]:
+    """The MAVSDK side of the test, run in its own process (tests/isolated.py): one Mavsdk per vehicle."""
+    truth = Truth()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"peer"')
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([ep]))
+    session = zenoh.open(conf)
+    sub = session.declare_subscriber(f"{PREFIX}/uav/*/truth", truth.on_sample)
+    try:
+        deadline = time.monotonic() + 10
+        while len(truth.latest) < len(ports) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert len(truth.latest) == len(ports), "no ground truth on Zenoh"
+
+        async def all_fly() -> list[dict[str, Any]]:
+            return list(await asyncio.gather(*(_fly(i, port, truth) for i, port in enumerate(ports))))
+
+        results = _run_bounded(all_fly(), 120)
+    finally:
+        sub.undeclare()
+        session.close()
+    return results, truth.bad
+
+
 def test_mavsdk_three_vehicles_full_flight() -> None:
     k = free_port_offset(N)
     zport = _free_tcp_port()
@@ -244,28 +271,9 @@ def test_mavsdk_three_vehicles_full_flight() -> None:
     args = ["--vehicles", str(N), "--airframe", "f450", "--speed", str(SPEED), "--zenoh-listen", ep,
             "--zenoh-prefix", PREFIX]
     with run_stub(args, n_vehicles=N, port_offset=k) as sp:
-        truth = Truth()
-        conf = zenoh.Config()
-        conf.insert_json5("mode", '"peer"')
-        conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("connect/endpoints", json.dumps([ep]))
-        session = zenoh.open(conf)
-        sub = session.declare_subscriber(f"{PREFIX}/uav/*/truth", truth.on_sample)
-        try:
-            deadline = time.monotonic() + 10
-            while len(truth.latest) < N and time.monotonic() < deadline:
-                time.sleep(0.05)
-            assert len(truth.latest) == N, "no ground truth on Zenoh"
-
-            async def all_fly() -> list[dict[str, Any]]:
-                return list(await asyncio.gather(*(_fly(i, sp.onboard_port(i), truth) for i in range(N))))
-
-            results = _run_bounded(all_fly(), 120)
-        finally:
-            sub.undeclare()
-            session.close()
+        results, bad = run_isolated(_client, [sp.onboard_port(i) for i in range(N)], ep, timeout_s=180)
         assert sp.alive()
-        assert truth.bad == 0
+        assert bad == 0
     for i, r in enumerate(results):
         modes = [mm for mm in r["modes"] if mm != FlightMode.UNKNOWN]
         expected = [FlightMode.HOLD, FlightMode.TAKEOFF, FlightMode.HOLD, FlightMode.OFFBOARD, FlightMode.HOLD,

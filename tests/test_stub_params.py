@@ -15,9 +15,9 @@ import contextlib
 import gc
 import math
 import struct
-from typing import Any
 
 import pytest
+from isolated import run_isolated
 from pymavlink.dialects.v20 import common as mavlink2
 from stub_util import (
     MODE_OFFBOARD,
@@ -91,39 +91,45 @@ from mavsdk.asyncio import ComponentType, Configuration, Mavsdk  # noqa: E402
 from mavsdk.asyncio.plugins.param import ParamAsync  # noqa: E402
 
 
-async def _all_params(port: int) -> Any:
+async def _all_params(port: int) -> tuple[dict[str, int], dict[str, float]]:
     cfg = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
     error: str | None = None
-    out: Any = None
+    ints: dict[str, int] = {}
+    floats: dict[str, float] = {}
     async with Mavsdk(cfg) as m:
-        await m.add_any_connection(f"udpin://0.0.0.0:{port}")
+        await m.add_any_connection(f"udpin://127.0.0.1:{port}")
         try:
             system = await m.first_autopilot(timeout_s=20)
             assert system is not None, "no autopilot"
-            out = await ParamAsync(system).get_all_params()
+            allp = await ParamAsync(system).get_all_params()
+            ints = {p.name: int(p.value) for p in allp.int_params}
+            floats = {p.name: float(p.value) for p in allp.float_params}
         except Exception as err:  # MAVSDK objects must not outlive the Mavsdk instance (see test_stub_mavsdk)
             error = f"{type(err).__name__}: {err}"
         gc.collect()
     if error is not None:
         raise AssertionError(error)
-    return out
+    return ints, floats
+
+
+def _client(port: int) -> tuple[dict[str, int], dict[str, float]]:
+    """MAVSDK's get_all_params, run in its own process (tests/isolated.py)."""
+    loop = asyncio.new_event_loop()
+    try:
+        return loop.run_until_complete(asyncio.wait_for(_all_params(port), 60))
+    finally:
+        with contextlib.suppress(Exception):
+            loop.run_until_complete(loop.shutdown_asyncgens())
+        loop.close()
 
 
 @pytest.mark.network
 def test_mavsdk_get_all_params_returns_the_full_set() -> None:
     k = free_port_offset(1)
     with run_stub(["--vehicles", "1", "--speed", "2", "--no-gcs-link"], n_vehicles=1, port_offset=k) as sp:
-        loop = asyncio.new_event_loop()
-        try:
-            allp = loop.run_until_complete(asyncio.wait_for(_all_params(sp.onboard_port(0)), 60))
-        finally:
-            with contextlib.suppress(Exception):
-                loop.run_until_complete(loop.shutdown_asyncgens())
-            loop.close()
+        ints, floats = run_isolated(_client, sp.onboard_port(0), timeout_s=90)
         assert sp.alive()
     specs, _ = param_table()
-    ints = {p.name: p.value for p in allp.int_params}
-    floats = {p.name: p.value for p in allp.float_params}
     assert len(ints) + len(floats) == len(specs)
     assert set(ints) == {s.name for s in specs if s.type is ParamType.INT32}
     for name, ptype, default in NAMED:
