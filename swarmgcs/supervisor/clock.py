@@ -1,0 +1,38 @@
+"""The mission clock: mission time in sim seconds, and the speed factor between sim and wall time.
+
+It follows the simulator's own clock (Zenoh ``clock``) once one is published (:meth:`MissionClock.follow`),
+else wall time × the declared speed. Every part of the supervisor reads time from it
+(``Supervisor.sim_now``); the wall-clock deadlines of the vehicle missions are scaled by the same
+speed (``swarmgcs.mission.MissionContext``)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from swarmgcs.sensing import SimClock
+
+
+class MissionClock:
+    """Sim time of one run: from the simulator's clock when it is fresh, else from the wall clock."""
+
+    def __init__(self, speed: float) -> None:
+        self.speed = speed
+        self.t0 = time.monotonic()  # wall time of the start of the run
+        self._sim: SimClock | None = None
+
+    def follow(self, box: Any) -> None:
+        """Follow the simulator's clock sample (a ``swarmgcs.bus`` box), or none (None)."""
+        self._sim = SimClock(box) if box is not None else None
+
+    def now(self) -> float:
+        """Mission time in sim seconds: the simulator's own clock (Zenoh ``clock``) when it publishes
+        one, extrapolated from the newest sample by at most 0.5 s (:class:`SimClock`); else wall
+        time × the declared speed. (A simulator that cannot keep up with its speed factor, or stalls,
+        must not make the ground station's clock run ahead.)"""
+        clock = self._sim
+        if clock is not None:
+            now = clock.now()
+            if now is not None and clock.box.age_s() < 1.0:
+                return now
+        return (time.monotonic() - self.t0) * self.speed
