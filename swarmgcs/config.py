@@ -21,20 +21,30 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import (
-    AfterValidator,
-    BaseModel,
-    ConfigDict,
-    Field,
-    ValidationError,
-    ValidationInfo,
-    field_validator,
-    model_validator,
-)
+from pydantic import Field, ValidationError, ValidationInfo, field_validator, model_validator
 
 from swarmgcs.config_checks import check_flight, check_initial_positions, semantic_errors, takeoff_gate_error
+from swarmgcs.config_links import AllowedSenders, Mqtt, MqttTls, Security, Zenoh, ZenohTls
+from swarmgcs.config_types import (
+    AirframeStr,
+    ConfigError,
+    Coord,
+    Dist,
+    DistNN,
+    Dur,
+    DurNN,
+    Fin,
+    Gain,
+    GainNN,
+    NameStr,
+    PosVec3,
+    VelVec3,
+    Window,
+)
+from swarmgcs.config_types import StrictModel as _Strict
 
 __all__ = [
+    "AllowedSenders",
     "Capture",
     "ConfigError",
     "Control",
@@ -67,77 +77,10 @@ __all__ = [
     "vehicle_urls",
 ]
 
-PosF = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-NonNegF = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-Fin = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = Annotated[list[Fin], Field(min_length=3, max_length=3)]
-
-
-# Bounds that keep every number physical (distances within 10 km of the origin, durations within
-# ~28 h, gains within 1e4): a value outside is refused at load, never flown.
-Dist = Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]  # m, > 0
-DistNN = Annotated[float, Field(ge=0.0, le=1e4, allow_inf_nan=False)]  # m, >= 0
-Coord = Annotated[float, Field(ge=-1e4, le=1e4, allow_inf_nan=False)]  # m, mission ENU
-Dur = Annotated[float, Field(gt=0.0, le=1e5, allow_inf_nan=False)]  # s, > 0
-DurNN = Annotated[float, Field(ge=0.0, le=1e5, allow_inf_nan=False)]  # s, >= 0
-Gain = Annotated[float, Field(gt=0.0, le=1e4, allow_inf_nan=False)]
-GainNN = Annotated[float, Field(ge=0.0, le=1e4, allow_inf_nan=False)]
-Speed = Annotated[float, Field(ge=-100.0, le=100.0, allow_inf_nan=False)]  # m/s, a component
-PosVec3 = Annotated[list[Coord], Field(min_length=3, max_length=3)]
-VelVec3 = Annotated[list[Speed], Field(min_length=3, max_length=3)]
-Window = Annotated[list[DurNN], Field(min_length=2, max_length=2)]
-# A name in a key expression, topic or file name: no wildcards (Zenoh * $ ?, MQTT + #), no separators,
-# short enough for a run-folder name ("<time>-<name>") on every file system.
-_NAME_RE = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,63}")
-# A key/topic prefix: such names joined by '/'.
-_PREFIX_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*(/[A-Za-z0-9_-][A-Za-z0-9_.-]*)*")
-_ENDPOINT_RE = re.compile(r"(tcp|udp|tls|quic|ws)/[^\s]+:\d{1,5}")
-
-
-def _name(v: str) -> str:
-    if not _NAME_RE.fullmatch(v):
-        raise ValueError(
-            "must be 1-64 letters, digits, '_', '.' or '-', starting with a letter or digit "
-            "(it names key expressions, topics and the run folder: no wildcards, no '/')"
-        )
-    return v
-
-
-def _prefix(v: str) -> str:
-    if len(v) > 100 or not _PREFIX_RE.fullmatch(v):
-        raise ValueError(
-            "must be names of letters, digits, '_', '.' or '-' joined by single '/' (at most 100 characters; "
-            "no wildcards * $ ? # +, no empty, leading or trailing '/')"
-        )
-    return v
-
-
-def _endpoint(v: str) -> str:
-    if len(v) > 300 or not _ENDPOINT_RE.fullmatch(v):
-        raise ValueError("expected an endpoint like tcp/127.0.0.1:7447")
-    return v
-
-
-NameStr = Annotated[str, AfterValidator(_name)]
-PrefixStr = Annotated[str, AfterValidator(_prefix)]
-EndpointStr = Annotated[str, AfterValidator(_endpoint)]
-# An airframe: a bundled name or a path to a TOML file.
-AirframeStr = Annotated[str, Field(min_length=1, max_length=1000, pattern=r"^[^\x00-\x1f]+$")]
 MAX_MISSION_BYTES = 1 << 20  # a mission file is a few kB; anything above 1 MiB is refused unread
 MAX_VEHICLES = 1000  # what sitl_stub flies (sitl-stub --vehicles 1..1000)
 SEMI_AXIS_MIN_M, SEMI_AXIS_MAX_M = 0.1, 1e4  # distancing ellipsoid
 _MAX_ERROR_LINES = 10
-
-
-class ConfigError(Exception):
-    """A mission file is missing, unreadable, not TOML, or fails validation.
-
-    ``str(err)`` is the one message shown to the user (no traceback).
-    """
-
-
-class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", strict=True, frozen=True)
 
 
 class Origin(_Strict):
@@ -424,150 +367,6 @@ class Vehicle(_Strict):
             raise ValueError(f"port {port} out of range 1..65535")
         return v
 
-
-def _file(v: str, info: ValidationInfo) -> str:
-    """A file that exists, relative to the mission file's folder (made absolute here, so the
-    simulator child that loads the same file finds the same one)."""
-    base = (info.context or {}).get("base_dir")
-    p = Path(v).expanduser()
-    if not p.is_absolute() and base is not None:
-        p = Path(base) / p
-    if not p.is_file():
-        raise ValueError(f"no such file: {str(p)[:200]}")
-    return str(p.resolve())
-
-
-FileStr = Annotated[str, Field(min_length=1, max_length=1000, pattern=r"^[^\x00-\x1f]+$"), AfterValidator(_file)]
-# who published a sample (schema ``sender``): a name, no wildcard
-SenderStr = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.:@-]+$")]
-SenderList = Annotated[list[SenderStr], Field(min_length=1, max_length=1000)]
-
-
-class ZenohTls(_Strict):
-    """Mutual TLS on every Zenoh link (``tls/...`` endpoints): PEM files (docs/security.md)."""
-
-    root_ca: FileStr  # the CA that signed every peer's certificate
-    cert: FileStr  # this node's certificate (presented when listening and when connecting)
-    key: FileStr  # its private key
-    verify_name: bool = True  # the peer certificate must name the host connected to (SAN)
-
-
-class AllowedSenders(_Strict):
-    """Which ``sender`` may publish each key (anything else is rejected and counted).
-
-    ``agent_state`` absent: ``uav/<id>/state`` only from ``agent-<ids>`` whose ids include id
-    (what ``swarmgcs agent`` sends)."""
-
-    target_truth: SenderList = Field(default_factory=lambda: ["sitl_stub"])
-    vehicle_truth: SenderList = Field(default_factory=lambda: ["sitl_stub"])
-    clock: SenderList = Field(default_factory=lambda: ["sitl_stub"])
-    agent_state: SenderList | None = None
-
-
-class Zenoh(_Strict):
-    """Zenoh session (default: loopback peer, multicast scouting off).
-
-    ``tls``: mutual TLS (every endpoint ``tls/...``, plain links refused); ``user`` with
-    ``password`` or ``password_file``: Zenoh's user/password authentication of the links this
-    node opens; ``users_file`` (``user:password`` lines): who may open a link to this node's
-    listeners. Both are Zenoh's own transport features (swarmgcs/bus.py ``zenoh_config``)."""
-
-    prefix: PrefixStr = "swarm"  # key expressions are <prefix>/<mission name>/...: no wildcards
-    mode: Literal["peer", "client"] = "peer"
-    listen: Annotated[list[EndpointStr], Field(max_length=64)] = Field(default_factory=list)
-    connect: Annotated[list[EndpointStr], Field(max_length=64)] = Field(default_factory=list)
-    multicast_scouting: bool = False
-    tls: ZenohTls | None = None
-    user: Annotated[str, Field(min_length=1, max_length=128, pattern=r"^[^:\s]+$")] | None = None
-    password: Annotated[str, Field(min_length=1, max_length=1000, pattern=r"^\S+$")] | None = None
-    password_file: FileStr | None = None  # its first line is the password
-    users_file: FileStr | None = None
-    allowed_senders: AllowedSenders = Field(default_factory=AllowedSenders)
-
-    @model_validator(mode="after")
-    def _check_auth(self) -> Zenoh:
-        if self.password is not None and self.password_file is not None:
-            raise ValueError("give password or password_file, not both")
-        if (self.password is not None or self.password_file is not None) and self.user is None:
-            raise ValueError("password needs user")
-        if self.user is not None and self.password is None and self.password_file is None:
-            raise ValueError("user needs password or password_file")
-        if self.tls is not None:
-            for key in ("listen", "connect"):
-                for k, ep in enumerate(getattr(self, key)):
-                    if not ep.startswith("tls/"):
-                        raise ValueError(f"{key}[{k}] = {ep!r}: with tls set every endpoint must be tls/HOST:PORT")
-        if self.password_file is not None and not self.password_text():
-            raise ValueError("password_file: its first line (the password) is empty")
-        if self.multicast_scouting and (self.tls is not None or self.user is not None):
-            raise ValueError("multicast_scouting must be off on an authenticated bus (scouting is unauthenticated)")
-        return self
-
-    @property
-    def authenticated(self) -> bool:
-        return self.tls is not None or self.user is not None or self.users_file is not None
-
-    def password_text(self) -> str | None:
-        """The password (from ``password`` or the first line of ``password_file``); never logged."""
-        if self.password is not None:
-            return self.password
-        if self.password_file is None:
-            return None
-        lines = Path(self.password_file).read_text(encoding="utf-8", errors="replace").splitlines()
-        return lines[0].strip() if lines else ""
-
-
-class MqttTls(_Strict):
-    """TLS to the MQTT broker: ``ca`` verifies it (system CAs when absent); ``cert`` + ``key``:
-    this client's certificate (mutual TLS)."""
-
-    ca: FileStr | None = None
-    cert: FileStr | None = None
-    key: FileStr | None = None
-
-    @model_validator(mode="after")
-    def _pair(self) -> MqttTls:
-        if (self.cert is None) != (self.key is None):
-            raise ValueError("cert and key go together")
-        return self
-
-
-class Mqtt(_Strict):
-    """MQTT telemetry out / operator commands in."""
-
-    host: Annotated[str, Field(min_length=1, max_length=253, pattern=r"^[A-Za-z0-9_.:\[\]-]+$")] = "127.0.0.1"
-    port: Annotated[int, Field(ge=1, le=65535)] = 1883
-    username: Annotated[str, Field(max_length=1000)] | None = None
-    password: Annotated[str, Field(max_length=1000)] | None = None
-    # true: TLS, the broker verified against ca_file (or the system CAs); a table: TLS with
-    # {ca, cert, key} (cert + key: a client certificate for brokers that require one)
-    tls: bool | MqttTls = False
-    ca_file: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
-    state_rate_hz: Annotated[float, Field(gt=0.0, le=50.0)] = 5.0
-    queue_size: Annotated[int, Field(ge=1, le=100000)] = 1000
-    topic_prefix: PrefixStr = "swarmgcs"  # topics are <prefix>/<mission name>/...: no wildcards
-
-
-class Security(_Strict):
-    """Link authentication. ``mavlink_key_file``: a file of exactly 32 raw bytes (``swarmgcs keys new
-    PATH`` makes one, mode 0600), the MAVLink 2 signing key of every vehicle link without a key of
-    its own (``[[vehicles]] mavlink_key_file``); ``~`` is expanded, a relative path is relative to
-    the working directory. Every key file is checked at load (it must exist and hold 32 bytes)
-    unless ``create_key`` is true: then ``swarmgcs start`` and ``swarmgcs keys provision`` create
-    missing ones at first use. The bundled simulator signs each vehicle with its key (``[sitl]
-    signing_key_hex`` unset). Only paths are ever held here, printed or logged, never a key."""
-
-    create_key: bool = False
-    mavlink_key_file: Annotated[str, Field(min_length=1, max_length=1000)] | None = None
-
-    @field_validator("mavlink_key_file")
-    @classmethod
-    def _key_file(cls, v: str | None, info: ValidationInfo) -> str | None:
-        if v is not None and not info.data.get("create_key", False):
-            from swarmgcs.mavlink.keys import read_key_file
-
-            read_key_file(v)  # KeyFileError (a ValueError) names the path, never the key
-        return v
 
 
 class Mission(_Strict):
