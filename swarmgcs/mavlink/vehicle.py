@@ -1,6 +1,8 @@
 """One vehicle (sysid) on a :class:`~swarmgcs.mavlink.connection.MavlinkConnection`: its pinned
 address, its telemetry through the plausibility gate into a :class:`VehicleState`, waits, typed
-operations (arm, takeoff, modes, land, parameters, message rates, offboard setpoints)."""
+operations (arm, takeoff, modes, land, parameters, message rates, offboard setpoints).
+The per-message telemetry records are ``swarmgcs/mavlink/vehicle_telemetry.py``'s, the message
+mailboxes ``swarmgcs/mavlink/mailbox.py``'s."""
 
 from __future__ import annotations
 
@@ -10,8 +12,7 @@ import contextlib
 import logging
 import math
 from collections.abc import Callable, Collection, Iterator
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Final, Generic, TypeVar
+from typing import TYPE_CHECKING, Final
 
 from swarmgcs.mavlink.autopilot import MAV_AUTOPILOT_PX4, Autopilot, autopilot_for
 from swarmgcs.mavlink.codec import (
@@ -23,22 +24,14 @@ from swarmgcs.mavlink.codec import (
     param_value_bytes,
 )
 from swarmgcs.mavlink.commands import CommandAck, CommandPolicy, LinkClosed
+from swarmgcs.mavlink.mailbox import Mailbox, Matcher, MessageSubscription
 from swarmgcs.mavlink.plausibility import TelemetryGate
 from swarmgcs.mavlink.px4 import Px4Mode
 from swarmgcs.mavlink.stream import SetpointStream
 from swarmgcs.mavlink.transport import Address
 from swarmgcs.mavlink.types import (
     _FORCE_DISARM_MAGIC,
-    _UINT16_MAX,
     MAV_FRAME_LOCAL_NED,
-    Attitude,
-    Battery,
-    GlobalPosition,
-    GpsGlobalOrigin,
-    GpsRaw,
-    Heartbeat,
-    HomePosition,
-    LandedState,
     LocalNedSetpoint,
     LocalPositionNed,
     MavMessage,
@@ -46,92 +39,23 @@ from swarmgcs.mavlink.types import (
     ParamError,
     ParamTimeout,
     ParamValue,
-    StatusText,
-    SysStatus,
     VehicleNotReady,
     VehicleState,
     WaitTimeout,
     _fields,
 )
+from swarmgcs.mavlink.vehicle_telemetry import HANDLERS, VehicleTelemetry
 
 if TYPE_CHECKING:
     from swarmgcs.mavlink.connection import MavlinkConnection
 
 _log = logging.getLogger("swarmgcs.mavlink.link")
 
-# --------------------------------------------------------------------------------------------
-# Mailboxes (scoped registrations)
-# --------------------------------------------------------------------------------------------
-T = TypeVar("T")
-
-
-class _Mailbox(Generic[T]):
-    """Bounded drop-oldest queue with a wake-up event and a closed state."""
-
-    __slots__ = ("_maxsize", "closed_reason", "dropped", "event", "items")
-
-    def __init__(self, maxsize: int) -> None:
-        self.items: collections.deque[T] = collections.deque()
-        self._maxsize = maxsize
-        self.event = asyncio.Event()
-        self.closed_reason: str | None = None
-        self.dropped = 0
-
-    def put(self, item: T) -> None:
-        if len(self.items) >= self._maxsize:
-            self.items.popleft()
-            self.dropped += 1
-        self.items.append(item)
-        self.event.set()
-
-    def close(self, reason: str) -> None:
-        self.closed_reason = reason
-        self.event.set()
-
-    async def get_until(self, deadline: float) -> T | None:
-        if not self.items and self.closed_reason is None:
-            self.event.clear()
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout_at(deadline):
-                    await self.event.wait()
-        if self.items:
-            return self.items.popleft()
-        if self.closed_reason is not None:
-            raise LinkClosed(self.closed_reason)
-        return None
-
-
-class MessageSubscription:
-    """Received messages of one vehicle (all components), bounded, oldest dropped when full."""
-
-    def __init__(self, box: _Mailbox[MavMessage]) -> None:
-        self._box = box
-
-    @property
-    def dropped(self) -> int:
-        return self._box.dropped
-
-    def get_nowait(self) -> MavMessage | None:
-        return self._box.items.popleft() if self._box.items else None
-
-    async def get(self, timeout_s: float) -> MavMessage:
-        """The next message; raises WaitTimeout, or LinkClosed once closed and drained."""
-        msg = await self._box.get_until(asyncio.get_running_loop().time() + timeout_s)
-        if msg is None:
-            raise WaitTimeout(f"no message within {timeout_s} s")
-        return msg
-
-
-@dataclass(slots=True)
-class _Matcher:
-    predicate: Callable[[MavMessage], bool]
-    box: _Mailbox[MavMessage]
-
 
 # --------------------------------------------------------------------------------------------
 # VehicleLink
 # --------------------------------------------------------------------------------------------
-class VehicleLink:
+class VehicleLink(VehicleTelemetry):
     """One vehicle (sysid) on a :class:`MavlinkConnection`: telemetry, waits, operations.
 
     Created by the connection; do not construct directly.
@@ -157,24 +81,11 @@ class VehicleLink:
         self.setpoints_refused = 0
         """Setpoints with a non-finite component refused by a SetpointStream (a hold was sent instead)."""
         self._updated = asyncio.Event()
-        self._matchers: list[_Matcher] = []
+        self._matchers: list[Matcher] = []
         self._param_locks: dict[str, asyncio.Lock] = {}
         self.message_counts: collections.Counter[str] = collections.Counter()
         """Messages received from this sysid, by type name (all components)."""
-        # telemetry
-        self._hb: Heartbeat | None = None
-        self._hb_count = 0
-        self._landed = LandedState.UNDEFINED
-        self._local: LocalPositionNed | None = None
-        self._global: GlobalPosition | None = None
-        self._attitude: Attitude | None = None
-        self._sys_status: SysStatus | None = None
-        self._gps: GpsRaw | None = None
-        self._home: HomePosition | None = None
-        self._origin: GpsGlobalOrigin | None = None
-        self._battery: Battery | None = None
-        self._statustext: StatusText | None = None
-        self.autopilot_version: MavMessage | None = None
+        super().__init__()  # the telemetry records (swarmgcs/mavlink/vehicle_telemetry.py)
 
     def __repr__(self) -> str:
         return f"<VehicleLink sysid={self.sysid} compid={self.compid} on {self._conn.name}>"
@@ -513,11 +424,11 @@ class VehicleLink:
         self._conn._send_message(msg, self._addr)
 
     @contextlib.contextmanager
-    def _expect(self, predicate: Callable[[MavMessage], bool], *, maxsize: int) -> Iterator[_Mailbox[MavMessage]]:
-        box: _Mailbox[MavMessage] = _Mailbox(maxsize)
+    def _expect(self, predicate: Callable[[MavMessage], bool], *, maxsize: int) -> Iterator[Mailbox[MavMessage]]:
+        box: Mailbox[MavMessage] = Mailbox(maxsize)
         if self._conn.closed:
             box.close(self._conn.close_reason)
-        matcher = _Matcher(predicate, box)
+        matcher = Matcher(predicate, box)
         self._matchers.append(matcher)
         try:
             yield box
@@ -563,7 +474,7 @@ class VehicleLink:
                 matcher.box.put(msg)
         if not autopilot:
             return
-        handler = _HANDLERS.get(mtype)
+        handler = HANDLERS.get(mtype)
         if handler is not None:
             handler(self, msg, now)
             self._notify()
@@ -593,144 +504,6 @@ class VehicleLink:
             self._conn._event("telemetry_rejected", self.sysid, {"message": mtype, "reason": reason,
                                                                  "count": self.rejected[key]})
 
-    # Telemetry handlers: (self, msg, rx_t_s). Listed in _HANDLERS below.
-    def _on_heartbeat(self, m: MavMessage, t: float) -> None:
-        prev = self._hb
-        if prev is None:  # the firmware is known from the first heartbeat on (the gate pins its identity)
-            self.autopilot = autopilot_for(int(m.autopilot))
-        ap = self.autopilot
-        hb = Heartbeat(
-            mav_type=int(m.type),
-            autopilot=int(m.autopilot),
-            base_mode=int(m.base_mode),
-            custom_mode=int(m.custom_mode),
-            system_status=int(m.system_status),
-            mode=ap.decode_mode(int(m.custom_mode)),
-            armed=ap.is_armed(int(m.base_mode)),
-            rx_t_s=t,
-        )
-        self._hb = hb
-        self._hb_count += 1
-        if prev is None:
-            _log.info("%s: first heartbeat, mode %s, armed %s", self.name, hb.mode_name, hb.armed)
-        elif prev.custom_mode != hb.custom_mode or prev.armed != hb.armed:
-            _log.info("%s: mode %s → %s, armed %s → %s", self.name, prev.mode_name, hb.mode_name, prev.armed, hb.armed)
-        self._conn._notify()
-
-    def _on_sys_status(self, m: MavMessage, t: float) -> None:
-        voltage = None if int(m.voltage_battery) == _UINT16_MAX else int(m.voltage_battery) / 1000.0
-        current = None if int(m.current_battery) < 0 else int(m.current_battery) / 100.0
-        remaining = None if int(m.battery_remaining) < 0 else int(m.battery_remaining)
-        self._sys_status = SysStatus(
-            sensors_present=int(m.onboard_control_sensors_present),
-            sensors_enabled=int(m.onboard_control_sensors_enabled),
-            sensors_health=int(m.onboard_control_sensors_health),
-            load_pct=int(m.load) / 10.0,
-            voltage_v=voltage,
-            current_a=current,
-            remaining_pct=remaining,
-            rx_t_s=t,
-        )
-        if self._battery is None or self._battery.source == "SYS_STATUS":
-            self._battery = Battery(voltage, current, remaining, "SYS_STATUS", t)
-
-    def _on_extended_sys_state(self, m: MavMessage, t: float) -> None:
-        value = int(m.landed_state)
-        if value != 0:  # 0 = undefined: keep the previous value (MAVSDK)
-            try:
-                self._landed = LandedState(value)
-            except ValueError:
-                _log.debug("%s: unknown landed_state %d", self.name, value)
-
-    def _on_local_position_ned(self, m: MavMessage, t: float) -> None:
-        self._local = LocalPositionNed(
-            time_boot_ms=int(m.time_boot_ms),
-            pos_ned_m=(float(m.x), float(m.y), float(m.z)),
-            vel_ned_m_s=(float(m.vx), float(m.vy), float(m.vz)),
-            rx_t_s=t,
-        )
-
-    def _on_global_position_int(self, m: MavMessage, t: float) -> None:
-        hdg = int(m.hdg)
-        self._global = GlobalPosition(
-            time_boot_ms=int(m.time_boot_ms),
-            lat_deg=int(m.lat) * 1e-7,
-            lon_deg=int(m.lon) * 1e-7,
-            alt_amsl_m=int(m.alt) / 1000.0,
-            rel_alt_m=int(m.relative_alt) / 1000.0,
-            vel_ned_m_s=(int(m.vx) / 100.0, int(m.vy) / 100.0, int(m.vz) / 100.0),
-            heading_deg=None if hdg == _UINT16_MAX else hdg / 100.0,
-            rx_t_s=t,
-        )
-
-    def _on_attitude(self, m: MavMessage, t: float) -> None:
-        self._attitude = Attitude(
-            time_boot_ms=int(m.time_boot_ms),
-            roll_rad=float(m.roll),
-            pitch_rad=float(m.pitch),
-            yaw_rad=float(m.yaw),
-            rates_rad_s=(float(m.rollspeed), float(m.pitchspeed), float(m.yawspeed)),
-            rx_t_s=t,
-        )
-
-    def _on_gps_raw_int(self, m: MavMessage, t: float) -> None:
-        sats = int(m.satellites_visible)
-        eph = int(m.eph)
-        self._gps = GpsRaw(
-            time_usec=int(m.time_usec),
-            fix_type=int(m.fix_type),
-            satellites=None if sats == 255 else sats,
-            lat_deg=int(m.lat) * 1e-7,
-            lon_deg=int(m.lon) * 1e-7,
-            alt_amsl_m=int(m.alt) / 1000.0,
-            hdop=None if eph == _UINT16_MAX else eph / 100.0,
-            rx_t_s=t,
-        )
-
-    def _on_home_position(self, m: MavMessage, t: float) -> None:
-        self._home = HomePosition(
-            lat_deg=int(m.latitude) * 1e-7,
-            lon_deg=int(m.longitude) * 1e-7,
-            alt_amsl_m=int(m.altitude) / 1000.0,
-            pos_ned_m=(float(m.x), float(m.y), float(m.z)),
-            rx_t_s=t,
-        )
-
-    def _on_gps_global_origin(self, m: MavMessage, t: float) -> None:
-        self._origin = GpsGlobalOrigin(
-            lat_deg=int(m.latitude) * 1e-7,
-            lon_deg=int(m.longitude) * 1e-7,
-            alt_amsl_m=int(m.altitude) / 1000.0,
-            rx_t_s=t,
-        )
-
-    def _on_battery_status(self, m: MavMessage, t: float) -> None:
-        if int(m.id) != 0 and self._battery is not None and self._battery.source == "BATTERY_STATUS":
-            return  # track battery 0 only once it is known
-        cells = [*m.voltages, *getattr(m, "voltages_ext", ())]
-        total_mv = 0
-        for i, mv in enumerate(cells):
-            if mv == _UINT16_MAX or (i >= 10 and mv == 0):
-                break
-            total_mv += int(mv)
-        current = int(m.current_battery)
-        remaining = int(m.battery_remaining)
-        self._battery = Battery(
-            voltage_v=total_mv / 1000.0 if total_mv > 0 else None,
-            current_a=None if current < 0 else current / 100.0,
-            remaining_pct=None if remaining < 0 else remaining,
-            source="BATTERY_STATUS",
-            rx_t_s=t,
-        )
-
-    def _on_statustext(self, m: MavMessage, t: float) -> None:
-        text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
-        self._statustext = StatusText(severity=int(m.severity), text=text.rstrip("\x00"), rx_t_s=t)
-        _log.info("%s: STATUSTEXT[%d] %s", self.name, self._statustext.severity, self._statustext.text)
-
-    def _on_autopilot_version(self, m: MavMessage, t: float) -> None:
-        self.autopilot_version = m
-
 
 _EPISODE_GAP_S: Final = 2.0
 """Drops of one message type closer together than this are one episode (one log line, one event)."""
@@ -742,28 +515,6 @@ def _fmt_addr(addr: Address | None) -> str:
     if addr is None:
         return "?"
     return f"{addr[0]}:{addr[1]}" if len(addr) >= 2 else str(addr)
-
-
-
-_Handler = Callable[[VehicleLink, MavMessage, float], None]
-_HANDLERS: Final[dict[str, _Handler]] = {
-    "HEARTBEAT": VehicleLink._on_heartbeat,
-    "SYS_STATUS": VehicleLink._on_sys_status,
-    "EXTENDED_SYS_STATE": VehicleLink._on_extended_sys_state,
-    "LOCAL_POSITION_NED": VehicleLink._on_local_position_ned,
-    "GLOBAL_POSITION_INT": VehicleLink._on_global_position_int,
-    "ATTITUDE": VehicleLink._on_attitude,
-    "GPS_RAW_INT": VehicleLink._on_gps_raw_int,
-    "HOME_POSITION": VehicleLink._on_home_position,
-    "GPS_GLOBAL_ORIGIN": VehicleLink._on_gps_global_origin,
-    "BATTERY_STATUS": VehicleLink._on_battery_status,
-    "STATUSTEXT": VehicleLink._on_statustext,
-    "AUTOPILOT_VERSION": VehicleLink._on_autopilot_version,
-}
-"""Telemetry handled into state. Everything else is only counted (``message_counts``) and offered
-to subscriptions: e.g. ATTITUDE_QUATERNION, HIGHRES_IMU, ODOMETRY, TIMESYNC, PING, VFR_HUD,
-POSITION_TARGET_LOCAL_NED, PARAM_VALUE (matched by param_get/param_set), COMMAND_ACK (routed to
-the command protocol), and PX4's EVENT (410, UNKNOWN_410 in this dialect)."""
 
 
 def _param_value(msg: MavMessage) -> ParamValue:
