@@ -11,6 +11,8 @@ when the peer is unknown or the write buffer is over its limit). Serial ports us
 loop's ``add_reader``/``add_writer`` on the pyserial file descriptor (no thread); where the loop
 cannot watch file descriptors (Windows), a reader thread feeds the queue via
 ``call_soon_threadsafe``.
+
+URL parsing is ``swarmgcs/mavlink/urls.py``; the serial transport ``swarmgcs/mavlink/serial_transport.py``.
 """
 
 from __future__ import annotations
@@ -20,18 +22,16 @@ import asyncio
 import collections
 import contextlib
 import logging
-import os
 import socket
-import sys
-import threading
 from dataclasses import dataclass
-from typing import Any, Final, Literal
+from typing import Any, Final
+
+from swarmgcs.mavlink.urls import Address, Endpoint, Scheme, parse_url
 
 __all__ = [
     "Address",
     "Endpoint",
     "Scheme",
-    "SerialTransport",
     "TcpTransport",
     "Transport",
     "TransportClosed",
@@ -43,120 +43,6 @@ __all__ = [
 ]
 
 _log = logging.getLogger(__name__)
-
-Scheme = Literal["udpin", "udpout", "tcpout", "serial"]
-Address = tuple[Any, ...]
-"""A socket address as asyncio reports it (``(host, port)`` or the IPv6 4-tuple)."""
-
-DEFAULT_SERIAL_BAUD: Final = 57600
-_ALIASES: Final[dict[str, Scheme]] = {
-    "udpin": "udpin",
-    "udp": "udpin",  # MAVSDK's legacy spelling of udpin
-    "udpout": "udpout",
-    "tcpout": "tcpout",
-    "tcp": "tcpout",  # MAVSDK's legacy spelling of tcpout
-    "serial": "serial",
-}
-_EXAMPLES: Final = (
-    "udpin://0.0.0.0:14540, udpout://127.0.0.1:14580, tcpout://127.0.0.1:5760, serial:///dev/ttyACM0:921600"
-)
-
-
-@dataclass(frozen=True, slots=True)
-class Endpoint:
-    """A parsed connection URL."""
-
-    scheme: Scheme
-    host: str = ""
-    port: int = 0
-    path: str = ""
-    baudrate: int = 0
-
-    @property
-    def datagram(self) -> bool:
-        """True when message boundaries are preserved (UDP)."""
-        return self.scheme in ("udpin", "udpout")
-
-    @property
-    def url(self) -> str:
-        if self.scheme == "serial":
-            return f"serial://{self.path}:{self.baudrate}"
-        host = f"[{self.host}]" if ":" in self.host else self.host
-        return f"{self.scheme}://{host}:{self.port}"
-
-    def __str__(self) -> str:
-        return self.url
-
-
-def _bad(url: str, reason: str) -> ValueError:
-    return ValueError(f"bad MAVLink connection URL {url!r}: {reason} (examples: {_EXAMPLES})")
-
-
-def _parse_port(url: str, text: str, *, allow_zero: bool) -> int:
-    if not text.isdigit():
-        raise _bad(url, f"port {text!r} is not a number")
-    port = int(text)
-    low = 0 if allow_zero else 1
-    if not low <= port <= 65535:
-        raise _bad(url, f"port {port} out of range {low}..65535")
-    return port
-
-
-def parse_url(url: str) -> Endpoint:
-    """Parse a MAVSDK-style connection URL; raises ``ValueError`` that says what is wrong."""
-    if not isinstance(url, str):
-        raise TypeError(f"connection URL must be a str, got {type(url).__name__}")
-    text = url.strip()
-    if "://" not in text:
-        raise _bad(url, "missing '<scheme>://'")
-    raw_scheme, rest = text.split("://", 1)
-    scheme = _ALIASES.get(raw_scheme.lower())
-    if scheme is None:
-        raise _bad(url, f"unknown scheme {raw_scheme!r}; use udpin, udpout, tcpout or serial")
-    if scheme == "serial":
-        return _parse_serial(url, rest)
-    if not rest:
-        raise _bad(url, "missing host:port")
-    if rest.startswith("["):
-        close = rest.find("]")
-        if close < 0:
-            raise _bad(url, "unterminated '[' in IPv6 address")
-        host, tail = rest[1:close], rest[close + 1 :]
-        if not tail.startswith(":"):
-            raise _bad(url, "missing ':port' after IPv6 address")
-        port_text = tail[1:]
-    else:
-        if ":" not in rest:
-            raise _bad(url, "missing ':port'")
-        host, port_text = rest.rsplit(":", 1)
-        if ":" in host:
-            raise _bad(url, "IPv6 addresses must be written in brackets, e.g. udpin://[::]:14540")
-    if "/" in port_text or "?" in port_text:
-        raise _bad(url, f"unexpected path or query after the port: {port_text!r}")
-    port = _parse_port(url, port_text, allow_zero=scheme == "udpin")
-    if scheme == "udpin":
-        host = host or "0.0.0.0"
-    elif not host:
-        raise _bad(url, f"{scheme} needs a host")
-    if any(c.isspace() for c in host):
-        raise _bad(url, f"host {host!r} contains whitespace")
-    return Endpoint(scheme=scheme, host=host, port=port)
-
-
-def _parse_serial(url: str, rest: str) -> Endpoint:
-    if not rest:
-        raise _bad(url, "missing serial device path")
-    path, baud = rest, DEFAULT_SERIAL_BAUD
-    head, sep, tail = rest.rpartition(":")
-    if sep and "/" not in tail and "\\" not in tail:
-        if not tail.isdigit():
-            raise _bad(url, f"baud rate {tail!r} is not a number")
-        path, baud = head, int(tail)
-        if baud <= 0:
-            raise _bad(url, f"baud rate must be positive, got {baud}")
-    if not path:
-        raise _bad(url, "missing serial device path")
-    return Endpoint(scheme="serial", path=path, baudrate=baud)
 
 
 class TransportClosed(ConnectionError):
@@ -551,148 +437,6 @@ class TcpTransport(Transport):
         self._mark_closed("closed")
 
 
-class SerialTransport(Transport):
-    """pyserial device. POSIX: non-blocking fd watched by the loop. Else: a reader thread."""
-
-    def __init__(self, endpoint: Endpoint, *, use_thread: bool | None = None, **kwargs: Any) -> None:
-        super().__init__(endpoint, **kwargs)
-        self._loop = asyncio.get_running_loop()
-        self._use_thread = sys.platform == "win32" if use_thread is None else use_thread
-        self._serial: Any = None
-        self._fd: int | None = None
-        self._wbuf = bytearray()
-        self._writer_active = False
-        self._thread: threading.Thread | None = None
-        self._stop = threading.Event()
-
-    def _open(self) -> None:
-        import serial  # pyserial
-
-        ser = serial.Serial()
-        ser.port = self.endpoint.path
-        ser.baudrate = self.endpoint.baudrate
-        ser.timeout = 0.05 if self._use_thread else 0
-        ser.write_timeout = 0
-        try:
-            ser.open()
-        except (serial.SerialException, OSError, ValueError) as exc:
-            raise ConnectionError(f"{self.endpoint}: cannot open serial port: {exc}") from exc
-        self._serial = ser
-        if not self._use_thread:
-            try:
-                fd = ser.fileno()
-                self._loop.add_reader(fd, self._on_readable)
-            except (NotImplementedError, AttributeError, OSError):
-                self._use_thread = True
-                ser.timeout = 0.05
-            else:
-                self._fd = fd
-                return
-        self._thread = threading.Thread(target=self._reader_thread, name=f"{self.endpoint}.reader", daemon=True)
-        self._thread.start()
-
-    # -- POSIX, thread-free -------------------------------------------------------------------
-    def _on_readable(self) -> None:
-        assert self._fd is not None
-        try:
-            data = os.read(self._fd, 65536)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self._errors += 1
-            self._shutdown_fd(f"read error: {exc}")
-            return
-        if not data:
-            self._shutdown_fd("device returned EOF")
-            return
-        self._feed(data, None)
-
-    def _on_writable(self) -> None:
-        assert self._fd is not None
-        try:
-            n = os.write(self._fd, self._wbuf)
-        except (BlockingIOError, InterruptedError):
-            return
-        except OSError as exc:
-            self._errors += 1
-            self._shutdown_fd(f"write error: {exc}")
-            return
-        del self._wbuf[:n]
-        if not self._wbuf and self._writer_active:
-            self._loop.remove_writer(self._fd)
-            self._writer_active = False
-
-    def _shutdown_fd(self, reason: str) -> None:
-        if self._fd is not None:
-            with contextlib.suppress(Exception):
-                self._loop.remove_reader(self._fd)
-            if self._writer_active:
-                with contextlib.suppress(Exception):
-                    self._loop.remove_writer(self._fd)
-                self._writer_active = False
-            self._fd = None
-        self._mark_closed(reason)
-
-    # -- thread fallback ----------------------------------------------------------------------
-    def _reader_thread(self) -> None:
-        ser = self._serial
-        try:
-            while not self._stop.is_set():
-                data = ser.read(max(1, ser.in_waiting))
-                if data:
-                    self._loop.call_soon_threadsafe(self._feed, data, None)
-        except Exception as exc:
-            if not self._stop.is_set():
-                with contextlib.suppress(RuntimeError):  # loop already closed
-                    self._loop.call_soon_threadsafe(self._mark_closed, f"serial read error: {exc}")
-
-    def send(self, data: bytes, addr: Address | None = None) -> bool:
-        self._check_open()
-        size = len(data)
-        if self._fd is not None:
-            if len(self._wbuf) + len(data) > self._tx_buffer_limit:
-                return self._drop_tx()
-            if not self._wbuf:
-                try:
-                    n = os.write(self._fd, data)
-                except (BlockingIOError, InterruptedError):
-                    n = 0
-                except OSError as exc:
-                    self._errors += 1
-                    self._shutdown_fd(f"write error: {exc}")
-                    return self._drop_tx()
-                data = data[n:]
-            if data:
-                self._wbuf += data
-                if not self._writer_active:
-                    self._loop.add_writer(self._fd, self._on_writable)
-                    self._writer_active = True
-            self._count_tx(size)
-            return True
-        try:
-            self._serial.write(data)
-        except Exception as exc:  # pyserial raises SerialTimeoutException when the buffer is full
-            self._errors += 1
-            _log.debug("%s write failed: %r", self.endpoint, exc)
-            return self._drop_tx()
-        self._count_tx(len(data))
-        return True
-
-    async def aclose(self) -> None:
-        self._shutdown_fd("closed")
-        self._stop.set()
-        ser = self._serial
-        if self._thread is not None:
-            with contextlib.suppress(Exception):
-                ser.cancel_read()
-            await asyncio.to_thread(self._thread.join, 2.0)
-            self._thread = None
-        if ser is not None:
-            with contextlib.suppress(Exception):
-                ser.close()
-        self._mark_closed("closed")
-
-
 async def open_transport(
     endpoint: Endpoint | str,
     *,
@@ -716,6 +460,8 @@ async def open_transport(
         await tcp._open(connect_timeout_s)
         transport = tcp
     else:
+        from swarmgcs.mavlink.serial_transport import SerialTransport
+
         ser = SerialTransport(ep, rx_queue_size=rx_queue_size, use_thread=serial_thread)
         ser._open()
         transport = ser
