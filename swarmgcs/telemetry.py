@@ -29,6 +29,8 @@ event-loop thread. They encode to JSON and append to one bounded queue (``queue_
 by a background task; when the queue is full the oldest *state* is dropped first, events and
 acks only when no state is left to drop (both counted). The connection is retried forever with
 capped, jittered exponential backoff; a lost broker only costs dropped states.
+
+The commands' schema, the check of one payload and their queue are ``swarmgcs/operator_commands.py``.
 """
 
 from __future__ import annotations
@@ -53,6 +55,7 @@ import msgspec
 import numpy as np
 
 from swarmgcs.config import Mqtt
+from swarmgcs.operator_commands import MAX_EXPIRES_S, Action, CommandQueue, OperatorCommand, decode_command
 
 __all__ = [
     "Action",
@@ -65,11 +68,7 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-Action = Literal["hold", "land", "resume"]
-_MAX_CMD_BYTES = 4096
-_MAX_ID_LEN = 128
-_SEEN_IDS = 1024
-_MAX_EXPIRES_S = 3600.0  # the longest "expires_s" an operator may ask for
+_SEEN_IDS = 1024  # command ids remembered to refuse duplicates
 
 
 def _enc_hook(obj: Any) -> Any:
@@ -81,79 +80,6 @@ def _enc_hook(obj: Any) -> Any:
         return list(obj)
     raise TypeError(f"cannot encode {type(obj).__name__} as JSON")
 
-
-@dataclass(frozen=True, slots=True)
-class OperatorCommand:
-    """A validated operator command. Acknowledge it with ``Telemetry.ack(cmd.id, ok, reason)``."""
-
-    id: str
-    action: Action
-    vehicles: tuple[int, ...]  # resolved ids, sorted ("all" → every known vehicle)
-    all_vehicles: bool  # the operator wrote "all"
-    received_unix_s: float
-    expires_monotonic_s: float = math.inf  # not executed after this (Telemetry's clock)
-    max_age_s: float = math.inf  # how long it may wait (its expires_s, or the default)
-
-
-class CommandQueue:
-    """Operator commands waiting for the supervisor (one consumer), bounded.
-
-    :meth:`get` skips (and reports through ``on_drop``) commands whose age exceeded their
-    ``max_age_s``; :meth:`put_nowait` of a ``hold`` or ``resume`` drops every waiting hold/resume
-    whose vehicles it covers (the newer one decides the outcome; ``land`` is never dropped).
-    ``on_drop(cmd, reason)`` acknowledges a dropped command.
-    """
-
-    def __init__(self, maxsize: int, on_drop: Callable[[OperatorCommand, str], None],
-                 clock: Callable[[], float]) -> None:
-        self._items: deque[OperatorCommand] = deque()
-        self._maxsize = maxsize
-        self._on_drop = on_drop
-        self._clock = clock
-        self._nonempty = asyncio.Event()
-
-    def qsize(self) -> int:
-        return len(self._items)
-
-    def empty(self) -> bool:
-        return not self._items
-
-    def put_nowait(self, cmd: OperatorCommand) -> None:
-        """Queue ``cmd`` (superseding waiting hold/resume); raises asyncio.QueueFull when full."""
-        if cmd.action in ("hold", "resume"):
-            cover = set(cmd.vehicles)
-            keep: deque[OperatorCommand] = deque()
-            for q in self._items:
-                if q.action in ("hold", "resume") and set(q.vehicles) <= cover:
-                    self._on_drop(q, f"superseded by {cmd.id!r} ({cmd.action}) before it was executed")
-                else:
-                    keep.append(q)
-            self._items = keep
-        if len(self._items) >= self._maxsize:
-            raise asyncio.QueueFull
-        self._items.append(cmd)
-        self._nonempty.set()
-
-    def drain(self, reason: str) -> int:
-        """Drop every waiting command with ``reason`` (each gets its ack); how many there were."""
-        items, self._items = self._items, deque()
-        for cmd in items:
-            self._on_drop(cmd, reason)
-        return len(items)
-
-    async def get(self) -> OperatorCommand:
-        """The oldest waiting command that has not expired (waits for one)."""
-        while True:
-            while not self._items:
-                self._nonempty.clear()
-                await self._nonempty.wait()
-            cmd = self._items.popleft()
-            now = self._clock()
-            if now > cmd.expires_monotonic_s:
-                waited = now - (cmd.expires_monotonic_s - cmd.max_age_s)
-                self._on_drop(cmd, f"expired: waited {waited:.1f} s, longer than its {cmd.max_age_s:g} s")
-                continue
-            return cmd
 
 
 @dataclass(frozen=True, slots=True)
@@ -205,13 +131,6 @@ class Topics:
 
     def state(self, vehicle: int) -> str:
         return f"{self.base}/vehicle/{vehicle}/state"
-
-
-class _CmdWire(msgspec.Struct, forbid_unknown_fields=True):
-    id: str
-    action: Action
-    vehicles: Literal["all"] | list[int]
-    expires_s: float | None = None
 
 
 @dataclass(slots=True)
@@ -485,44 +404,18 @@ class Telemetry:
         self._push_ack(cmd_id, False, reason)
 
     def _handle_command(self, payload: object, *, retained: bool) -> None:
-        if isinstance(payload, str):
-            raw = payload.encode()
-        elif isinstance(payload, bytes | bytearray):
-            raw = bytes(payload)
-        else:
-            self._reject(None, "payload must be a JSON object")
+        cmd_id, wire = decode_command(payload, retained=retained)
+        if isinstance(wire, str):
+            self._reject(cmd_id, wire)
             return
-        if len(raw) > _MAX_CMD_BYTES:
-            self._reject(None, f"payload too large ({len(raw)} bytes > {_MAX_CMD_BYTES})")
-            return
-        try:
-            obj = msgspec.json.decode(raw)
-        except msgspec.DecodeError as err:
-            self._reject(None, f"malformed JSON: {err}")
-            return
-        if not isinstance(obj, dict):
-            self._reject(None, "command must be a JSON object")
-            return
-        raw_id = obj.get("id")
-        cmd_id = raw_id if isinstance(raw_id, str) and 0 < len(raw_id) <= _MAX_ID_LEN else None
-        if cmd_id is None:
-            self._reject(None, f"'id' must be a non-empty string of at most {_MAX_ID_LEN} characters")
-            return
-        if retained:
-            self._reject(cmd_id, "retained command ignored (publish commands without the retain flag)")
-            return
-        try:
-            wire = msgspec.convert(obj, _CmdWire)
-        except msgspec.ValidationError as err:
-            self._reject(cmd_id, f"invalid command: {err}")
-            return
+        assert cmd_id is not None
         if cmd_id in self._seen_set:
             self._reject(cmd_id, "duplicate command id")
             return
         max_age = self._command_max_age_s
         if wire.expires_s is not None:
-            if not (math.isfinite(wire.expires_s) and 0.0 < wire.expires_s <= _MAX_EXPIRES_S):
-                self._reject(cmd_id, f"invalid command: 'expires_s' must be in (0, {_MAX_EXPIRES_S:g}] seconds")
+            if not (math.isfinite(wire.expires_s) and 0.0 < wire.expires_s <= MAX_EXPIRES_S):
+                self._reject(cmd_id, f"invalid command: 'expires_s' must be in (0, {MAX_EXPIRES_S:g}] seconds")
                 return
             max_age = wire.expires_s
         self._remember(cmd_id)
