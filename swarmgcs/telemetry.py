@@ -31,6 +31,8 @@ acks only when no state is left to drop (both counted). The connection is retrie
 capped, jittered exponential backoff; a lost broker only costs dropped states.
 
 The commands' schema, the check of one payload and their queue are ``swarmgcs/operator_commands.py``.
+The rest is one unit: the outbound queue, its counters and the broker session share one state and
+one background task.
 """
 
 from __future__ import annotations
