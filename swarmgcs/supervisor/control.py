@@ -6,7 +6,6 @@ controller's egress step; the fleet's states shared with the sensing inputs and 
 from __future__ import annotations
 
 import asyncio
-import logging
 
 import numpy as np
 
@@ -15,8 +14,6 @@ from swarmgcs.frames import FrameStack
 from swarmgcs.mavlink import LocalNedSetpoint
 from swarmgcs.mission import Phase, VehicleMission
 from swarmgcs.supervisor.core import SupervisorCore
-
-log = logging.getLogger("swarmgcs.supervisor")
 
 
 class ControlLoop(SupervisorCore):

@@ -7,7 +7,6 @@ or captured and held with ``control.end_on_capture``). The verdict built from th
 from __future__ import annotations
 
 import asyncio
-import logging
 import math
 import time
 from typing import Any
@@ -18,8 +17,6 @@ from swarmgcs.inputs import PeerStates
 from swarmgcs.mission import TERMINAL, Phase, VehicleMission
 from swarmgcs.supervisor.core import _wait_event
 from swarmgcs.supervisor.recorder import Recorder
-
-log = logging.getLogger("swarmgcs.supervisor")
 
 
 class Judge(Recorder):

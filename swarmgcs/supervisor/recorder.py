@@ -5,7 +5,6 @@ themselves are fanned out by ``SupervisorCore._event``."""
 
 from __future__ import annotations
 
-import logging
 import math
 
 import numpy as np
@@ -13,8 +12,6 @@ import numpy as np
 from swarmgcs.capture import ellipsoidal_distance
 from swarmgcs.mission import VehicleMission
 from swarmgcs.supervisor.core import SupervisorCore, _finite
-
-log = logging.getLogger("swarmgcs.supervisor")
 
 
 class Recorder(SupervisorCore):

@@ -4,7 +4,6 @@ outputs (:meth:`Verdict.summary`), and the minimal verdict written when those ca
 from __future__ import annotations
 
 import collections
-import logging
 import math
 from typing import TYPE_CHECKING, Any
 
@@ -16,8 +15,6 @@ from swarmgcs.supervisor.core import SupervisorCore
 
 if TYPE_CHECKING:
     from swarmgcs.supervisor.fleet import Supervisor
-
-log = logging.getLogger("swarmgcs.supervisor")
 
 
 class Verdict(SupervisorCore):
