@@ -25,7 +25,9 @@ in the installed package, at the speed it ships with); the paper's MRS scenario 
 5 × 2.5 kg, target at 2 m/s in x and y, altitude 10 m) in both setpoint modes; the static target
 with 6 vehicles (paper §IV-C scenario 1). The bundled missions get a test-local ``[sitl]`` (speed
 ``SWARMGCS_E2E_SPEED``, default 3, and a port offset of their own) and ``[control]`` overrides;
-their ``[capture]`` is never touched.
+their ``[capture]`` is never touched. Default suite: the static 6 (feedback), the quickstart in
+reference mode and the crossing target (below); opt-in (``-m soak``): the no-argument quickstart
+at real time and the MRS scenario (both modes), the static 6 in reference mode.
 
 A simulator that cannot keep its nominal speed on a busy machine (the stub slips instead of
 bursting) distorts the flight: every failure message quotes the stub's measured real-time factor
@@ -130,8 +132,15 @@ def _frames(r: RunResult) -> list[Any]:
     return _FRAMES[r.run_dir]
 
 
+@pytest.mark.soak
 def test_quickstart_no_argument(tmp_path: Path) -> None:
-    """`swarmgcs start` with no argument, from an empty directory: flies the bundled quickstart to capture."""
+    """`swarmgcs start` with no argument, from an empty directory: flies the bundled quickstart to capture.
+
+    Soak (opt-in): the bundled mission flies at the speed it ships with, real time (~135 s of wall
+    time on the 2-core CI machine, the longest flight of the suite). The default suite flies the
+    same mission at 3× and judges it the same way (``test_capture_scenario[quickstart-reference]``
+    here; the session's ``quickstart_flight`` in tests/test_mqtt_e2e.py, tests/test_report_e2e.py,
+    tests/test_offline_live.py)."""
     mission = bundled("quickstart")
     ports = stub_ports(int(mission.get("sitl", {}).get("port_offset", 0)), int(mission["fleet"]["count"]))
     r, truth, landed = _fly(None, mission, tmp_path, ports)
@@ -159,8 +168,10 @@ SCENARIOS = {
     ("scenario", "mode"),
     # The default mode (feedback) on both paper scenarios, the reference mode on the quickstart's
     # wider ring (α = 3). Reference mode on the paper's thin-ring missions (α = 11.57) lets vehicles
-    # lag into the distancing ellipsoid (docs/results.md): kept as opt-in runs (-m soak).
-    [pytest.param("mrs", "reference", marks=pytest.mark.soak), ("mrs", "feedback"),
+    # lag into the distancing ellipsoid (docs/results.md): kept as opt-in runs (-m soak). The MRS
+    # scenario (5 vehicles at 10 m, ~80 s of wall time at 3×) is opt-in too: the default suite keeps
+    # the static 6 and the quickstart's circling target, and the crossing line target below.
+    [pytest.param("mrs", "reference", marks=pytest.mark.soak), pytest.param("mrs", "feedback", marks=pytest.mark.soak),
      pytest.param("static6", "reference", marks=pytest.mark.soak), ("static6", "feedback"),
      ("quickstart", "reference")],
     ids=["mrs-reference", "mrs-feedback", "static6-reference", "static6-feedback", "quickstart-reference"],
