@@ -10,10 +10,10 @@ never reads ``target/truth`` for control (its monitor and estimate audit do).
 Judged like tests/test_e2e.py, on the stub's truth recorded independently; and the estimate's
 errors against truth are either within the mission's b_v, b_a or reported as events.
 
-Default suite (at speed 3, the agents at 2): the flower (3 vehicles) in one process, the same
-mission flown as one ``swarmgcs agent`` process per vehicle, and an outage beyond the coast time.
-Opt-in (``-m soak``, at speed 1): the MRS 5 and 4 runs, the other comparison scenarios and MRS 5
-as agents (each ~2 min of wall time), whose figures are in docs/results.md.
+Default suite (at speed 3): the flower (3 vehicles) in one process and an outage beyond the coast
+time. Opt-in (``-m soak``): the flower flown as one ``swarmgcs agent`` process per vehicle (at 2),
+and at speed 1 the MRS 5 and 4 runs, the other comparison scenarios and MRS 5 as agents (each ~2 min
+of wall time), whose figures are in docs/results.md.
 """
 
 from __future__ import annotations
@@ -230,10 +230,15 @@ def test_sensing_capture_paper_scenarios(tmp_path: Path, scenario: str) -> None:
     _estimation_checked_and_reported(name, r, truth, mission)
 
 
-@pytest.mark.parametrize("scenario", ["flower3_agents", pytest.param("mrs5_agents", marks=pytest.mark.soak)])
+@pytest.mark.soak
+@pytest.mark.parametrize("scenario", ["flower3_agents", "mrs5_agents"])
 def test_sensing_capture_as_one_agent_process_per_vehicle(tmp_path: Path, scenario: str) -> None:
     """Decentralised (acceptance 3): the mission flown by one `swarmgcs agent` process per vehicle,
-    each with its own vehicle, target estimate and sensed neighbours, connected only through Zenoh."""
+    each with its own vehicle, target estimate and sensed neighbours, connected only through Zenoh.
+
+    Soak (opt-in): ~55 s of wall time for the flower at 2× (MRS 5: ~2 min at 1×). The default suite
+    flies the agents in tests/test_faults_gcs.py (three agents capture; killing one fails safe only
+    its vehicle) and the flower on sensing in one process above."""
     name, offset = SCENARIOS[scenario]
     # In the default suite the agents capture for 35 s (through the target's start and half its
     # ramp, not the outages: the one-process flower covers those); the soak run flies it all.
