@@ -248,6 +248,8 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
     if args.zenoh_prefix is not None:
         prefix = args.zenoh_prefix
     ready_delay, by_vehicle = parse_ready_delays(args.ready_delay, n)
+    if sitl is not None and sitl.ready_delay_s is not None and all(":" in s for s in args.ready_delay):
+        ready_delay = sitl.ready_delay_s  # the mission's [sitl] ready_delay_s, unless --ready-delay S says otherwise
     if args.target_vehicle is not None:
         if mission is None:
             raise _ArgError("--target-vehicle needs --mission (the target's path)")

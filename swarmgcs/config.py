@@ -388,6 +388,8 @@ class Sitl(_Strict):
     port_offset: Annotated[int, Field(ge=0, le=10000)] = 0
     signing_key_hex: str | None = None
     faults: Annotated[list[LinkFault], Field(max_length=MAX_VEHICLES)] = Field(default_factory=list)
+    # sim seconds from boot to GPS fix / pre-arm OK (sitl-stub --ready-delay); None: the stub's 11 s, as PX4 SITL
+    ready_delay_s: Annotated[float, Field(ge=0.0, le=600.0)] | None = None
 
     @field_validator("signing_key_hex")
     @classmethod

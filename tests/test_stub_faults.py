@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 import time
@@ -106,6 +107,25 @@ def test_faults_and_settings_from_mission(tmp_path: Path) -> None:
     # the command line wins over the mission
     cfg, _ = build_config(["--mission", str(mission), "--speed", "1.5", "--link-fault", "0:loss=5"])
     assert cfg.speed == 1.5 and cfg.faults[0].loss_pct == 5.0  # type: ignore[attr-defined]
+    assert cfg.ready_delay_s == 11.0  # type: ignore[attr-defined]  # PX4 SITL's, without [sitl] ready_delay_s
+
+
+def test_ready_delay_from_mission_unless_the_command_line_says(tmp_path: Path) -> None:
+    """``[sitl] ready_delay_s`` sets every vehicle's boot-to-GPS-fix time; ``--ready-delay S`` wins,
+    ``--ready-delay VEH:S`` sets that vehicle's only."""
+    mission = tmp_path / "m.toml"
+    mission.write_text(
+        'name = "quick"\n'
+        "[fleet]\ncount = 2\npositions_enu_m = [[0.0, 0.0, 0.0], [4.0, 0.0, 0.0]]\n"
+        "[target]\nkind = 'static'\npos_enu_m = [0.0, 20.0, 5.0]\n"
+        "[sitl]\nready_delay_s = 2.0\n"
+    )
+    cfg, _ = build_config(["--mission", str(mission)])
+    assert (cfg.ready_delay_s, cfg.ready_delay_by_vehicle_s) == (2.0, {})  # type: ignore[attr-defined]
+    cfg, _ = build_config(["--mission", str(mission), "--ready-delay", "1:never"])
+    assert (cfg.ready_delay_s, cfg.ready_delay_by_vehicle_s) == (2.0, {1: math.inf})  # type: ignore[attr-defined]
+    cfg, _ = build_config(["--mission", str(mission), "--ready-delay", "5"])
+    assert cfg.ready_delay_s == 5.0  # type: ignore[attr-defined]
 
 
 @pytest.mark.parametrize("argv, needle", [
