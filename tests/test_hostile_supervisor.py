@@ -54,6 +54,9 @@ pytestmark = [pytest.mark.e2e, pytest.mark.network]
 SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "2"))
 ALTITUDE_M = 3.0
 N = 2
+# GPS fix / pre-arm OK 2 s after boot instead of PX4 SITL's 11 s ([sitl] ready_delay_s): what these
+# flights test starts in the capture, and 9 sim seconds of waiting are 4.5 s of every flight at 2×
+READY_DELAY_S = 2.0
 
 
 def _mission(tmp_path: Path, name: str, n: int = N, **control: Any) -> Path:
@@ -64,7 +67,8 @@ def _mission(tmp_path: Path, name: str, n: int = N, **control: Any) -> Path:
     if "settle_hold_s" not in control:  # the hold must be shorter than the capture phase (checked at load)
         ctl["settle_hold_s"] = min(30.0, ctl["duration_s"] / 2)
     m = {**q, "name": name, "fleet": fleet, "control": ctl,
-         "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": free_port_offset(n)}}
+         "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": free_port_offset(n),
+                  "ready_delay_s": READY_DELAY_S}}
     return write_mission(tmp_path / f"{name}.toml", m)
 
 
@@ -200,10 +204,18 @@ INJECTIONS: dict[str, tuple[Callable[[pytest.MonkeyPatch], None], str, str]] = {
 }
 
 
-@pytest.mark.parametrize("case", list(INJECTIONS))
+# The fleet's monitor and UI tasks die through the same containment as its capture loop (one task
+# group, the same handler): one flight each in the soak run, the capture loop's in the default suite.
+_SOAK_INJECTIONS = ("monitor", "ui")
+
+
+@pytest.mark.parametrize("case", [pytest.param(c, marks=pytest.mark.soak) if c in _SOAK_INJECTIONS else c
+                                  for c in INJECTIONS])
 def test_an_exception_in_any_task_lands_every_vehicle_and_writes_the_verdict(
     case: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """A fault injected in one task mid-capture: every vehicle lands, one console line, exit 3.
+    The monitor and UI cases are soak (opt-in): the same fleet-task containment as the capture loop's."""
     inject, task, error = INJECTIONS[case]
     fl = InProcessFlight(_mission(tmp_path, f"crash_{case}"), tmp_path, monkeypatch)
     inject(monkeypatch)
@@ -447,10 +459,13 @@ def _unwritable(tmp_path: Path, kind: str) -> Iterator[Path]:
             d.chmod(0o755)
 
 
-@pytest.mark.parametrize("kind", ["readonly", "file", "toolong"])
+@pytest.mark.parametrize("kind", ["readonly", pytest.param("file", marks=pytest.mark.soak),
+                                  pytest.param("toolong", marks=pytest.mark.soak)])
 def test_a_runs_dir_that_cannot_be_written_is_one_line_and_the_flight_lands(kind: str, tmp_path: Path) -> None:
     """The run folder cannot be made: one line naming it and why, the run's files go to a temporary
-    folder (named in the verdict), the flight lands, the verdict on stdout (--json), exit status 3."""
+    folder (named in the verdict), the flight lands, the verdict on stdout (--json), exit status 3.
+    A file as --runs-dir and a name too long are soak (opt-in): the same fallback path as the
+    read-only folder (issue 14's case, in the default suite), one ~20 s flight each."""
     if kind == "readonly" and os.geteuid() == 0 and shutil.which("mount") is None:
         pytest.skip("root writes into a read-only folder; no mount to make a read-only file system")
     path = _mission(tmp_path, f"runs_{kind}", duration_s=3.0)
