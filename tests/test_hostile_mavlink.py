@@ -49,6 +49,7 @@ pytestmark = [pytest.mark.e2e, pytest.mark.network]
 
 SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "2"))
 N = 3
+READY_DELAY_S = 2.0  # GPS fix 2 s after boot ([sitl] ready_delay_s), not PX4 SITL's 11 s: attacks start in the capture
 COM_OF_LOSS_T_S = 1.0
 FAILSAFE_MARGIN_S = 1.0
 HB_POSCTL_ARMED = mav.MAVLink_heartbeat_message(2, 12, 157, 0x00030000, 4, 3)
@@ -61,7 +62,7 @@ def _mission(name: str, offset: int, vehicles: list[dict[str, Any]] | None = Non
     m = {**q, "name": name,
          "fleet": {**q["fleet"], "count": N, "positions_enu_m": q["fleet"]["positions_enu_m"][:N]},
          "control": {**q["control"], "settle_hold_s": 6.0, "duration_s": 60.0},
-         "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset}}
+         "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S}}
     if vehicles is not None:
         m["vehicles"] = vehicles
     return m
