@@ -56,6 +56,7 @@ SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "2"))
 ALTITUDE_M = 3.0
 N = 2
 FLOOD = 1000
+READY_DELAY_S = 2.0  # GPS fix 2 s after boot ([sitl] ready_delay_s), not PX4 SITL's 11 s: attacks start in the capture
 
 
 def _free_tcp_port() -> int:
@@ -71,7 +72,8 @@ def _mission(tmp_path: Path, name: str, **tables: Any) -> Path:
     ctl = {**q["control"], "altitude_m": ALTITUDE_M, "settle_hold_s": 5.0, "duration_s": 60.0,
            "end_on_capture": True, "link_timeout_s": 4.0}
     m = {**q, "name": name, "fleet": fleet, "control": ctl,
-         "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": free_port_offset(N)}, **tables}
+         "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": free_port_offset(N),
+                  "ready_delay_s": READY_DELAY_S}, **tables}
     return write_mission(tmp_path / f"{name}.toml", m)
 
 
