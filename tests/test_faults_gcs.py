@@ -62,6 +62,9 @@ COM_OF_LOSS_T_S = 1.0  # the stub's (and PX4's) default offboard-loss timeout
 FAILSAFE_MARGIN_S = 1.0  # detection granularity (50 Hz commander, 20 Hz truth) and the last setpoint's age
 ALTITUDE_M = 3.0  # low flights keep the fault tests short
 BRAKING_M = 2.5  # horizontal travel allowed after a failsafe: braking from ring speed (≤ 2 m/s) in place
+# GPS fix 2 s after boot ([sitl] ready_delay_s) instead of PX4 SITL's 11 s, in the flights whose fault
+# comes once every vehicle is in the capture (not the link cut: its outage is timed on the sim clock)
+READY_DELAY_S = 2.0
 
 
 def _base(name: str, n: int, **control: Any) -> dict[str, Any]:
@@ -211,7 +214,7 @@ def test_sigterm_mid_capture_lands_and_disarms_all(tmp_path: Path) -> None:
     """SIGTERM mid-capture: every vehicle lands and disarms, the GCS exits within 30 s, its stub is gone."""
     offset, n = 1600, 3
     mission = _base("fault_sigterm", n)
-    mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset}
+    mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S}
     path = write_mission(tmp_path / "sigterm.toml", mission)
     assert wait_ports_free(stub_ports(offset, n), 120.0)
     with gcs_with_truth(path, tmp_path) as (ch, rec):
@@ -370,7 +373,7 @@ def test_killing_one_agent_process_fails_safe_only_its_vehicle(tmp_path: Path) -
     offset, n, victim = 1450, 3, 1
     # the others' capture must go on >= 10 s past the kill (5 s after all are in OFFBOARD): settle + hold
     mission = _base("fault_agentkill", n, settle_hold_s=10.0, duration_s=60.0)
-    mission["sitl"] = {"airframe": "f450", "speed": AGENTS_SPEED, "port_offset": offset}
+    mission["sitl"] = {"airframe": "f450", "speed": AGENTS_SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S}
     path = write_mission(tmp_path / "agentkill.toml", mission)
     assert wait_ports_free(stub_ports(offset, n), 120.0)
     with gcs_with_truth(path, tmp_path, "--agents") as (ch, rec):
@@ -420,7 +423,7 @@ def test_console_gone_then_sighup_still_lands_every_vehicle(tmp_path: Path) -> N
 
     offset, n = 1500, 2
     mission = _base("fault_sighup", n)
-    mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset}
+    mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S}
     path = write_mission(tmp_path / "sighup.toml", mission)
     assert wait_ports_free(stub_ports(offset, n), 120.0)
     proc = subprocess.Popen([*SWARMGCS, "start", str(path), "--no-live"], cwd=tmp_path, stdout=subprocess.PIPE,
