@@ -349,6 +349,7 @@ def test_only_a_signed_frame_moves_a_pinned_address() -> None:
 # ----------------------------------------------------------------------------- stub flights
 E2E_SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
 N_FLIGHT = 2
+READY_DELAY_S = 2.0  # GPS fix 2 s after boot ([sitl] ready_delay_s), not PX4 SITL's 11 s: what is tested is in the air
 
 
 def _flight_mission(name: str, offset: int, key_file: Path, **extra: Any) -> dict[str, Any]:
@@ -356,7 +357,7 @@ def _flight_mission(name: str, offset: int, key_file: Path, **extra: Any) -> dic
     return {**q, "name": name,
             "fleet": {**q["fleet"], "count": N_FLIGHT, "positions_enu_m": q["fleet"]["positions_enu_m"][:N_FLIGHT]},
             "control": {**q["control"], "settle_hold_s": 4.0, "duration_s": 40.0},
-            "sitl": {"airframe": "f450", "speed": E2E_SPEED, "port_offset": offset},
+            "sitl": {"airframe": "f450", "speed": E2E_SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S},
             "security": {"mavlink_key_file": str(key_file)}, **extra}
 
 
@@ -527,7 +528,8 @@ def test_keys_provision_then_a_signed_flight_then_refused_while_armed(tmp_path: 
 
     offset = 3850
     keys = [new_key_file(tmp_path / f"uav{i}.key") for i in range(N_FLIGHT)]
-    base = _quickstart_n("provision_flight", offset, settle_hold_s=30.0, duration_s=90.0)
+    # a capture phase long enough for the mid-flight provisioning (a child process, 2 s timeout) at speed 1
+    base = _quickstart_n("provision_flight", offset, settle_hold_s=15.0, duration_s=60.0)
     stub_mission = write_mission(tmp_path / "stub.toml", base)
     assert wait_ports_free(stub_ports(offset, N_FLIGHT), 120.0)
 
