@@ -194,7 +194,8 @@ def _flies_and_lands(name: str, tmp_path: Path) -> None:
     data = tomllib.loads((CORPUS / name).read_text())
     n = int(data["fleet"]["count"])
     offset = free_port_offset(n)
-    data["sitl"] = {**data["sitl"], "port_offset": offset}
+    # its own port offset, and GPS fix 2 s after boot ([sitl] ready_delay_s) instead of PX4 SITL's 11 s
+    data["sitl"] = {**data["sitl"], "port_offset": offset, "ready_delay_s": 2.0}
     path = tmp_path / name
     path.write_text(dump_toml(data))
     if not wait_ports_free(stub_ports(offset, n), 60.0):
