@@ -323,6 +323,7 @@ COMPLETE_TABLES: dict[str, dict[str, Any]] = {"control": {"settle_hold_s": 5.0, 
 STATE_RATE_HZ = 10.0  # [mqtt] state_rate_hz of the e2e flights (per wall second)
 CONTROL_RATE_HZ = 50.0  # quickstart's control.rate_hz
 N_VEHICLES = 4
+READY_DELAY_S = 2.0  # [sitl] ready_delay_s of the e2e flights (sim s from boot to GPS fix; PX4 SITL: 11)
 _flight_ids = itertools.count()
 
 
@@ -349,10 +350,11 @@ def e2e_mission(path: Path, *, mqtt: Mqtt | None = None, **tables: dict[str, Any
 
     link_timeout_s is raised from 3 to 4 sim-seconds: on a VM shared with other simulator runs the
     stub's heartbeats stall for a second now and then, and a LOST vehicle would be a verdict on the
-    VM, not on what these tests check.
+    VM, not on what these tests check. The vehicles get their GPS fix 2 s after boot
+    (``[sitl] ready_delay_s``), not PX4 SITL's 11 s: nothing judged here happens before take-off.
     """
     over: dict[str, dict[str, Any] | None] = {
-        "sitl": {"speed": SPEED, "port_offset": free_port_offset()},
+        "sitl": {"speed": SPEED, "port_offset": free_port_offset(), "ready_delay_s": READY_DELAY_S},
         "control": {"link_timeout_s": 4.0},
     }
     if mqtt is not None:
