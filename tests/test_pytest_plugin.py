@@ -28,7 +28,10 @@ from swarmgcs.testing import FlightResult, reserve_port_offset, stub_ports
 pytest_plugins = ["pytester"]
 
 PROJECT = Path(__file__).parent / "data" / "plugin_project"
-SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
+# Two flights at once on a 2-core machine: two 3-vehicle stubs at 3× with their ground stations need
+# more than the two cores (the stub achieved 1.72× of 3×, 31 stalls, on the CI machine), so the pair
+# flies in real time, where the two stubs and ground stations need well under a core between them.
+PARALLEL_SPEED = float(os.environ.get("SWARMGCS_PLUGIN_PARALLEL_SPEED", "1"))
 
 
 def _summary(**over: object) -> dict[str, object]:
@@ -134,7 +137,7 @@ def test_the_plugin_project_passes_and_fails_on_the_verdict_two_flights_in_paral
     record = tmp_path / "record"
     record.mkdir()
     monkeypatch.setenv("SWARM_PLUGIN_RECORD", str(record))
-    monkeypatch.setenv("SWARM_PLUGIN_SPEED", f"{SPEED:g}")
+    monkeypatch.setenv("SWARM_PLUGIN_SPEED", f"{PARALLEL_SPEED:g}")
     res = pytester.runpytest_subprocess("-n", "2", "-p", "no:cacheprovider", "-rA", timeout=540)
     out = res.stdout.str()
     skips = re.findall(r"machine too slow: [^\n]*", out)
