@@ -40,6 +40,9 @@ pytestmark = pytest.mark.e2e
 
 N = 4
 HOMES = [[3.0 * i, 0.0, 0.0] for i in range(N)]
+# The separately started stubs fly in real time: their vehicles get GPS 1 s after boot, not PX4
+# SITL's 11 s (what is judged starts once they are ready)
+READY = ("--ready-delay", "1")
 
 
 def _tcp_free(port: int) -> bool:
@@ -63,7 +66,7 @@ def test_px4_sitl_mission_target_flies_a_separate_stub(tmp_path: Path) -> None:
     if not wait_ports_free(stub_ports(0, N), 30.0) or not _tcp_free(7447):
         pytest.skip("PX4's ports (14540.., 14550) or Zenoh's 7447 are taken on this machine")
     argv = [*SITL_STUB, "--vehicles", str(N), "--zenoh-listen", "tcp/127.0.0.1:7447",
-            "--zenoh-prefix", "swarm/px4_sitl"]
+            "--zenoh-prefix", "swarm/px4_sitl", *READY]
     with started(argv) as stub:
         assert stub.wait_line(r"^sitl-stub ready", 30.0, stream="out") is not None, stub.tail()
         with TruthRecorder(prefix="swarm/px4_sitl", connect="tcp/127.0.0.1:7447") as rec:
@@ -90,7 +93,7 @@ def test_mavlink_target_vehicle_end_to_end(tmp_path: Path) -> None:
     base = bundled("px4_sitl")
     stub_mission = tmp_path / "stub.toml"
     write_mission(stub_mission, base, fleet={"positions_enu_m": HOMES}, zenoh={"connect": []})
-    with external_stub(stub_mission, off, "--target-vehicle", "200") as stub:
+    with external_stub(stub_mission, off, "--target-vehicle", "200", *READY) as stub:
         mission = gcs_mission_for(stub, tmp_path / "gcs.toml", base, N, fleet={"positions_enu_m": HOMES},
                                   target={"source": "mavlink", "url": f"udpin://127.0.0.1:{14560 + off}",
                                           "sysid": 200, "clock": "capture"})
@@ -111,7 +114,7 @@ def test_no_target_and_a_vehicle_without_gps_stay_on_the_ground(tmp_path: Path) 
         pytest.skip("the stub's ports are taken on this machine")
     zp = f"tcp/127.0.0.1:{free_tcp_port()}"
     argv = [*SITL_STUB, "--vehicles", "2", "--port-offset", str(off), "--zenoh-listen", zp,
-            "--zenoh-prefix", "swarm/notarget", "--ready-delay", "1:never"]
+            "--zenoh-prefix", "swarm/notarget", *READY, "--ready-delay", "1:never"]
     base = {**bundled("px4_sitl"), "name": "notarget"}
     with started(argv) as stub:
         assert stub.wait_line(r"^sitl-stub ready", 30.0, stream="out") is not None, stub.tail()
