@@ -99,7 +99,8 @@ def test_offline_run_predicts_every_bundled_f450_mission(tmp_path: Path, name: s
     base = bundled(name)
     n = int(base["fleet"]["count"])
     tables: dict[str, Any] = {
-        "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset},
+        # GPS fix 2 s after boot (PX4 SITL: 11 s): the offline run starts from the live capture's start
+        "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset, "ready_delay_s": 2.0},
         "control": {"end_on_capture": True, "settle_hold_s": HOLD_S},
     }
     if "security" in base:  # a key of this run's own, not the operator's
