@@ -791,7 +791,7 @@ _SESSION_FLIGHTS = frozenset({"quickstart_flight", "killed_flight"})
 
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
-    """With pytest-xdist (``-n 2 --dist loadgroup``, the README's test command) a test file runs on
+    """With pytest-xdist (``-n 2 --dist loadgroup``, opt-in: the README's command is serial) a test file runs on
     one worker, so its module-scoped flights fly once; the files that judge the session's recorded
     flights (quickstart_flight, killed_flight) share one worker, so those fly once too. Port
     offsets are reserved per flight (free_port_offset) or fixed and distinct per file."""
