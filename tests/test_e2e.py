@@ -25,9 +25,9 @@ in the installed package, at the speed it ships with); the paper's MRS scenario 
 5 × 2.5 kg, target at 2 m/s in x and y, altitude 10 m) in both setpoint modes; the static target
 with 6 vehicles (paper §IV-C scenario 1). The bundled missions get a test-local ``[sitl]`` (speed
 ``SWARMGCS_E2E_SPEED``, default 3, and a port offset of their own) and ``[control]`` overrides;
-their ``[capture]`` is never touched. Default suite: the static 6 (feedback), the quickstart in
-reference mode and the crossing target (below); opt-in (``-m soak``): the no-argument quickstart
-at real time and the MRS scenario (both modes), the static 6 in reference mode.
+their ``[capture]`` is never touched. Default suite: the static 6 (feedback) and the crossing
+target (below); opt-in (``-m soak``): the no-argument quickstart at real time, the MRS scenario
+(both modes), the static 6 and the quickstart in reference mode.
 
 A simulator that cannot keep its nominal speed on a busy machine (the stub slips instead of
 bursting) distorts the flight: every failure message quotes the stub's measured real-time factor
@@ -170,10 +170,13 @@ SCENARIOS = {
     # wider ring (α = 3). Reference mode on the paper's thin-ring missions (α = 11.57) lets vehicles
     # lag into the distancing ellipsoid (docs/results.md): kept as opt-in runs (-m soak). The MRS
     # scenario (5 vehicles at 10 m, ~80 s of wall time at 3×) is opt-in too: the default suite keeps
-    # the static 6 and the quickstart's circling target, and the crossing line target below.
+    # the static 6 and the crossing line target below. The quickstart in reference mode (~45 s) is
+    # opt-in as well: its mission flies in the default suite at 3× as the session's quickstart_flight
+    # (feedback, judged on truth: tests/test_mqtt_e2e.py, tests/test_offline_live.py), and the
+    # reference controller is unit-tested (tests/test_controller.py).
     [pytest.param("mrs", "reference", marks=pytest.mark.soak), pytest.param("mrs", "feedback", marks=pytest.mark.soak),
      pytest.param("static6", "reference", marks=pytest.mark.soak), ("static6", "feedback"),
-     ("quickstart", "reference")],
+     pytest.param("quickstart", "reference", marks=pytest.mark.soak)],
     ids=["mrs-reference", "mrs-feedback", "static6-reference", "static6-feedback", "quickstart-reference"],
 )
 def test_capture_scenario(tmp_path: Path, scenario: str, mode: str) -> None:
