@@ -373,11 +373,15 @@ def test_simulator_stalled_3_s_vehicles_reattach_and_land(tmp_path: Path) -> Non
     assert r.code == 1, ctx  # flown, vehicles lost for a while: not a success, no ground-station failure
 
 
+@pytest.mark.soak
 def test_simulator_stalled_3_s_vehicles_resume_capture_when_the_mission_says_so(tmp_path: Path) -> None:
     """``control.on_reattach = "resume"``: the same 3 s stall mid-capture; every vehicle LOST, heard
     again and flown back into the capture (LOST → PRESTREAM → OFFBOARD → CAPTURE, event
     ``reattached`` with action resume), the capture phase goes on after it (not ended for want of
-    capturing vehicles), then every vehicle lands; truth: on the ground, disarmed."""
+    capturing vehicles), then every vehicle lands; truth: on the ground, disarmed.
+
+    Soak (opt-in): a second capture after the stall, ~55 s of wall time. The default suite flies the
+    same stall with the default ``on_reattach = "land"`` (LOST, heard again, re-attached, landed)."""
     path = _mission(tmp_path, "resume", link_timeout_s=2.0, on_reattach="resume", duration_s=40.0)
     with gcs_with_truth(path, tmp_path) as (ch, rec):
         _stall_mid_capture(ch)
