@@ -65,6 +65,9 @@ RESYNC_AFTER = 5
 _CLOCK_SLACK_S = 1.0
 
 
+CONNECT_RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+
 def zenoh_config(
     listen: Sequence[str],
     connect: Sequence[str],
@@ -86,6 +89,9 @@ def zenoh_config(
     conf.insert_json5("scouting/multicast/enabled", "true" if multicast_scouting else "false")
     conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    # a lost link (a router restarted, a radio outage) is retried every 0.25 s, backing off to 1 s
+    # (Zenoh's default backs off to 4 s): a client is back within ~1 s of its router (docs/zenoh.md §4)
+    conf.insert_json5("connect/retry", json.dumps(CONNECT_RETRY))
     if security is not None:
         tls = security.tls
         if tls is not None:
