@@ -207,6 +207,81 @@ def _fly(tmp_path: Path, n: int, *, delay_ms: float = 0.0, loss_pct: float = 0.0
     return Flight(summary, parts, codes, truth, rec, stats, outage, logs)
 
 
+# ------------------------------------------------------------------- the harness itself
+def test_namespaces_isolate_the_agents_and_are_removed_even_on_failure() -> None:
+    """Each agent reaches the ground side, never another agent; the namespaces (and their veth
+    pairs) are gone after the block, also when it raised."""
+    import subprocess
+    import sys
+
+    probe = "import socket,sys; s=socket.socket(); s.settimeout(2); s.connect((sys.argv[1], 9))"
+    with pytest.raises(RuntimeError, match="inside"), Network(2) as net:
+        names = [net.ground, *(s.ns for s in net.sites)]
+        assert set(names) <= set(our_namespaces())
+        a0, a1 = net.sites
+        to_peer = subprocess.run(net.exec_argv(a0.ns, [sys.executable, "-c", probe, a1.addr]),
+                                 capture_output=True, text=True, timeout=30, check=False)
+        assert to_peer.returncode != 0 and "unreachable" in to_peer.stderr, to_peer.stderr
+        # the ground side answers (nothing listens on port 9: refused, i.e. reached)
+        to_ground = subprocess.run(net.exec_argv(a0.ns, [sys.executable, "-c", probe, a0.ground_addr]),
+                                   capture_output=True, text=True, timeout=30, check=False)
+        assert "ConnectionRefusedError" in to_ground.stderr, to_ground.stderr
+        raise RuntimeError("inside")
+    assert not set(names) & set(our_namespaces())
+
+
+def test_relay_delays_emulates_loss_and_cuts_the_link(tmp_path: Path) -> None:
+    """The relay (in the ground namespace) between an agent-side client and a ground-side echo
+    server: every round trip takes at least twice the one-way delay; ``down`` holds every byte
+    until ``up``; the emulated segment loss is counted near its rate."""
+    import sys
+
+    echo = ("import socket; l=socket.create_server(('127.0.0.1', 9000)); print('ready', flush=True)\n"
+            "c,_=l.accept()\n"
+            "while (d := c.recv(65536)): c.sendall(d)")
+    client = ("import socket,sys,time; s=socket.create_connection((sys.argv[1], 9001), timeout=10)\n"
+              "for line in sys.stdin:\n"
+              "    n=int(line); t=time.monotonic(); s.sendall(b'x'*n); got=0\n"
+              "    while got < n: got += len(s.recv(65536))\n"
+              "    print(round((time.monotonic()-t)*1000, 1), flush=True)")
+    with Network(1) as net:
+        site = net.sites[0]
+        srv = Proc(net.exec_argv(net.ground, [sys.executable, "-c", echo]), tmp_path / "echo.log")
+        try:
+            assert srv.line(30.0) == "ready"
+            relay = start_relay(net, [("a0", f"{site.ground_addr}:9001", "127.0.0.1:9000")], tmp_path / "relay.log",
+                                delay_ms=20.0)
+            cl = Proc(net.exec_argv(site.ns, [sys.executable, "-c", client, site.ground_addr]), tmp_path / "client.log")
+            try:
+                def rtt_ms(nbytes: int, timeout_s: float = 10.0) -> float | None:
+                    assert cl.proc.stdin is not None
+                    cl.proc.stdin.write(f"{nbytes}\n".encode())
+                    cl.proc.stdin.flush()
+                    line = cl.line(timeout_s)
+                    return None if line is None else float(line)
+
+                first = rtt_ms(100, 30.0)  # the first one also waits for the relay's upstream connect
+                assert first is not None
+                rtts = [rtt_ms(100) for _ in range(5)]
+                assert all(r is not None and r >= 40.0 for r in rtts), rtts
+                relay.send("down a0")
+                assert rtt_ms(100, 1.0) is None  # held: nothing comes back while the link is down
+                relay.send("up a0")
+                assert cl.line(10.0) is not None  # ... and the held bytes are delivered after
+                relay.send("set a0 delay_ms=0 loss_pct=5")
+                for _ in range(20):
+                    assert rtt_ms(64 * 1448) is not None
+                st = relay_stats(relay)["a0"]
+                assert st["held_by_outage"] >= 1 and st["connections"] == 1, st
+                segs = st["segments"] - 12  # the 6 + 1 + 1 small round trips before loss was set
+                assert segs > 2000 and 2.0 < 100.0 * st["lost_segments"] / segs < 10.0, st
+            finally:
+                cl.stop()
+                relay.stop()
+        finally:
+            srv.kill()
+
+
 def _captured_on_truth(f: Flight, n: int, c: float) -> None:
     s, ctx = f.summary, f.context()
     assert s["agents"] == n and s["agent_exit_codes"] == {f"uav{i}": 0 for i in range(n)}, ctx
