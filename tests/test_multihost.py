@@ -269,11 +269,12 @@ def test_relay_delays_emulates_loss_and_cuts_the_link(tmp_path: Path) -> None:
                 relay.send("up a0")
                 assert cl.line(10.0) is not None  # ... and the held bytes are delivered after
                 relay.send("set a0 delay_ms=0 loss_pct=5")
+                before = relay_stats(relay)["a0"]
                 for _ in range(20):
                     assert rtt_ms(64 * 1448) is not None
                 st = relay_stats(relay)["a0"]
-                assert st["held_by_outage"] >= 1 and st["connections"] == 1, st
-                segs = st["segments"] - 12  # the 6 + 1 + 1 small round trips before loss was set
+                assert st["held_by_outage"] >= 1 and st["connections"] == 1 and before["lost_segments"] == 0, st
+                segs = st["segments"] - before["segments"]
                 assert segs > 2000 and 2.0 < 100.0 * st["lost_segments"] / segs < 10.0, st
             finally:
                 cl.stop()
