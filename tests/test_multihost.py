@@ -295,8 +295,7 @@ def _captured_on_truth(f: Flight, n: int, c: float) -> None:
     assert t.settle_time_s is not None and all(1.0 < v <= c**2 for v in t.final_s.values()), ctx
     for i in range(n):  # every agent heard every other one, and only through the router
         part = f.parts[i]
-        assert part is not None, ctx
-        print(f"uav{i} peers_heard {part.get('peers_heard')}")
+        assert part is not None and part["peers_heard"] == n - 1, ctx
     for name, st in f.relay.items():
         if name != "truth":
             assert st["connections"] >= 1 and st["bytes"] > 0, (name, st)
