@@ -347,7 +347,8 @@ def test_six_agents_router_killed_for_3_s_hold_then_recover(tmp_path: Path) -> N
     for i in range(n):
         part = f.parts[i]
         assert part is not None
-        ev = part["events"]
+        ev = json.loads((Path(part["run_dir"]) / "summary.json").read_text())["events"]  # not in the --json line
+        part["events"] = ev
         lost = [e for e in ev if e["kind"] == "target_lost" and t_kill <= e["t_s"] <= t_back + 1.0]
         assert lost, (i, [e for e in ev if e["kind"] != "phase"][:20])
         back = [e for e in ev if e["kind"] == "target_regained" and e["t_s"] >= lost[0]["t_s"]]
