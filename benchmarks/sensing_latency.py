@@ -46,9 +46,10 @@ from swarmgcs import schema
 from swarmgcs.bus import ZenohBus, zenoh_config
 from swarmgcs.config import Sensing
 from swarmgcs.estimation import EstimatorParams
-from swarmgcs.sensing import SensingInput
+from swarmgcs.sensing import SensingHub, SensingInput
 
 PREFIX = "swarm/bench-sensing"
+PATHS = ("per-key", "hub")
 
 
 def _free_port() -> int:
@@ -77,9 +78,12 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
     print("ready", flush=True)
     sys.stdin.readline()
 
+    spans_s: list[float] = []  # paced frames: first put's stamp to the last put's return
+
     def frame(phase: str) -> int:
         f = sense(time.monotonic(), pos, tgt, params, rng)
         sent = 0
+        t_first = time.monotonic()
         for i in range(n):
             rel = f.target_rel_m[i]
             nb = [schema.Neighbor(id=int(j), rel_pos_enu_m=(float(f.neighbor_rel_m[i, j, 0]),
@@ -93,6 +97,8 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
             pubs_n[i].put(schema.encode(schema.SensedNeighbors(t_s=time.monotonic(), sender=phase, id=i,
                                                                 neighbors=nb)))
             sent += 2
+        if phase == "paced":
+            spans_s.append(time.monotonic() - t_first)
         return sent
 
     sent = {"paced": 0, "flood": 0}
@@ -109,7 +115,10 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
     while time.monotonic() - t1 < flood_s:
         sent["flood"] += frame("flood")
     flood_wall = time.monotonic() - t1
-    print(json.dumps({"sent": sent, "flood_wall_s": flood_wall}), flush=True)
+    spans = sorted(spans_s) or [math.nan]
+    print(json.dumps({"sent": sent, "flood_wall_s": flood_wall,
+                      "frame_put_span_ms_p50": round(spans[len(spans) // 2] * 1e3, 3),
+                      "frame_put_span_ms_max": round(spans[-1] * 1e3, 3)}), flush=True)
     sys.stdin.readline()  # keep the session up until the parent has drained
     for p in (*pubs_t, *pubs_n):
         p.undeclare()
@@ -129,7 +138,38 @@ def _publisher_frame_cost(n: int, frames: int = 50) -> float:
         return (time.perf_counter() - t0) / frames * 1e3
 
 
-async def bench(n: int, paced_s: float, flood_s: float, rate_hz: float) -> dict[str, Any]:
+class _Traced(SensingInput):
+    """A SensingInput that stamps each target sample at every stage (``--stages`` only: the extra
+    decode in Zenoh's thread costs a few µs per sample). trace[t_s] = [callback entry, handed over,
+    moved into the queue on the loop]; the hook adds the applied time."""
+
+    def __init__(self, *a: Any, **kw: Any) -> None:
+        super().__init__(*a, **kw)
+        self.trace: dict[float, list[float]] = {}
+
+    def _receive(self, sample: Any, kind: Any) -> bool:
+        t_cb = time.monotonic()
+        wake = super()._receive(sample, kind)
+        if kind is schema.SensedTarget:
+            try:
+                m = schema.decode(bytes(sample.payload.to_bytes()), schema.SensedTarget)
+            except schema.SchemaError:
+                return wake
+            self.trace[m.t_s] = [t_cb, time.monotonic()]
+        return wake
+
+    def _transfer(self) -> None:
+        t = time.monotonic()
+        with self._lock:
+            items = list(self._handover)
+        super()._transfer()
+        for m in items:
+            if isinstance(m, schema.SensedTarget) and m.t_s in self.trace:
+                self.trace[m.t_s].append(t)
+
+
+async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: float,
+                stages: bool = False) -> dict[str, Any]:
     ep = f"tcp/127.0.0.1:{_free_port()}"
     child = await asyncio.create_subprocess_exec(
         sys.executable, __file__, "--publisher", ep, "--n", str(n), "--paced-s", str(paced_s),
@@ -145,18 +185,27 @@ async def bench(n: int, paced_s: float, flood_s: float, rate_hz: float) -> dict[
         first_last: dict[str, list[float]] = {"paced": [math.inf, -math.inf], "flood": [math.inf, -math.inf]}
         params = EstimatorParams(b_v_m_s=0.3, b_a_m_s2=0.3, stale_s=0.5)
         pos, _ = _positions(n)
-        with ZenohBus((), [ep]) as bus:
-            inputs = [SensingInput(bus, PREFIX, i, Sensing(), loop, params=params, clock=time.monotonic,
-                                   queue_size=16) for i in range(n)]
+        with ZenohBus((), [ep]) as bus, SensingHub(bus, PREFIX, loop) as hub:
+            kind = _Traced if stages else SensingInput
+            inputs = [kind(bus, PREFIX, i, Sensing(), loop, params=params, clock=time.monotonic,
+                           queue_size=16, hub=hub if path == "hub" else None) for i in range(n)]
+            if path == "hub":
+                hub.start()
 
             at_flood: list[int] = []  # samples applied (target + neighbours) when the flood began
 
             def applied() -> int:
                 return sum(st.target_accepted + st.neighbors_accepted for st in (si.stats for si in inputs))
 
+            stage_rows: list[list[float]] = []  # paced: [put, callback, handed over, queued, applied]
+
             def hook(m: schema.SensedTarget) -> None:
                 now = time.monotonic()
                 lat[m.sender].append(now - m.t_s)
+                if stages and m.sender == "paced":
+                    tr = inputs[m.id].trace.pop(m.t_s, None)  # type: ignore[attr-defined]
+                    if tr is not None and len(tr) == 3:
+                        stage_rows.append([m.t_s, *tr, now])
                 fl = first_last[m.sender]
                 fl[0], fl[1] = min(fl[0], now), max(fl[1], now)
                 if m.sender == "flood" and not at_flood:
@@ -180,7 +229,9 @@ async def bench(n: int, paced_s: float, flood_s: float, rate_hz: float) -> dict[
 
             await until(lambda: bool(list(bus.session.info.peers_zid())), 10.0)  # link to the publisher up
             async with asyncio.TaskGroup() as tg:
-                tasks = [tg.create_task(si.run(), name=f"uav{si.vehicle_id}.sensing") for si in inputs]
+                # the old path applies samples in one task per vehicle; the hub applies them on arrival
+                tasks = [tg.create_task(si.run(), name=f"uav{si.vehicle_id}.sensing")
+                         for si in inputs if path == "per-key"]
                 tasks.append(tg.create_task(own_state(), name="bench.own_state"))
                 child.stdin.write(b"go\n")
                 await child.stdin.drain()
@@ -207,6 +258,15 @@ async def bench(n: int, paced_s: float, flood_s: float, rate_hz: float) -> dict[
     def pct(xs: list[float], q: float) -> float:
         return round(float(np.percentile(xs, q)) * 1e3, 3) if xs else math.nan
 
+    stage_figs: dict[str, Any] = {}
+    if stages and stage_rows:
+        a = np.array(stage_rows)
+        names = ["put->callback", "callback->handed_over", "handed_over->queued", "queued->applied", "total"]
+        d = [a[:, 1] - a[:, 0], a[:, 2] - a[:, 1], a[:, 3] - a[:, 2], a[:, 4] - a[:, 3], a[:, 4] - a[:, 0]]
+        stage_figs = {nm: {"p50": pct(list(x), 50), "p99": pct(list(x), 99), "max": pct(list(x), 100)}
+                      for nm, x in zip(names, d, strict=True)}
+        stage_figs["samples"] = len(stage_rows)
+
     sent = report["sent"]
     tot = {k: sum(getattr(s, k) for s in stats) for k in (
         "received", "target_accepted", "neighbors_accepted", "stale", "dropped_oldest", "dropped_handover",
@@ -217,6 +277,7 @@ async def bench(n: int, paced_s: float, flood_s: float, rate_hz: float) -> dict[
     paced_targets = len(lat["paced"])
     return {
         "vehicles": n,
+        "path": path,
         "paced_rate_hz": rate_hz,
         "paced_samples": sent["paced"],
         "paced_target_updates": paced_targets,
@@ -236,6 +297,9 @@ async def bench(n: int, paced_s: float, flood_s: float, rate_hz: float) -> dict[
         "rejected_stale": tot["stale"],
         "rejected_other": tot["out_of_order"] + tot["malformed"] + tot["no_own_state"],
         "stub_publish_frame_ms": round(_publisher_frame_cost(n), 3),
+        "publisher_frame_put_span_ms_p50": report.get("frame_put_span_ms_p50"),
+        "publisher_frame_put_span_ms_max": report.get("frame_put_span_ms_max"),
+        **({"stages_ms": stage_figs} if stages else {}),
     }
 
 
@@ -243,9 +307,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--publisher", metavar="ENDPOINT", help=argparse.SUPPRESS)
     ap.add_argument("--n", type=int, nargs="*", default=[10, 100])
+    ap.add_argument("--path", nargs="*", choices=PATHS, default=list(PATHS),
+                    help="hub: one SensingHub for every vehicle (what swarmgcs uses); per-key: each "
+                         "SensingInput's own two subscriptions and a consumer task (the path before the hub)")
     ap.add_argument("--paced-s", type=float, default=5.0)
     ap.add_argument("--flood-s", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=10.0)
+    ap.add_argument("--stages", action="store_true",
+                    help="also time each stage of the path (adds a decode per sample in Zenoh's thread)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)  # per-sample rejection warnings would flood the output
     if args.publisher:
@@ -255,15 +324,19 @@ def main() -> None:
     zv = importlib.metadata.version("eclipse-zenoh")
     print(f"sensing latency: loopback Zenoh {zv}, python {platform.python_version()}, {platform.machine()}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
-    print(f"{'N':>5} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'flood applied/s':>16} {'flood sent/s':>13} "
-          f"{'dropped':>8} {'stale':>7} {'stub frame ms':>14}")
-    for n in args.n:
-        row = asyncio.run(bench(n, args.paced_s, args.flood_s, args.rate))
+    print(f"{'N':>5} {'path':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'flood applied/s':>16} "
+          f"{'flood sent/s':>13} {'dropped':>8} {'stale':>7} {'stub frame ms':>14}")
+    for n, path in [(n, path) for n in args.n for path in args.path]:
+        row = asyncio.run(bench(n, path, args.paced_s, args.flood_s, args.rate, args.stages))
         rows.append(row)
-        print(f"{n:>5} {row['latency_ms_p50']:>8.2f} {row['latency_ms_p99']:>8.2f} {row['latency_ms_max']:>8.2f} "
-              f"{row['flood_applied_samples_per_s']:>16,} {row['flood_publish_per_s']:>13,} "
+        print(f"{n:>5} {path:>8} {row['latency_ms_p50']:>8.2f} {row['latency_ms_p99']:>8.2f} "
+              f"{row['latency_ms_max']:>8.2f} {row['flood_applied_samples_per_s']:>16,} "
+              f"{row['flood_publish_per_s']:>13,} "
               f"{row['dropped_oldest'] + row['dropped_handover']:>8} {row['rejected_stale']:>7} "
               f"{row['stub_publish_frame_ms']:>14.2f}")
+        for name, fig in row.get("stages_ms", {}).items():
+            if isinstance(fig, dict):
+                print(f"      {name:<24} p50 {fig['p50']:7.2f}  p99 {fig['p99']:7.2f}  max {fig['max']:7.2f} ms")
     cmd = "/work/venv/bin/python benchmarks/sensing_latency.py"
     print(json.dumps({"benchmark": "sensing_latency", "command": cmd, "python": platform.python_version(),
                       "zenoh": zv, "cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2),

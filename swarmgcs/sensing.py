@@ -37,13 +37,14 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
 
 import msgspec
 import numpy as np
+import zenoh
 
 from swarmgcs import schema
 from swarmgcs.estimation import (
@@ -59,7 +60,7 @@ if TYPE_CHECKING:
     from swarmgcs.bus import Latest, ZenohBus
     from swarmgcs.config import Mission, Sensing
 
-__all__ = ["SensingInput", "SensingStats", "SimClock", "stack_neighbor_offsets"]
+__all__ = ["HubStats", "SensingHub", "SensingInput", "SensingStats", "SimClock", "stack_neighbor_offsets"]
 
 log = logging.getLogger("swarmgcs.sensing")
 
@@ -168,6 +169,7 @@ class SensingInput:
         clock: Callable[[], float | None],
         queue_size: int = 16,
         on_event: Callable[[int, EstimatorEvent], None] | None = None,
+        hub: SensingHub | None = None,
     ) -> None:
         if queue_size < 1:
             raise ValueError("queue_size must be >= 1")
@@ -191,6 +193,12 @@ class SensingInput:
         self._last_log: dict[str, float] = {}
         self._closed = False
         self._subs: list[Any] = []
+        self._hub = hub
+        if hub is not None:  # the hub's subscription and thread deliver this vehicle's samples
+            if hub.loop is not loop:
+                raise ValueError("the sensing hub serves another event loop")
+            hub.register(self)
+            return
         session = bus.session
         self._subs.append(session.declare_subscriber(schema.key_sense_target(prefix, vehicle_id), self._on_target))
         self._subs.append(
@@ -224,6 +232,8 @@ class SensingInput:
 
     def close(self) -> None:
         self._closed = True
+        if self._hub is not None:
+            self._hub.unregister(self)
         subs, self._subs = self._subs, []
         for s in subs:
             try:
@@ -239,6 +249,19 @@ class SensingInput:
         self._on_sample(sample, schema.SensedNeighbors)
 
     def _on_sample(self, sample: Any, kind: type[schema.SensedTarget] | type[schema.SensedNeighbors]) -> None:
+        """Zenoh's callback (own subscriptions): take the sample, wake the loop if none is pending."""
+        if self._receive(sample, kind):
+            try:
+                self._loop.call_soon_threadsafe(self._transfer)
+            except RuntimeError:  # loop closed: shutting down
+                with self._lock:
+                    self._wakeup_pending = False
+
+    def _receive(self, sample: Any, kind: type[schema.SensedTarget] | type[schema.SensedNeighbors]) -> bool:
+        """Decode, check and hand one sample over (off the loop: Zenoh's or the hub's thread).
+
+        True when a transfer has to be scheduled on the loop (none was pending); the caller
+        schedules it (one ``call_soon_threadsafe`` per input, or one per batch with a hub)."""
         try:
             with self._lock:
                 self._stats.received += 1
@@ -254,13 +277,13 @@ class SensingInput:
                 v = _version_of(raw)
                 reason = "wrong_version" if v is not None and v != schema.SCHEMA_VERSION else "malformed"
                 self._count(reason, f"{kind.__name__}: {err}")
-                return
+                return False
             if msg.id != self.vehicle_id:
                 self._count("wrong_id", f"{kind.__name__} for vehicle {msg.id} on vehicle {self.vehicle_id}'s key")
-                return
+                return False
             with self._lock:
                 if self._closed:
-                    return
+                    return False
                 dropped = len(self._handover) >= self._handover_max
                 if dropped:
                     self._handover.popleft()
@@ -270,15 +293,11 @@ class SensingInput:
                 self._wakeup_pending = True
             if dropped:
                 self._warn("dropped_handover", "event loop not draining: dropped the oldest sample")
-            if wake:
-                try:
-                    self._loop.call_soon_threadsafe(self._transfer)
-                except RuntimeError:  # loop closed: shutting down
-                    with self._lock:
-                        self._wakeup_pending = False
+            return wake
         except Exception:  # never let an exception escape into Zenoh's thread
             self._count("malformed", "unexpected error while decoding")
             log.debug("sensing callback failed", exc_info=True)
+            return False
 
     # ---------------------------------------------------------------------------- event loop
     def _transfer(self) -> None:
@@ -438,6 +457,228 @@ class SensingInput:
                 self._last_log[reason] = now
         if due:
             log.warning(text)
+
+
+@dataclass
+class HubStats:
+    """Counters of a :class:`SensingHub` (totals since start)."""
+
+    received: int = 0  # samples taken off Zenoh's channels
+    unrouted: int = 0  # on a sensing key of no registered vehicle, or not a sensing key at all
+    batches: int = 0  # batches handed over (one GIL acquisition, at most one loop wake-up each)
+    largest_batch: int = 0
+    wakeups: int = 0  # call_soon_threadsafe calls
+
+
+_SensedKind = type[schema.SensedTarget] | type[schema.SensedNeighbors]
+_KIND_OF_TOPIC: dict[str, _SensedKind] = {
+    "sense/target": schema.SensedTarget,
+    "sense/neighbors": schema.SensedNeighbors,
+}
+
+
+class SensingHub:
+    """The sensing keys of many vehicles on one subscription, one thread and one loop wake-up.
+
+    Without it each :class:`SensingInput` declares two subscriptions with Python callbacks, and
+    zenoh-python runs every such callback on a Python thread of its own: 200 threads at 100
+    vehicles, each taking the GIL for every sample and waking the loop for its vehicle, so a
+    frame's samples queue for the GIL behind one another and behind the loop
+    (benchmarks/sensing_latency.py, docs/zenoh.md). The hub declares one subscription per key
+    expression (``<prefix>/uav/*/sense/*`` for ``vehicles=None``, the process flying every
+    vehicle; ``<prefix>/uav/<i>/sense/*`` per vehicle otherwise, so an agent is sent only its
+    own vehicles' data) with a FIFO channel that Zenoh fills on the Rust side (no Python on
+    Zenoh's threads). One thread per subscription blocks on it without the GIL, takes whatever
+    has arrived (up to ``max_batch`` samples) under one GIL acquisition, routes each sample by
+    its key to its vehicle's input (decoded and checked there, as before, then its bounded
+    hand-over) and wakes the loop once per batch. On the loop the hub moves each input's
+    samples into its queue and, with ``apply_on_arrival``, applies them there and then (no
+    per-vehicle task needed; :meth:`SensingInput.run` still works).
+
+    The channel holds ``capacity`` samples: it only fills if the thread cannot get the GIL,
+    then Zenoh waits (nothing is dropped silently; drops are counted in the inputs' bounded
+    hand-overs). Samples on keys of no registered vehicle are counted (``unrouted``) and dropped.
+    Use as a context manager: register the inputs (``SensingInput(..., hub=hub)``), then
+    :meth:`start`; :meth:`close` undeclares the subscriptions and joins the threads (bounded).
+    """
+
+    def __init__(
+        self,
+        bus: ZenohBus,
+        prefix: str,
+        loop: asyncio.AbstractEventLoop,
+        *,
+        vehicles: Iterable[int] | None = None,
+        capacity: int = 4096,
+        max_batch: int = 256,
+        apply_on_arrival: bool = True,
+    ) -> None:
+        if capacity < 1 or max_batch < 1:
+            raise ValueError("capacity and max_batch must be >= 1")
+        self.prefix = prefix.rstrip("/")
+        self.loop = loop
+        self.apply_on_arrival = apply_on_arrival
+        self._bus = bus
+        self._head = f"{self.prefix}/uav/"
+        if vehicles is None:
+            self.keys = [f"{self._head}*/sense/*"]
+        else:
+            self.keys = [f"{self._head}{int(i)}/sense/*" for i in sorted(set(vehicles))]
+        self._capacity = capacity
+        self._max_batch = max_batch
+        self._inputs: dict[int, SensingInput] = {}
+        self._dirty: list[SensingInput] = []
+        self._pending = False
+        self._lock = threading.Lock()
+        self._stats = HubStats()
+        self._subs: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._closed = False
+        self._last_log = -math.inf
+
+    def __enter__(self) -> SensingHub:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # ---------------------------------------------------------------------------- inputs
+    def register(self, si: SensingInput) -> None:
+        with self._lock:
+            if si.vehicle_id in self._inputs:
+                raise ValueError(f"vehicle {si.vehicle_id} already has a sensing input on this hub")
+            self._inputs[si.vehicle_id] = si
+
+    def unregister(self, si: SensingInput) -> None:
+        with self._lock:
+            if self._inputs.get(si.vehicle_id) is si:
+                del self._inputs[si.vehicle_id]
+
+    @property
+    def stats(self) -> HubStats:
+        with self._lock:
+            return dataclasses.replace(self._stats)
+
+    # ---------------------------------------------------------------------------- lifecycle
+    def start(self) -> None:
+        """Declare the subscriptions and start their threads (once)."""
+        if self._subs or self._closed:
+            return
+        session = self._bus.session
+        try:
+            for key in self.keys:
+                sub = session.declare_subscriber(key, zenoh.handlers.FifoChannel(self._capacity))
+                self._subs.append(sub)
+                th = threading.Thread(target=self._pump, args=(sub.handler,), name=f"sensing-hub {key}",
+                                      daemon=True)
+                self._threads.append(th)
+                th.start()
+        except BaseException:
+            self.close()
+            raise
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Undeclare the subscriptions (which ends the threads' waits) and join the threads."""
+        self._closed = True
+        subs, self._subs = self._subs, []
+        for sub in subs:
+            try:
+                sub.undeclare()
+            except Exception:  # closing must not fail the shutdown
+                log.debug("undeclare failed", exc_info=True)
+        threads, self._threads = self._threads, []
+        deadline = time.monotonic() + timeout_s
+        for th in threads:
+            if th is not threading.current_thread():
+                th.join(max(0.0, deadline - time.monotonic()))
+                if th.is_alive():
+                    log.warning("%s did not end within %.1f s", th.name, timeout_s)
+
+    # ---------------------------------------------------------------------------- hub threads
+    def _pump(self, handler: Any) -> None:
+        """One subscription's thread: block (GIL released) for a sample, take the rest of the
+        batch without blocking, route it, wake the loop once."""
+        while not self._closed:
+            try:
+                first = handler.recv()
+            except Exception:  # the channel is closed (undeclared, session closed): done
+                return
+            batch = [first]
+            try:
+                while len(batch) < self._max_batch:
+                    nxt = handler.try_recv()
+                    if nxt is None:
+                        break
+                    batch.append(nxt)
+            except Exception:  # closed while draining: route what was taken
+                log.debug("sensing hub channel closed", exc_info=True)
+            self.deliver(batch)
+
+    def deliver(self, samples: Sequence[Any]) -> None:
+        """Route a batch of Zenoh samples to their inputs, then wake the loop once (hub thread)."""
+        dirty: list[SensingInput] = []
+        unrouted = 0
+        for sample in samples:
+            try:
+                si, kind = self._route(str(sample.key_expr))
+            except Exception:  # a sample without a usable key
+                si, kind = None, None
+            if si is None or kind is None:
+                unrouted += 1
+                continue
+            if si._receive(sample, kind):
+                dirty.append(si)
+        with self._lock:
+            st = self._stats
+            st.received += len(samples)
+            st.unrouted += unrouted
+            st.batches += 1
+            st.largest_batch = max(st.largest_batch, len(samples))
+            self._dirty.extend(dirty)
+            wake = bool(self._dirty) and not self._pending and not self._closed
+            if wake:
+                self._pending = True
+                st.wakeups += 1
+        if unrouted:
+            self._warn_unrouted(unrouted)
+        if wake:
+            try:
+                self.loop.call_soon_threadsafe(self._dispatch)
+            except RuntimeError:  # loop closed: shutting down
+                with self._lock:
+                    self._pending = False
+
+    def _route(self, key: str) -> tuple[SensingInput | None, _SensedKind | None]:
+        """``<prefix>/uav/<id>/sense/<topic>`` -> (that vehicle's input, message type)."""
+        if not key.startswith(self._head):
+            return None, None
+        vid_s, _, topic = key[len(self._head):].partition("/")
+        kind = _KIND_OF_TOPIC.get(topic)
+        if kind is None or not (vid_s.isascii() and vid_s.isdigit()) or len(vid_s) > 9:
+            return None, None
+        return self._inputs.get(int(vid_s)), kind
+
+    def _warn_unrouted(self, n: int) -> None:
+        now = time.monotonic()
+        if now - self._last_log >= _LOG_EVERY_S:
+            self._last_log = now
+            log.warning("sensing hub %s: %d sample(s) on keys of no vehicle here (dropped)", self.prefix, n)
+
+    # ---------------------------------------------------------------------------- event loop
+    def _dispatch(self) -> None:
+        """Loop side: move every waiting input's samples into its queue (and apply them)."""
+        with self._lock:
+            dirty, self._dirty = self._dirty, []
+            self._pending = False
+        for si in dirty:
+            try:
+                si._transfer()
+                if self.apply_on_arrival:
+                    si.drain()
+            except Exception:  # one vehicle's failure must not starve the others
+                log.exception("uav%d: sensing input failed while applying samples", si.vehicle_id)
 
 
 def stack_neighbor_offsets(

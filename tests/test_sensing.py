@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import math
 import socket
+import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
 from typing import Any
@@ -25,7 +26,7 @@ from swarmgcs.bus import Latest, ZenohBus, zenoh_config
 from swarmgcs.capture import interaction_from_offsets
 from swarmgcs.config import Sensing
 from swarmgcs.estimation import EstimatorParams, Track
-from swarmgcs.sensing import SensingInput, SimClock, stack_neighbor_offsets
+from swarmgcs.sensing import SensingHub, SensingInput, SimClock, stack_neighbor_offsets
 
 PREFIX = "swarm/test-sensing"
 
@@ -461,3 +462,170 @@ def test_latest_value_box_pulls_the_newest_sample_and_rejects_bad_ones() -> None
             assert box.value is not None and box.value.t_s == 50.0 and box.value.pos_enu_m == (50.0, 0.0, 0.0)
 
     asyncio.run(asyncio.wait_for(main(), 20.0))
+
+
+# ------------------------------------------------------------------------------------- sensing hub
+class _KeyedSample:
+    """What the hub reads off a Zenoh sample: its key and its payload."""
+
+    class _Payload:
+        def __init__(self, b: bytes) -> None:
+            self._b = b
+
+        def to_bytes(self) -> bytes:
+            return self._b
+
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr = key
+        self.payload = self._Payload(payload)
+
+
+def _target_sample(vid: int, t: float, *, key_vid: int | None = None) -> _KeyedSample:
+    key = schema.key_sense_target(PREFIX, vid if key_vid is None else key_vid)
+    return _KeyedSample(key, _target_json(t, vid))
+
+
+def _neighbors_sample(vid: int, t: float) -> _KeyedSample:
+    body = {"t_s": t, "sender": "s", "id": vid, "v": 1, "neighbors": [{"id": vid + 1, "rel_pos_enu_m": [1.0, 0, 0]}]}
+    return _KeyedSample(schema.key_sense_neighbors(PREFIX, vid), msgspec.json.encode(body))
+
+
+def test_hub_routes_a_batch_by_key_and_wakes_the_loop_once() -> None:
+    """Samples of several vehicles taken in batches off the hub's thread: each lands in its own
+    vehicle's input (checked there as before), keys of no vehicle here are counted and dropped, the
+    loop is woken once however many batches and vehicles wait, and the samples are applied on
+    arrival, with no consumer task."""
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        clock = _FakeClock(10.0)
+        bus = ZenohBus()  # never opened: with a hub the inputs declare nothing themselves
+        with SensingHub(bus, PREFIX, loop) as hub:
+            inputs = [SensingInput(bus, PREFIX, i, Sensing(), loop, params=_params(), clock=clock, hub=hub)
+                      for i in range(3)]
+            for si in inputs:
+                si.set_own_state(10.0, np.zeros(3), np.zeros(3))
+            first = [_target_sample(i, 9.8) for i in range(3)] + [_neighbors_sample(1, 9.8)]
+            second = [
+                *(_target_sample(i, 9.9) for i in range(3)),
+                _target_sample(7, 9.9),  # no input for vehicle 7 here
+                _KeyedSample(f"{PREFIX}/uav/x/sense/target", _target_json(9.9, 0)),
+                _KeyedSample(f"{PREFIX}/uav/1/sense/other", _target_json(9.9, 1)),
+                _KeyedSample(f"{PREFIX}/elsewhere", b"{}"),
+                _target_sample(1, 9.95, key_vid=2),  # vehicle 1's message on vehicle 2's key
+                _KeyedSample(schema.key_sense_target(PREFIX, 0), b"not json"),
+            ]
+            def send() -> None:  # from a thread of its own, as the hub's thread does
+                hub.deliver(first)
+                hub.deliver(second)
+
+            sender = threading.Thread(target=send)
+            sender.start()
+            sender.join(5.0)
+            assert not sender.is_alive()
+            # nothing has run on the loop yet: both batches wait behind one wake-up
+            st = hub.stats
+            assert (st.batches, st.wakeups, st.received, st.largest_batch) == (2, 1, 13, 9)
+            assert st.unrouted == 4
+            assert [si.pending_handover for si in inputs] == [2, 3, 2]
+            await _until(lambda: all(si.pending_handover == 0 and si.queue_size == 0 for si in inputs), 2.0,
+                         "the hub's dispatch")
+            assert [si.stats.target_accepted for si in inputs] == [2, 2, 2]
+            assert [si.stats.neighbors_accepted for si in inputs] == [0, 1, 0]
+            assert inputs[0].stats.malformed == 1 and inputs[2].stats.wrong_id == 1
+            assert sum(si.stats.rejected for si in inputs) == 2
+            est = inputs[1].target_estimate(10.0)
+            assert est is not None and est.usable
+            # a closed input is unregistered: its samples are unrouted from then on
+            inputs[2].close()
+            hub.deliver([_target_sample(2, 10.0)])
+            assert hub.stats.unrouted == 5 and hub.stats.wakeups == 1
+            with pytest.raises(ValueError, match="already has a sensing input"):
+                SensingInput(bus, PREFIX, 0, Sensing(), loop, params=_params(), clock=clock, hub=hub)
+
+    asyncio.run(asyncio.wait_for(main(), 10.0))
+
+
+def test_hub_without_apply_on_arrival_queues_for_the_consumer() -> None:
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        clock = _FakeClock(10.0)
+        bus = ZenohBus()
+        with SensingHub(bus, PREFIX, loop, apply_on_arrival=False) as hub:
+            si = SensingInput(bus, PREFIX, 0, Sensing(), loop, params=_params(), clock=clock, hub=hub, queue_size=2)
+            si.set_own_state(10.0, np.zeros(3), np.zeros(3))
+            hub.deliver([_target_sample(0, 9.7), _target_sample(0, 9.8), _target_sample(0, 9.9)])
+            await _until(lambda: si.pending_handover == 0, 2.0, "the hub's dispatch")
+            s = si.stats  # bounded at both stages, drop-oldest, counted
+            assert si.queue_size == 2 and s.target_accepted == 0 and s.dropped_handover == 1
+            hub.deliver([_target_sample(0, 9.95)])
+            await _until(lambda: si.pending_handover == 0, 2.0, "the hub's dispatch")
+            assert si.queue_size == 2 and si.stats.dropped_oldest == 1
+            stamps: list[float] = []
+            si.on_update = lambda m: stamps.append(m.t_s)
+            assert si.drain() == 2 and stamps == [9.9, 9.95]
+
+    asyncio.run(asyncio.wait_for(main(), 10.0))
+
+
+@pytest.mark.network
+def test_hub_on_zenoh_takes_only_its_vehicles_keys() -> None:
+    """Real sessions: a hub for every vehicle (one wildcard subscription) and a hub for vehicle 1
+    only (an agent's: Zenoh sends it vehicle 1's keys alone). Both apply their samples with no
+    consumer task; closing ends their threads."""
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        clock = _FakeClock()
+        pos = np.array([[0.0, 0.0, 10.0], [2.0, 1.0, 10.0], [3.0, -1.0, 10.0]])
+        tgt = np.array([2.0, 8.0, 10.0])
+        ep = f"tcp/127.0.0.1:{_free_port()}"
+        stub = zenoh.open(zenoh_config([ep], []))
+        try:
+            with ZenohBus((), [ep]) as bus_all, ZenohBus((), [ep]) as bus_one, \
+                    SensingHub(bus_all, PREFIX, loop) as hub_all, \
+                    SensingHub(bus_one, PREFIX, loop, vehicles=[1]) as hub_one, \
+                    SensingPublisher(PREFIX, 3, SensorParams(), session=stub, seed=2) as pub:
+                assert hub_one.keys == [f"{PREFIX}/uav/1/sense/*"]
+                mk = lambda bus, hub, i: SensingInput(bus, PREFIX, i, Sensing(), loop,  # noqa: E731
+                                                      params=_params(), clock=clock, hub=hub)
+                all_in = [mk(bus_all, hub_all, i) for i in (0, 1)]  # vehicle 2 has no input here
+                one = mk(bus_one, hub_one, 1)
+                last: dict[int, float] = {}  # id(input) -> newest applied target stamp
+
+                def keep_last(key: int) -> Callable[[schema.SensedTarget], None]:
+                    return lambda m: last.__setitem__(key, m.t_s)
+
+                for si in (*all_in, one):
+                    si.on_update = keep_last(id(si))
+                hub_all.start()
+                hub_one.start()
+                threads = [*hub_all._threads, *hub_one._threads]
+                assert len(threads) == 2 and all(th.is_alive() for th in threads)
+                k = [0]
+
+                def step() -> None:
+                    k[0] += 1
+                    clock.t = k[0] / 10.0
+                    for si in (*all_in, one):
+                        si.set_own_state(clock.t, pos[si.vehicle_id], np.zeros(3))
+                    pub.publish(clock.t, pos, tgt)
+
+                await _connect(step, lambda: one.stats.target_accepted > 0 and all_in[0].stats.target_accepted > 0)
+                for _ in range(20):
+                    step()
+                    await _until(lambda: all(last.get(id(si), -1.0) >= clock.t - 1e-9 for si in (*all_in, one)),
+                                 3.0, f"frame t={clock.t:.1f}")
+                for si in (*all_in, one):
+                    est = si.target_estimate(clock.t)
+                    assert est is not None and est.usable
+                    np.testing.assert_allclose(est.pos_enu_m, tgt, atol=0.5)
+                    assert si.stats.rejected == 0 and si.stats.dropped_handover == 0
+                assert hub_all.stats.unrouted > 0  # vehicle 2's samples reach the wildcard
+                assert hub_one.stats.unrouted == 0  # and never the agent's hub
+                assert hub_one.stats.received == one.stats.received
+            assert not any(th.is_alive() for th in threads)
+        finally:
+            stub.close()
+
+    asyncio.run(asyncio.wait_for(main(), 30.0))
