@@ -26,7 +26,7 @@ import numpy as np
 
 from swarmgcs import schema
 from swarmgcs.estimation import ErrorAudit, EstimatorEvent, TargetEstimate
-from swarmgcs.sensing import SensingInput, stack_neighbor_offsets
+from swarmgcs.sensing import SensingHub, SensingInput, sensing_prefix, stack_neighbor_offsets
 
 if TYPE_CHECKING:
     from swarmgcs.bus import Latest, ZenohBus
@@ -64,10 +64,17 @@ class SensedFleet:
         self.dim = cap.dim
         self.inputs: dict[int, SensingInput] = {}
         self.audits: dict[int, ErrorAudit] = {}
+        ids = list(owned)
+        # one subscription for the whole fleet, or one per vehicle when this process flies a part of
+        # it (an agent): Zenoh then sends it only its own vehicles' sensing (swarmgcs.sensing.SensingHub)
+        every = set(ids) >= set(range(mission.fleet.count))
+        self.hub = SensingHub(bus, sensing_prefix(mission), loop, vehicles=None if every else ids)
         try:
-            for i in owned:
-                self.inputs[i] = SensingInput.from_mission(bus, mission, i, loop, clock, on_event=on_event)
+            for i in ids:
+                self.inputs[i] = SensingInput.from_mission(bus, mission, i, loop, clock, on_event=on_event,
+                                                           hub=self.hub)
                 self.audits[i] = ErrorAudit(cap.b_v, cap.b_a, dim=cap.dim)
+            self.hub.start()
         except BaseException:
             self.close()
             raise
@@ -80,6 +87,7 @@ class SensedFleet:
         self.close()
 
     def close(self) -> None:
+        self.hub.close()
         for si in self.inputs.values():
             si.close()
 

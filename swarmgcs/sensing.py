@@ -1,22 +1,30 @@
 """Ground-station side of relative sensing: one vehicle's ``sense/target`` and ``sense/neighbors``.
 
-Data path (docs/zenoh.md)::
+Data path (docs/zenoh.md), with a :class:`SensingHub` (what :class:`swarmgcs.inputs.SensedFleet`
+uses)::
 
-    Zenoh thread                            event loop
-    ───────────                             ──────────
-    sample -> decode (msgspec, strict)      _transfer: hand-over buffer -> bounded asyncio.Queue,
-      malformed / wrong version / wrong id    drop-oldest (counted, logged)
-      rejected and counted here             drain(): timing checks, TargetEstimator.update,
-      -> hand-over deque (≤ queue_size)       latest neighbour set
-      -> loop.call_soon_threadsafe ──────────▶ (one wake-up pending at most)
+    Zenoh (Rust)          hub thread (one per subscription)     event loop
+    ────────────          ─────────────────────────────────     ──────────
+    <prefix>/uav/*/sense/* recv() without the GIL, then up to   _dispatch: each waiting input's
+    -> FIFO channel        max_batch more without blocking;     hand-over -> bounded asyncio.Queue
+                           per sample: route by key, decode       (drop-oldest, counted), then
+                           (msgspec, strict), reject and count    drain(): timing checks,
+                           malformed / wrong version / wrong id;  TargetEstimator.update, latest
+                           accepted -> that vehicle's hand-over   neighbour set
+                           deque (≤ queue_size);
+                           one call_soon_threadsafe per batch ──▶ (one wake-up pending at most)
 
-Decoding happens in Zenoh's thread so a flood of garbage never reaches the loop. Accepted messages
-go into a small thread-side hand-over deque and one ``call_soon_threadsafe`` wake-up (never more
-than one pending, so a flood cannot fill the loop's ready queue) moves them into the per-vehicle
-``asyncio.Queue(queue_size)``. Both stages are bounded by ``queue_size`` and drop the *oldest*
-sample when full (newer data supersedes older for a tracker): ``dropped_handover`` counts drops
-while the loop was stalled, ``dropped_oldest`` drops from the queue. Memory stays bounded and
-the newest samples survive whatever arrives.
+Without a hub each input declares its own two subscriptions with callbacks (zenoh-python runs
+each on a Python thread of its own), hands its samples over the same way and wakes the loop once
+per input; its :meth:`SensingInput.run` task (or the reader's :meth:`SensingInput.drain`) applies
+them. The hub exists because that costs two Python threads per vehicle, each taking the GIL for
+each sample: at 100 vehicles a frame's 200 samples queued for the GIL and the loop (the p99 of
+``benchmarks/sensing_latency.py``, docs/results.md).
+
+Decoding happens off the loop so a flood of garbage never reaches it. Both stages are bounded by
+``queue_size`` and drop the *oldest* sample when full (newer data supersedes older for a tracker):
+``dropped_handover`` counts drops while the loop was stalled, ``dropped_oldest`` drops from the
+queue. Memory stays bounded and the newest samples survive whatever arrives.
 
 Time: samples carry the sensor's stamp ``t_s`` (sim seconds with sitl_stub). "Now" comes from the
 ``clock`` callable given (:class:`SimClock` follows the stub's ``clock`` topic); stale
@@ -60,7 +68,15 @@ if TYPE_CHECKING:
     from swarmgcs.bus import Latest, ZenohBus
     from swarmgcs.config import Mission, Sensing
 
-__all__ = ["HubStats", "SensingHub", "SensingInput", "SensingStats", "SimClock", "stack_neighbor_offsets"]
+__all__ = [
+    "HubStats",
+    "SensingHub",
+    "SensingInput",
+    "SensingStats",
+    "SimClock",
+    "sensing_prefix",
+    "stack_neighbor_offsets",
+]
 
 log = logging.getLogger("swarmgcs.sensing")
 
@@ -140,6 +156,11 @@ class SimClock:
         return msg.t_s + min(self.box.age_s() * msg.speed, self.max_ahead_s)
 
 
+def sensing_prefix(mission: Mission) -> str:
+    """The key prefix of a mission's sensing topics: ``<zenoh.prefix>/<name>``."""
+    return f"{mission.zenoh.prefix.rstrip('/')}/{mission.name}"
+
+
 @dataclass(frozen=True, slots=True)
 class _Neighbors:
     t_s: float
@@ -215,7 +236,7 @@ class SensingInput:
         **kw: Any,
     ) -> SensingInput:
         """Prefix ``<zenoh.prefix>/<name>``, ``[sensing]`` and the estimator from the mission."""
-        prefix = f"{mission.zenoh.prefix.rstrip('/')}/{mission.name}"
+        prefix = sensing_prefix(mission)
         if "queue_size" not in kw and hasattr(mission.sensing, "queue_size"):
             kw["queue_size"] = mission.sensing.queue_size
         return cls(bus, prefix, vehicle_id, mission.sensing, loop, params=EstimatorParams.from_mission(mission),

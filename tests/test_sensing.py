@@ -13,6 +13,7 @@ import socket
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import msgspec
@@ -24,9 +25,10 @@ from sitl_stub.sensing import Detection, SensingPublisher, SensorParams, noisy_r
 from swarmgcs import schema
 from swarmgcs.bus import Latest, ZenohBus, zenoh_config
 from swarmgcs.capture import interaction_from_offsets
-from swarmgcs.config import Sensing
+from swarmgcs.config import Sensing, load_mission
 from swarmgcs.estimation import EstimatorParams, Track
-from swarmgcs.sensing import SensingHub, SensingInput, SimClock, stack_neighbor_offsets
+from swarmgcs.inputs import SensedFleet
+from swarmgcs.sensing import SensingHub, SensingInput, SimClock, sensing_prefix, stack_neighbor_offsets
 
 PREFIX = "swarm/test-sensing"
 
@@ -629,3 +631,24 @@ def test_hub_on_zenoh_takes_only_its_vehicles_keys() -> None:
             stub.close()
 
     asyncio.run(asyncio.wait_for(main(), 30.0))
+
+
+def test_sensed_fleet_subscribes_once_for_the_fleet_or_per_own_vehicle() -> None:
+    """The ground station flying every vehicle takes the fleet's sensing on one wildcard
+    subscription; an agent flying vehicle 1 subscribes to vehicle 1's keys only."""
+    mission = load_mission(Path(__file__).parent.parent / "config" / "missions" / "sensing_flower3.toml")
+    prefix = sensing_prefix(mission)
+    n = mission.fleet.count
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        with ZenohBus() as bus:
+            with SensedFleet(bus, mission, range(n), loop, clock=lambda: 0.0) as fleet:
+                assert fleet.hub.keys == [f"{prefix}/uav/*/sense/*"] and sorted(fleet.inputs) == list(range(n))
+                assert all(th.is_alive() for th in fleet.hub._threads)
+                threads = list(fleet.hub._threads)
+            assert not any(th.is_alive() for th in threads)
+            with SensedFleet(bus, mission, [1], loop, clock=lambda: 0.0) as agent:
+                assert agent.hub.keys == [f"{prefix}/uav/1/sense/*"] and list(agent.inputs) == [1]
+
+    asyncio.run(asyncio.wait_for(main(), 10.0))
