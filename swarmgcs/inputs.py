@@ -19,7 +19,7 @@ import asyncio
 import logging
 import math
 from collections.abc import Callable, Iterable, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -159,6 +159,7 @@ class SensedFleet:
             "p99_vel_err_m_s": max((float(a["p99_vel_err_m_s"]) for a in audits), default=0.0),
             "p99_acc_err_m_s2": max((float(a["p99_acc_err_m_s2"]) for a in audits), default=0.0),
             "rejected_samples": int(sum(int(p["rejected"]) for p in per.values())),
+            "hub": asdict(self.hub.stats),  # unrouted: samples on sensing keys of no vehicle flown here
             "vehicles": per,
         }
 

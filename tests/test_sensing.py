@@ -647,6 +647,7 @@ def test_sensed_fleet_subscribes_once_for_the_fleet_or_per_own_vehicle() -> None
                 assert fleet.hub.keys == [f"{prefix}/uav/*/sense/*"] and sorted(fleet.inputs) == list(range(n))
                 assert all(th.is_alive() for th in fleet.hub._threads)
                 threads = list(fleet.hub._threads)
+                assert fleet.summary()["hub"]["unrouted"] == 0
             assert not any(th.is_alive() for th in threads)
             with SensedFleet(bus, mission, [1], loop, clock=lambda: 0.0) as agent:
                 assert agent.hub.keys == [f"{prefix}/uav/1/sense/*"] and list(agent.inputs) == [1]
