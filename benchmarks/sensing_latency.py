@@ -3,13 +3,24 @@
 Two processes on loopback, as in a real run: a publisher child (the stub's side: ``sense()`` of
 the UVDAR-like model, one ``sense/target`` + one ``sense/neighbors`` message per vehicle per
 frame) listening on ``tcp/127.0.0.1:<free port>``, and this process (the ground station's side:
-a ``ZenohBus`` connected to it, one :class:`swarmgcs.sensing.SensingInput` + estimator per vehicle,
-each consumed by its own asyncio task). Multicast scouting is off.
+a ``ZenohBus`` connected to it, one :class:`swarmgcs.sensing.SensingInput` + estimator per
+vehicle). Multicast scouting is off. Two ground-station paths (``--path``), each in a run of its
+own, with the same publisher:
+
+- ``hub``: one :class:`swarmgcs.sensing.SensingHub` (one wildcard subscription, one thread taking
+  the samples off it in batches, one loop wake-up per batch, applied on arrival): what
+  ``swarmgcs start`` uses (:class:`swarmgcs.inputs.SensedFleet`);
+- ``per-key``: each input's own two subscriptions (a zenoh-python callback thread each) and one
+  consumer task per vehicle (``SensingInput.run``): the path before the hub.
 
 The timebase is the host's CLOCK_MONOTONIC (shared by both processes): each message is stamped
 with ``time.monotonic()`` just before its ``put``, and the latency is ``time.monotonic()`` when the
 estimator has applied it minus that stamp. It includes Zenoh (serialisation, TCP loopback, the
 subscriber thread), the hand-over into the event loop, the queue and the Kalman update.
+``--stages`` also splits it (target samples of the paced phase): put -> the subscriber's Python
+code has the sample (Zenoh, the thread's wake-up, the GIL), -> handed over (decode, checks),
+-> moved into the queue on the loop, -> applied; it adds one decode per sample, so take the
+headline figures from a run without it.
 
 Phases for each N in (10, 100):
 - ``paced``: frames at the sensing rate (10 Hz) for ``--paced-s`` seconds: latency p50/p99/max;
@@ -17,7 +28,8 @@ Phases for each N in (10, 100):
   (target updates + neighbour sets applied per second), with what was dropped or rejected.
 Also the stub-side cost of one full ``SensingPublisher.publish`` frame (sense + encode + put).
 
-Reproduce:  /work/venv/bin/python benchmarks/sensing_latency.py [--paced-s 5] [--flood-s 3]
+Reproduce:  python benchmarks/sensing_latency.py [--n 10 100] [--path per-key hub] [--paced-s 5]
+            [--flood-s 3] [--stages]
 The last line printed is one JSON object with all figures.
 """
 
@@ -67,11 +79,11 @@ def _positions(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------------------------------ publisher
-def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz: float) -> None:
+def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz: float, express: bool) -> None:
     """Child process: wait for "go" on stdin, then the paced and flood phases."""
     session = zenoh.open(zenoh_config([endpoint], []))
-    pubs_t = [session.declare_publisher(schema.key_sense_target(PREFIX, i)) for i in range(n)]
-    pubs_n = [session.declare_publisher(schema.key_sense_neighbors(PREFIX, i)) for i in range(n)]
+    pubs_t = [session.declare_publisher(schema.key_sense_target(PREFIX, i), express=express) for i in range(n)]
+    pubs_n = [session.declare_publisher(schema.key_sense_neighbors(PREFIX, i), express=express) for i in range(n)]
     pos, tgt = _positions(n)
     params = SensorParams(dropout_prob=0.0)
     rng = np.random.default_rng(0)
@@ -158,22 +170,29 @@ class _Traced(SensingInput):
             self.trace[m.t_s] = [t_cb, time.monotonic()]
         return wake
 
-    def _transfer(self) -> None:
+    def _stamp_handover(self) -> None:
         t = time.monotonic()
         with self._lock:
             items = list(self._handover)
-        super()._transfer()
         for m in items:
             if isinstance(m, schema.SensedTarget) and m.t_s in self.trace:
                 self.trace[m.t_s].append(t)
 
+    def _transfer(self) -> None:
+        self._stamp_handover()
+        super()._transfer()
+
+    def _apply_handover(self) -> int:
+        self._stamp_handover()
+        return super()._apply_handover()
+
 
 async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: float,
-                stages: bool = False) -> dict[str, Any]:
+                stages: bool = False, express: bool = False) -> dict[str, Any]:
     ep = f"tcp/127.0.0.1:{_free_port()}"
     child = await asyncio.create_subprocess_exec(
         sys.executable, __file__, "--publisher", ep, "--n", str(n), "--paced-s", str(paced_s),
-        "--flood-s", str(flood_s), "--rate", str(rate_hz),
+        "--flood-s", str(flood_s), "--rate", str(rate_hz), *(["--express"] if express else []),
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
     assert child.stdin is not None and child.stdout is not None
     loop = asyncio.get_running_loop()
@@ -278,6 +297,8 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
     return {
         "vehicles": n,
         "path": path,
+        "express": express,
+        "switch_interval_ms": round(sys.getswitchinterval() * 1e3, 3),
         "paced_rate_hz": rate_hz,
         "paced_samples": sent["paced"],
         "paced_target_updates": paced_targets,
@@ -313,13 +334,18 @@ def main() -> None:
     ap.add_argument("--paced-s", type=float, default=5.0)
     ap.add_argument("--flood-s", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=10.0)
+    ap.add_argument("--express", action="store_true", help="publish with Zenoh's express flag (no batching)")
+    ap.add_argument("--switch-interval-ms", type=float, default=None,
+                    help="sys.setswitchinterval of the ground-station process (default: Python's, 5 ms)")
     ap.add_argument("--stages", action="store_true",
                     help="also time each stage of the path (adds a decode per sample in Zenoh's thread)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)  # per-sample rejection warnings would flood the output
     if args.publisher:
-        run_publisher(args.publisher, args.n[0], args.paced_s, args.flood_s, args.rate)
+        run_publisher(args.publisher, args.n[0], args.paced_s, args.flood_s, args.rate, args.express)
         return
+    if args.switch_interval_ms is not None:
+        sys.setswitchinterval(args.switch_interval_ms / 1e3)
     rows = []
     zv = importlib.metadata.version("eclipse-zenoh")
     print(f"sensing latency: loopback Zenoh {zv}, python {platform.python_version()}, {platform.machine()}, "
@@ -327,7 +353,7 @@ def main() -> None:
     print(f"{'N':>5} {'path':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'flood applied/s':>16} "
           f"{'flood sent/s':>13} {'dropped':>8} {'stale':>7} {'stub frame ms':>14}")
     for n, path in [(n, path) for n in args.n for path in args.path]:
-        row = asyncio.run(bench(n, path, args.paced_s, args.flood_s, args.rate, args.stages))
+        row = asyncio.run(bench(n, path, args.paced_s, args.flood_s, args.rate, args.stages, args.express))
         rows.append(row)
         print(f"{n:>5} {path:>8} {row['latency_ms_p50']:>8.2f} {row['latency_ms_p99']:>8.2f} "
               f"{row['latency_ms_max']:>8.2f} {row['flood_applied_samples_per_s']:>16,} "
@@ -337,7 +363,7 @@ def main() -> None:
         for name, fig in row.get("stages_ms", {}).items():
             if isinstance(fig, dict):
                 print(f"      {name:<24} p50 {fig['p50']:7.2f}  p99 {fig['p99']:7.2f}  max {fig['max']:7.2f} ms")
-    cmd = "/work/venv/bin/python benchmarks/sensing_latency.py"
+    cmd = "python " + " ".join(["benchmarks/sensing_latency.py", *sys.argv[1:]])
     print(json.dumps({"benchmark": "sensing_latency", "command": cmd, "python": platform.python_version(),
                       "zenoh": zv, "cpus": os.cpu_count(), "load_average_1min": round(os.getloadavg()[0], 2),
                       "results": rows}))

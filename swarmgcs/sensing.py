@@ -342,6 +342,20 @@ class SensingInput:
         if dropped:
             self._warn("dropped_oldest", f"queue full ({q.maxsize}): dropped {dropped} oldest sample(s)")
 
+    def _apply_handover(self) -> int:
+        """Loop side, for a hub that applies on arrival: what the queue holds, then the hand-over's
+        samples, in order, with no queue in between; returns how many."""
+        n = self.drain()
+        with self._lock:
+            items = list(self._handover)
+            self._handover.clear()
+            self._wakeup_pending = False
+        if self._closed:
+            return n
+        for msg in items:
+            self._process(msg)
+        return n + len(items)
+
     def drain(self) -> int:
         """Process every queued sample now; returns how many."""
         n = 0
@@ -689,15 +703,16 @@ class SensingHub:
 
     # ---------------------------------------------------------------------------- event loop
     def _dispatch(self) -> None:
-        """Loop side: move every waiting input's samples into its queue (and apply them)."""
+        """Loop side: apply every waiting input's samples (or move them into its queue)."""
         with self._lock:
             dirty, self._dirty = self._dirty, []
             self._pending = False
         for si in dirty:
             try:
-                si._transfer()
                 if self.apply_on_arrival:
-                    si.drain()
+                    si._apply_handover()
+                else:
+                    si._transfer()
             except Exception:  # one vehicle's failure must not starve the others
                 log.exception("uav%d: sensing input failed while applying samples", si.vehicle_id)
 
