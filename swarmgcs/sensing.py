@@ -42,6 +42,7 @@ import asyncio
 import dataclasses
 import logging
 import math
+import sys
 import threading
 import time
 from collections import deque
@@ -533,6 +534,10 @@ class SensingHub:
     The channel holds ``capacity`` samples: it only fills if the thread cannot get the GIL,
     then Zenoh waits (nothing is dropped silently; drops are counted in the inputs' bounded
     hand-overs). Samples on keys of no registered vehicle are counted (``unrouted``) and dropped.
+    ``switch_interval_s``: lower the process's GIL switch interval (``sys.setswitchinterval``,
+    5 ms by default in CPython) to this at :meth:`start`: the longest a thread that wants the GIL
+    waits for one that does not release it, i.e. for each of a batch's two hand-overs (Zenoh's
+    thread -> the hub's thread -> the loop). Process-wide; never raised.
     Use as a context manager: register the inputs (``SensingInput(..., hub=hub)``), then
     :meth:`start`; :meth:`close` undeclares the subscriptions and joins the threads (bounded).
     """
@@ -547,9 +552,13 @@ class SensingHub:
         capacity: int = 4096,
         max_batch: int = 256,
         apply_on_arrival: bool = True,
+        switch_interval_s: float | None = None,
     ) -> None:
         if capacity < 1 or max_batch < 1:
             raise ValueError("capacity and max_batch must be >= 1")
+        if switch_interval_s is not None and not (math.isfinite(switch_interval_s) and switch_interval_s > 0):
+            raise ValueError("switch_interval_s must be > 0")
+        self.switch_interval_s = switch_interval_s
         self.prefix = prefix.rstrip("/")
         self.loop = loop
         self.apply_on_arrival = apply_on_arrival
@@ -601,6 +610,10 @@ class SensingHub:
         """Declare the subscriptions and start their threads (once)."""
         if self._subs or self._closed:
             return
+        sw = self.switch_interval_s
+        if sw is not None and sys.getswitchinterval() > sw:  # process-wide: only ever lowered
+            log.info("sensing hub: GIL switch interval %.1f -> %.1f ms", sys.getswitchinterval() * 1e3, sw * 1e3)
+            sys.setswitchinterval(sw)
         session = self._bus.session
         try:
             for key in self.keys:

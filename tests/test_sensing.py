@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import math
 import socket
+import sys
 import threading
 import time
 from collections.abc import AsyncIterator, Callable, Iterator
@@ -653,3 +654,25 @@ def test_sensed_fleet_subscribes_once_for_the_fleet_or_per_own_vehicle() -> None
                 assert agent.hub.keys == [f"{prefix}/uav/1/sense/*"] and list(agent.inputs) == [1]
 
     asyncio.run(asyncio.wait_for(main(), 10.0))
+
+
+def test_hub_lowers_the_gil_switch_interval_and_never_raises_it() -> None:
+    before = sys.getswitchinterval()
+
+    async def main() -> None:
+        loop = asyncio.get_running_loop()
+        with ZenohBus() as bus:
+            sys.setswitchinterval(0.005)
+            with SensingHub(bus, PREFIX, loop, switch_interval_s=0.001) as hub:
+                hub.start()
+                assert sys.getswitchinterval() == pytest.approx(0.001)
+            with SensingHub(bus, PREFIX, loop, switch_interval_s=0.002) as hub:
+                hub.start()
+                assert sys.getswitchinterval() == pytest.approx(0.001)
+        with pytest.raises(ValueError, match="switch_interval_s"):
+            SensingHub(bus, PREFIX, loop, switch_interval_s=0.0)
+
+    try:
+        asyncio.run(asyncio.wait_for(main(), 10.0))
+    finally:
+        sys.setswitchinterval(before)
