@@ -8,10 +8,12 @@ vehicle). Multicast scouting is off. Two ground-station paths (``--path``), each
 own, with the same publisher:
 
 - ``hub``: one :class:`swarmgcs.sensing.SensingHub` (one wildcard subscription, one thread taking
-  the samples off it in batches, one loop wake-up per batch, applied on arrival): what
-  ``swarmgcs start`` uses (:class:`swarmgcs.inputs.SensedFleet`);
+  the samples off it in batches, one loop wake-up per batch, applied on arrival, the GIL switch
+  interval at 1 ms, ``--hub-switch-ms``): what ``swarmgcs start`` uses
+  (:class:`swarmgcs.inputs.SensedFleet`);
 - ``per-key``: each input's own two subscriptions (a zenoh-python callback thread each) and one
-  consumer task per vehicle (``SensingInput.run``): the path before the hub.
+  consumer task per vehicle (``SensingInput.run``), Python's GIL switch interval (5 ms): the path
+  before the hub.
 
 The timebase is the host's CLOCK_MONOTONIC (shared by both processes): each message is stamped
 with ``time.monotonic()`` just before its ``put``, and the latency is ``time.monotonic()`` when the
@@ -29,7 +31,7 @@ Phases for each N in (10, 100):
 Also the stub-side cost of one full ``SensingPublisher.publish`` frame (sense + encode + put).
 
 Reproduce:  python benchmarks/sensing_latency.py [--n 10 100] [--path per-key hub] [--paced-s 5]
-            [--flood-s 3] [--stages]
+            [--flood-s 3] [--stages] [--hub-switch-ms 1] [--express]
 The last line printed is one JSON object with all figures.
 """
 
@@ -58,6 +60,7 @@ from swarmgcs import schema
 from swarmgcs.bus import ZenohBus, zenoh_config
 from swarmgcs.config import Sensing
 from swarmgcs.estimation import EstimatorParams
+from swarmgcs.inputs import SWITCH_INTERVAL_S
 from swarmgcs.sensing import SensingHub, SensingInput
 
 PREFIX = "swarm/bench-sensing"
@@ -188,7 +191,7 @@ class _Traced(SensingInput):
 
 
 async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: float,
-                stages: bool = False, express: bool = False) -> dict[str, Any]:
+                stages: bool = False, express: bool = False, hub_switch_s: float | None = None) -> dict[str, Any]:
     ep = f"tcp/127.0.0.1:{_free_port()}"
     child = await asyncio.create_subprocess_exec(
         sys.executable, __file__, "--publisher", ep, "--n", str(n), "--paced-s", str(paced_s),
@@ -204,7 +207,7 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
         first_last: dict[str, list[float]] = {"paced": [math.inf, -math.inf], "flood": [math.inf, -math.inf]}
         params = EstimatorParams(b_v_m_s=0.3, b_a_m_s2=0.3, stale_s=0.5)
         pos, _ = _positions(n)
-        with ZenohBus((), [ep]) as bus, SensingHub(bus, PREFIX, loop) as hub:
+        with ZenohBus((), [ep]) as bus, SensingHub(bus, PREFIX, loop, switch_interval_s=hub_switch_s) as hub:
             kind = _Traced if stages else SensingInput
             inputs = [kind(bus, PREFIX, i, Sensing(), loop, params=params, clock=time.monotonic,
                            queue_size=16, hub=hub if path == "hub" else None) for i in range(n)]
@@ -335,8 +338,9 @@ def main() -> None:
     ap.add_argument("--flood-s", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--express", action="store_true", help="publish with Zenoh's express flag (no batching)")
-    ap.add_argument("--switch-interval-ms", type=float, default=None,
-                    help="sys.setswitchinterval of the ground-station process (default: Python's, 5 ms)")
+    ap.add_argument("--hub-switch-ms", type=float, default=SWITCH_INTERVAL_S * 1e3,
+                    help="the hub's GIL switch interval (default: what SensedFleet sets; 0: Python's own, 5 ms); "
+                         "restored after each hub run, so the per-key runs have Python's")
     ap.add_argument("--stages", action="store_true",
                     help="also time each stage of the path (adds a decode per sample in Zenoh's thread)")
     args = ap.parse_args()
@@ -344,8 +348,7 @@ def main() -> None:
     if args.publisher:
         run_publisher(args.publisher, args.n[0], args.paced_s, args.flood_s, args.rate, args.express)
         return
-    if args.switch_interval_ms is not None:
-        sys.setswitchinterval(args.switch_interval_ms / 1e3)
+
     rows = []
     zv = importlib.metadata.version("eclipse-zenoh")
     print(f"sensing latency: loopback Zenoh {zv}, python {platform.python_version()}, {platform.machine()}, "
@@ -353,7 +356,12 @@ def main() -> None:
     print(f"{'N':>5} {'path':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'flood applied/s':>16} "
           f"{'flood sent/s':>13} {'dropped':>8} {'stale':>7} {'stub frame ms':>14}")
     for n, path in [(n, path) for n in args.n for path in args.path]:
-        row = asyncio.run(bench(n, path, args.paced_s, args.flood_s, args.rate, args.stages, args.express))
+        before = sys.getswitchinterval()
+        try:
+            row = asyncio.run(bench(n, path, args.paced_s, args.flood_s, args.rate, args.stages, args.express,
+                                    args.hub_switch_ms / 1e3 if args.hub_switch_ms > 0 else None))
+        finally:
+            sys.setswitchinterval(before)
         rows.append(row)
         print(f"{n:>5} {path:>8} {row['latency_ms_p50']:>8.2f} {row['latency_ms_p99']:>8.2f} "
               f"{row['latency_ms_max']:>8.2f} {row['flood_applied_samples_per_s']:>16,} "
