@@ -8,12 +8,10 @@ vehicle). Multicast scouting is off. Two ground-station paths (``--path``), each
 own, with the same publisher:
 
 - ``hub``: one :class:`swarmgcs.sensing.SensingHub` (one wildcard subscription, one thread taking
-  the samples off it in batches, one loop wake-up per batch, applied on arrival, the GIL switch
-  interval at 1 ms, ``--hub-switch-ms``): what ``swarmgcs start`` uses
-  (:class:`swarmgcs.inputs.SensedFleet`);
+  the samples off it in batches, one loop wake-up per batch, applied on arrival): what
+  ``swarmgcs start`` uses (:class:`swarmgcs.inputs.SensedFleet`);
 - ``per-key``: each input's own two subscriptions (a zenoh-python callback thread each) and one
-  consumer task per vehicle (``SensingInput.run``), Python's GIL switch interval (5 ms): the path
-  before the hub.
+  consumer task per vehicle (``SensingInput.run``): the path before the hub.
 
 The timebase is the host's CLOCK_MONOTONIC (shared by both processes): each message is stamped
 with ``time.monotonic()`` just before its ``put``, and the latency is ``time.monotonic()`` when the
@@ -31,7 +29,7 @@ Phases for each N in (10, 100):
 Also the stub-side cost of one full ``SensingPublisher.publish`` frame (sense + encode + put).
 
 Reproduce:  python benchmarks/sensing_latency.py [--n 10 100] [--path per-key hub] [--paced-s 5]
-            [--flood-s 3] [--stages] [--hub-switch-ms 1] [--express]
+            [--flood-s 3] [--stages] [--hub-switch-ms 0] [--express]
 The last line printed is one JSON object with all figures.
 """
 
@@ -60,7 +58,6 @@ from swarmgcs import schema
 from swarmgcs.bus import ZenohBus, zenoh_config
 from swarmgcs.config import Sensing
 from swarmgcs.estimation import EstimatorParams
-from swarmgcs.inputs import SWITCH_INTERVAL_S
 from swarmgcs.sensing import SensingHub, SensingInput
 
 PREFIX = "swarm/bench-sensing"
@@ -338,9 +335,9 @@ def main() -> None:
     ap.add_argument("--flood-s", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--express", action="store_true", help="publish with Zenoh's express flag (no batching)")
-    ap.add_argument("--hub-switch-ms", type=float, default=SWITCH_INTERVAL_S * 1e3,
-                    help="the hub's GIL switch interval (default: what SensedFleet sets; 0: Python's own, 5 ms); "
-                         "restored after each hub run, so the per-key runs have Python's")
+    ap.add_argument("--hub-switch-ms", type=float, default=0.0,
+                    help="lower the GIL switch interval to this for the hub runs (SensingHub switch_interval_s; "
+                         "default 0: Python's own, 5 ms, as swarmgcs runs); restored after each hub run")
     ap.add_argument("--stages", action="store_true",
                     help="also time each stage of the path (adds a decode per sample in Zenoh's thread)")
     args = ap.parse_args()

@@ -32,9 +32,7 @@ if TYPE_CHECKING:
     from swarmgcs.bus import Latest, ZenohBus
     from swarmgcs.config import Mission
 
-__all__ = ["SWITCH_INTERVAL_S", "PeerStates", "SensedFleet", "SensedTargets"]
-
-SWITCH_INTERVAL_S = 0.001  # s, the process's GIL switch interval once relative sensing is on
+__all__ = ["PeerStates", "SensedFleet", "SensedTargets"]
 
 log = logging.getLogger("swarmgcs.inputs")
 
@@ -70,9 +68,7 @@ class SensedFleet:
         # one subscription for the whole fleet, or one per vehicle when this process flies a part of
         # it (an agent): Zenoh then sends it only its own vehicles' sensing (swarmgcs.sensing.SensingHub)
         every = set(ids) >= set(range(mission.fleet.count))
-        # the GIL switch interval at 1 ms: each of a batch's two GIL hand-overs waits at most that
-        self.hub = SensingHub(bus, sensing_prefix(mission), loop, vehicles=None if every else ids,
-                              switch_interval_s=SWITCH_INTERVAL_S)
+        self.hub = SensingHub(bus, sensing_prefix(mission), loop, vehicles=None if every else ids)
         try:
             for i in ids:
                 self.inputs[i] = SensingInput.from_mission(bus, mission, i, loop, clock, on_event=on_event,

@@ -28,7 +28,7 @@ from swarmgcs.bus import Latest, ZenohBus, zenoh_config
 from swarmgcs.capture import interaction_from_offsets
 from swarmgcs.config import Sensing, load_mission
 from swarmgcs.estimation import EstimatorParams, Track
-from swarmgcs.inputs import SWITCH_INTERVAL_S, SensedFleet
+from swarmgcs.inputs import SensedFleet
 from swarmgcs.sensing import SensingHub, SensingInput, SimClock, sensing_prefix, stack_neighbor_offsets
 
 PREFIX = "swarm/test-sensing"
@@ -652,13 +652,8 @@ def test_sensed_fleet_subscribes_once_for_the_fleet_or_per_own_vehicle() -> None
             assert not any(th.is_alive() for th in threads)
             with SensedFleet(bus, mission, [1], loop, clock=lambda: 0.0) as agent:
                 assert agent.hub.keys == [f"{prefix}/uav/1/sense/*"] and list(agent.inputs) == [1]
-            assert sys.getswitchinterval() <= SWITCH_INTERVAL_S
 
-    before = sys.getswitchinterval()
-    try:
-        asyncio.run(asyncio.wait_for(main(), 10.0))
-    finally:
-        sys.setswitchinterval(before)
+    asyncio.run(asyncio.wait_for(main(), 10.0))
 
 
 def test_hub_lowers_the_gil_switch_interval_and_never_raises_it() -> None:
