@@ -18,7 +18,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sitl_stub.commander import Commander
-from sitl_stub.endpoint import EndpointHub, LinkFaultSpec, LinkKind, PortPlan
+from sitl_stub.endpoint import EndpointHub
+from sitl_stub.link import LinkFaultSpec, LinkKind, PortPlan
 from sitl_stub.params import ParamStore
 from sitl_stub.world import Frames, GeoOrigin, World, enu_to_ned
 from swarmgcs import schema

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from sitl_stub.endpoint import LinkFaultSpec
+from sitl_stub.link import LinkFaultSpec
 from sitl_stub.params import param_table
 from sitl_stub.world import GeoOrigin
 

@@ -30,22 +30,52 @@ What is modelled (PX4 Commander.cpp, UserModeIntention.cpp, failsafe.cpp):
   when it is unset, -1 as in PX4 SITL), never below SIM_BAT_MIN_PCT (PX4 SITL's simulated battery
   stops there too).
 
+Where it lives: the mode vocabulary in ``sitl_stub.modes``, how the auto modes fly in
+``sitl_stub.navigator``, the land detector, battery, offboard-loss failsafe and auto-disarm in
+``sitl_stub.failsafe``; this module keeps the mode intention, arming, the command handlers and the
+state views the streams read.
+
 All times are sim seconds. The commander is pure logic over the ``FleetLike`` interface: no I/O.
 """
 
 from __future__ import annotations
 
-import enum
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 
+from sitl_stub.failsafe import Failsafes
+from sitl_stub.modes import (
+    AUTO_SUB,
+    DEFAULT_CAPACITY_MAH,
+    FLAG_ARMED,
+    FLAG_AUTO,
+    FLAG_CUSTOM,
+    FLAG_GUIDED,
+    FLAG_MANUAL,
+    FLAG_STABILIZE,
+    MAIN_MODES,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_FAILED,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_RESULT_UNSUPPORTED,
+    NEEDS_RC,
+    NEVER_RUNS,
+    POSCTL_SUB,
+    PREFLIGHT_PASS_S,
+    PREVENTS_ARMING,
+    Action,
+    FleetLike,
+    LandedState,
+    NavState,
+    Setpoint,
+)
+from sitl_stub.navigator import Goto
 from sitl_stub.params import ParamStore
 
-__all__ = [
+__all__ = [  # the mode vocabulary is re-exported for existing importers
     "MAV_RESULT_ACCEPTED",
     "MAV_RESULT_DENIED",
     "MAV_RESULT_FAILED",
@@ -58,190 +88,10 @@ __all__ = [
     "Setpoint",
 ]
 
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
-MAV_RESULT_FAILED = 4
-
 FORCE_MAGIC = 21196
-GRAVITY_M_S2 = 9.80665
-LAND_DETECT_S = 1.0  # on the ground this long -> landed (PX4 LNDMC_TRIG_TIME)
-TAKEOFF_ALT_TOL_M = 0.3
-HOVER_CURRENT_A_PER_KG = 8.0
-IDLE_CURRENT_A = 0.3
-
-# MAV_MODE_FLAG bits
-_CUSTOM = 1
-_DEFAULT_CAPACITY_MAH = 5000.0
-_PREFLIGHT_PASS_S = 2.0  # PX4 v1.16 SITL: heartbeat STANDBY from the 3rd heartbeat after start
-_AUTO = 4
-_GUIDED = 8
-_STABILIZE = 16
-_MANUAL = 64
-_ARMED = 128
 
 
-class NavState(enum.Enum):
-    """PX4 navigation states: value = (main_mode, sub_mode, base_mode flags) of the HEARTBEAT."""
-
-    MANUAL = (1, 0, _MANUAL | _STABILIZE)
-    ALTCTL = (2, 0, _MANUAL | _STABILIZE)
-    POSCTL = (3, 0, _MANUAL | _STABILIZE | _GUIDED)
-    ORBIT = (3, 1, _MANUAL | _STABILIZE | _GUIDED)
-    POSITION_SLOW = (3, 2, _MANUAL | _STABILIZE | _GUIDED)
-    AUTO_TAKEOFF = (4, 2, _AUTO | _GUIDED | _STABILIZE)
-    AUTO_LOITER = (4, 3, _AUTO | _GUIDED | _STABILIZE)
-    AUTO_MISSION = (4, 4, _AUTO | _GUIDED | _STABILIZE)
-    AUTO_RTL = (4, 5, _AUTO | _GUIDED | _STABILIZE)
-    AUTO_LAND = (4, 6, _AUTO | _GUIDED | _STABILIZE)
-    AUTO_FOLLOW_TARGET = (4, 8, _AUTO | _GUIDED | _STABILIZE)
-    AUTO_PRECLAND = (4, 9, _AUTO | _GUIDED | _STABILIZE)
-    AUTO_VTOL_TAKEOFF = (4, 10, _AUTO | _GUIDED | _STABILIZE)
-    ACRO = (5, 0, _MANUAL)
-    OFFBOARD = (6, 0, _STABILIZE)
-    STAB = (7, 0, _MANUAL | _STABILIZE)
-    TERMINATION = (1, 0, 0)
-
-    @property
-    def custom_mode(self) -> int:
-        main, sub, _ = self.value
-        return (main << 16) | (sub << 24)
-
-    @property
-    def base_flags(self) -> int:
-        return _CUSTOM | self.value[2]
-
-
-# Modes that need manual control (RC/joystick), which the stub never has.
-_NEEDS_RC = frozenset({NavState.MANUAL, NavState.ALTCTL, NavState.POSCTL, NavState.POSITION_SLOW,
-                       NavState.ORBIT, NavState.STAB, NavState.ACRO})
-# Modes the stub cannot fly at all (no mission, no follow target, no precision landing, no VTOL).
-_NEVER_RUNS = frozenset({NavState.AUTO_MISSION, NavState.AUTO_FOLLOW_TARGET, NavState.AUTO_PRECLAND,
-                         NavState.AUTO_VTOL_TAKEOFF, NavState.TERMINATION})
-# PX4 modePreventsArming: not restored after disarm (UserModeIntention _nav_state_after_disarming).
-_PREVENTS_ARMING = frozenset({NavState.AUTO_LAND, NavState.AUTO_RTL, NavState.AUTO_PRECLAND,
-                              NavState.AUTO_FOLLOW_TARGET, NavState.TERMINATION, NavState.AUTO_TAKEOFF})
-
-_AUTO_SUB = {
-    0: NavState.AUTO_MISSION, 2: NavState.AUTO_TAKEOFF, 3: NavState.AUTO_LOITER, 4: NavState.AUTO_MISSION,
-    5: NavState.AUTO_RTL, 6: NavState.AUTO_LAND, 8: NavState.AUTO_FOLLOW_TARGET, 9: NavState.AUTO_PRECLAND,
-    10: NavState.AUTO_VTOL_TAKEOFF,
-}
-_POSCTL_SUB = {0: NavState.POSCTL, 1: NavState.ORBIT, 2: NavState.POSITION_SLOW}
-_MAIN = {1: NavState.MANUAL, 2: NavState.ALTCTL, 5: NavState.ACRO, 6: NavState.OFFBOARD,
-         7: NavState.STAB, 8: NavState.ACRO}
-
-
-class LandedState(enum.IntEnum):
-    """MAV_LANDED_STATE."""
-
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
-
-
-class _Action(enum.Enum):
-    """What the vehicle is physically doing (PX4 navigator / failsafe action)."""
-
-    IDLE = "idle"          # disarmed, or armed on the ground waiting
-    OFFBOARD = "offboard"
-    TAKEOFF = "takeoff"
-    HOLD = "hold"
-    LAND = "land"          # also the no-RC descend of the offboard-loss fallback
-    RTL = "rtl"
-    TERMINATED = "terminated"
-
-
-class FleetLike(Protocol):
-    """What the commander needs from ``swarmgcs.scenario.fleet.Fleet`` (world NED, ground at z = 0)."""
-
-    @property
-    def pos_ned_m(self) -> np.ndarray: ...
-    @property
-    def vel_ned_m_s(self) -> np.ndarray: ...
-    @property
-    def euler_rad(self) -> np.ndarray: ...
-    @property
-    def on_ground(self) -> np.ndarray: ...
-    @property
-    def thrust_N(self) -> np.ndarray: ...
-
-    def set_armed(self, i: int, armed: bool) -> None: ...
-
-    def set_setpoint(
-        self,
-        i: int,
-        *,
-        pos_ned_m: np.ndarray | tuple[float, float, float] | None = None,
-        vel_ned_m_s: np.ndarray | tuple[float, float, float] | None = None,
-        acc_ned_m_s2: np.ndarray | tuple[float, float, float] | None = None,
-        yaw_rad: float = math.nan,
-        yaw_rate_rad_s: float = math.nan,
-    ) -> None: ...
-
-    def reset_integrators(self, i: int) -> None: ...
-
-
-@dataclass(frozen=True, slots=True)
-class Setpoint:
-    """A trajectory setpoint in world NED (NaN = axis not controlled), as PX4's trajectory_setpoint.
-
-    ``type_mask`` / ``frame`` are what the client sent (echoed in POSITION_TARGET_LOCAL_NED).
-    """
-
-    pos_ned_m: tuple[float, float, float]
-    vel_ned_m_s: tuple[float, float, float]
-    acc_ned_m_s2: tuple[float, float, float]
-    yaw_rad: float = math.nan
-    yaw_rate_rad_s: float = math.nan
-    type_mask: int = 0
-    frame: int = 1
-
-    @property
-    def has_position(self) -> bool:
-        return not all(math.isnan(v) for v in self.pos_ned_m)
-
-    @property
-    def has_velocity(self) -> bool:
-        return not all(math.isnan(v) for v in self.vel_ned_m_s)
-
-    @property
-    def has_acceleration(self) -> bool:
-        return not all(math.isnan(v) for v in self.acc_ned_m_s2)
-
-
-_NAN3 = (math.nan, math.nan, math.nan)
-
-
-class _Goto:
-    """A reference point moving toward a goal at bounded speeds (position + velocity feed-forward)."""
-
-    def __init__(self, start: np.ndarray, goal: np.ndarray) -> None:
-        self.ref = np.array(start, dtype=float)
-        self.goal = np.array(goal, dtype=float)
-        self.vel = np.zeros(3)
-
-    def advance(self, dt_s: float, v_xy: float, v_up: float, v_dn: float) -> None:
-        d = self.goal - self.ref
-        dxy = float(math.hypot(d[0], d[1]))
-        step = np.zeros(3)
-        if dxy > 1e-9:
-            s = min(dxy, v_xy * dt_s)
-            step[:2] = d[:2] * (s / dxy)
-        vmax_z = v_up if d[2] < 0 else v_dn
-        step[2] = max(-vmax_z * dt_s, min(vmax_z * dt_s, float(d[2])))
-        self.ref += step
-        self.vel = step / dt_s if dt_s > 0 else np.zeros(3)
-
-    @property
-    def reached(self) -> bool:
-        return bool(np.allclose(self.ref, self.goal, atol=1e-6))
-
-
-class Commander:
+class Commander(Failsafes):
     """Commander of vehicle ``index`` of a fleet."""
 
     def __init__(
@@ -268,8 +118,8 @@ class Commander:
         self._user_nav = NavState.AUTO_LOITER
         self._nav_after_disarm = NavState.AUTO_LOITER
         self._failsafe_nav: NavState | None = None  # displayed nav state while a failsafe acts
-        self._failsafe_action: _Action | None = None
-        self._action = _Action.IDLE
+        self._failsafe_action: Action | None = None
+        self._action = Action.IDLE
         self.landed = True
         self._on_ground_since = 0.0
         self._landed_since = 0.0
@@ -280,7 +130,7 @@ class Commander:
         self.active_setpoint: Setpoint | None = None  # what the vehicle tracks now (world NED)
         self.home_ned_m = np.array(fleet.pos_ned_m[index], dtype=float)
         self.home_alt_amsl_m = home_alt_amsl_m
-        self._goto: _Goto | None = None
+        self._goto: Goto | None = None
         self._yaw_hold = float(fleet.euler_rad[index][2])
         self._takeoff_rel_alt_m = math.nan
         self._rtl_phase = ""
@@ -312,7 +162,7 @@ class Commander:
         return self.ready and (self.t_s - self.last_setpoint_t) <= self.params["COM_OF_LOSS_T"]
 
     def can_run(self, nav: NavState) -> bool:
-        if nav in _NEEDS_RC or nav in _NEVER_RUNS:
+        if nav in NEEDS_RC or nav in NEVER_RUNS:
             return False
         if nav is NavState.OFFBOARD:
             return self.offboard_signal
@@ -326,7 +176,7 @@ class Commander:
 
     @property
     def base_mode(self) -> int:
-        return self.nav_state.base_flags | (_ARMED if self.armed else 0)
+        return self.nav_state.base_flags | (FLAG_ARMED if self.armed else 0)
 
     @property
     def custom_mode(self) -> int:
@@ -337,10 +187,10 @@ class Commander:
         """PX4's vehicle_status.pre_flight_checks_pass as PX4 v1.16 SITL showed it: true from ~2 s
         after boot, long before GPS and the estimate are ready (the pre-arm bit waits for those),
         false while the selected mode cannot run for lack of RC or of an offboard signal."""
-        if self.t_s < min(_PREFLIGHT_PASS_S, self.ready_delay_s):
+        if self.t_s < min(PREFLIGHT_PASS_S, self.ready_delay_s):
             return False
         nav = self.nav_state
-        if nav in _NEEDS_RC or nav in _NEVER_RUNS:
+        if nav in NEEDS_RC or nav in NEVER_RUNS:
             return False
         if nav is NavState.OFFBOARD:
             return (self.t_s - self.last_setpoint_t) <= self.params["COM_OF_LOSS_T"]
@@ -359,9 +209,9 @@ class Commander:
     def landed_state(self) -> LandedState:
         if self.landed:
             return LandedState.ON_GROUND
-        if self._action is _Action.TAKEOFF:
+        if self._action is Action.TAKEOFF:
             return LandedState.TAKEOFF
-        if self._action is _Action.LAND or (self._action is _Action.RTL and self._rtl_phase == "land"):
+        if self._action is Action.LAND or (self._action is Action.RTL and self._rtl_phase == "land"):
             return LandedState.LANDING
         return LandedState.IN_AIR
 
@@ -369,7 +219,7 @@ class Commander:
     def battery_remaining_frac(self) -> float:
         cap = self.params["BAT1_CAPACITY"]
         if cap <= 0.0:  # PX4's -1 (unknown): the stub simulates a 5000 mAh pack
-            cap = _DEFAULT_CAPACITY_MAH
+            cap = DEFAULT_CAPACITY_MAH
         floor = self.params["SIM_BAT_MIN_PCT"] / 100.0
         return max(floor, 1.0 - self.drained_mAh / cap)
 
@@ -386,7 +236,7 @@ class Commander:
         if not (force or not self.armed) and not self.can_run(nav):
             return False
         self._user_nav = nav
-        if nav not in _PREVENTS_ARMING:
+        if nav not in PREVENTS_ARMING:
             self._nav_after_disarm = nav
         self._clear_failsafe()
         self._enter(nav)
@@ -395,84 +245,6 @@ class Commander:
     def _clear_failsafe(self) -> None:
         self._failsafe_nav = None
         self._failsafe_action = None
-
-    def _pos(self) -> np.ndarray:
-        return np.array(self._fleet.pos_ned_m[self.index], dtype=float)
-
-    def _yaw(self) -> float:
-        return float(self._fleet.euler_rad[self.index][2])
-
-    def _enter(self, nav: NavState) -> None:
-        """Start flying ``nav`` (user intention or failsafe)."""
-        pos = self._pos()
-        self._yaw_hold = self._yaw()
-        self._goto = None
-        if not self.armed:
-            self._action = _Action.IDLE
-            return
-        if nav is NavState.OFFBOARD:
-            self._action = _Action.OFFBOARD
-            if self.last_setpoint is not None and self.offboard_signal:
-                self._apply(self.last_setpoint)
-        elif nav is NavState.AUTO_TAKEOFF:
-            self._start_takeoff(pos)
-        elif nav is NavState.AUTO_LOITER:
-            self._start_hold(pos)
-        elif nav is NavState.AUTO_LAND:
-            self._start_land(pos)
-        elif nav is NavState.AUTO_RTL:
-            self._start_rtl(pos)
-        else:
-            # A mode that cannot run while armed is only reached as a failsafe display mode; the
-            # action was set by the failsafe.
-            pass
-
-    def _start_takeoff(self, pos: np.ndarray) -> None:
-        rel = self._takeoff_rel_alt_m
-        if not math.isfinite(rel):
-            rel = self.params["MIS_TAKEOFF_ALT"]
-        goal = np.array([pos[0], pos[1], self.home_ned_m[2] - rel])
-        if not self.landed and pos[2] < goal[2]:
-            goal[2] = pos[2]  # already above the takeoff altitude: just hold
-        self._goto = _Goto(pos, goal)
-        self._action = _Action.TAKEOFF
-        if self.landed:
-            self._fleet.reset_integrators(self.index)
-
-    def _start_hold(self, pos: np.ndarray) -> None:
-        if self.landed:
-            self._action = _Action.IDLE
-            return
-        goal = pos
-        if self._reposition is not None:
-            goal, yaw = self._reposition
-            if math.isfinite(yaw):
-                self._yaw_hold = yaw
-            self._reposition = None
-        self._goto = _Goto(pos, goal)
-        self._action = _Action.HOLD
-
-    def _start_land(self, pos: np.ndarray) -> None:
-        self._land_xy = pos[:2].copy()
-        self._action = _Action.IDLE if self.landed else _Action.LAND
-
-    def _start_rtl(self, pos: np.ndarray) -> None:
-        if self.landed:
-            self._action = _Action.IDLE
-            return
-        home = self.home_ned_m
-        dxy = float(math.hypot(pos[0] - home[0], pos[1] - home[1]))
-        rel_now = home[2] - pos[2]
-        ret = self.params["RTL_RETURN_ALT"]
-        cone = self.params["RTL_CONE_ANG"]
-        if 0 < cone < 90:
-            ret = min(ret, dxy / math.tan(math.radians(cone)))
-        ret = max(ret, rel_now)
-        self._goto = _Goto(pos, np.array([pos[0], pos[1], home[2] - ret]))
-        self._rtl_phase = "climb" if dxy > 1.0 else "land"
-        if self._rtl_phase == "land":
-            self._land_xy = home[:2].copy()
-        self._action = _Action.RTL
 
     # ----------------------------------------------------------------------------- commands
     def handle_command(self, command: int, p: tuple[float, ...], *, frame: int = -1) -> int:
@@ -550,7 +322,7 @@ class Commander:
         self._clear_failsafe()
         if self._user_nav is not NavState.TERMINATION:
             self._user_nav = self._nav_after_disarm
-        self._action = _Action.IDLE
+        self._action = Action.IDLE
         self._goto = None
         self.active_setpoint = None
 
@@ -561,7 +333,7 @@ class Commander:
         self._user_nav = NavState.TERMINATION
         self._nav_after_disarm = NavState.TERMINATION
         self._clear_failsafe()
-        self._action = _Action.TERMINATED
+        self._action = Action.TERMINATED
         self.active_setpoint = None
 
     def _cmd_takeoff(self, p: tuple[float, ...]) -> int:
@@ -577,24 +349,24 @@ class Commander:
         """Commander.cpp DO_SET_MODE: bit test on param1, custom main/sub in param2/param3."""
         base = int(p[0]) if math.isfinite(p[0]) else 0
         desired: NavState | None = None
-        if base & _CUSTOM:
+        if base & FLAG_CUSTOM:
             main = int(p[1]) if math.isfinite(p[1]) else 0
             sub = int(p[2]) if math.isfinite(p[2]) else 0
             if main == 4:
-                desired = _AUTO_SUB.get(sub)
+                desired = AUTO_SUB.get(sub)
                 if desired is None:
                     self._text(2, "Unsupported auto mode")
                     return MAV_RESULT_TEMPORARILY_REJECTED
             elif main == 3:
-                desired = _POSCTL_SUB.get(sub, NavState.POSCTL)
+                desired = POSCTL_SUB.get(sub, NavState.POSCTL)
             else:
-                desired = _MAIN.get(main)
-        elif base & _AUTO:
+                desired = MAIN_MODES.get(main)
+        elif base & FLAG_AUTO:
             desired = NavState.AUTO_MISSION
-        elif base & _MANUAL:
-            if base & _GUIDED:
+        elif base & FLAG_MANUAL:
+            if base & FLAG_GUIDED:
                 desired = NavState.POSCTL
-            elif base & _STABILIZE:
+            elif base & FLAG_STABILIZE:
                 desired = NavState.STAB
             else:
                 desired = NavState.MANUAL
@@ -655,19 +427,8 @@ class Commander:
             self._text(6, "Offboard signal regained")
             self._enter(NavState.OFFBOARD)
         if self.armed and self.nav_state is NavState.OFFBOARD:
-            self._action = _Action.OFFBOARD
+            self._action = Action.OFFBOARD
             self._apply(sp)
-
-    def _apply(self, sp: Setpoint) -> None:
-        self.active_setpoint = sp
-        self._fleet.set_setpoint(
-            self.index,
-            pos_ned_m=sp.pos_ned_m,
-            vel_ned_m_s=sp.vel_ned_m_s,
-            acc_ned_m_s2=sp.acc_ned_m_s2,
-            yaw_rad=sp.yaw_rad,
-            yaw_rate_rad_s=sp.yaw_rate_rad_s,
-        )
 
     # ----------------------------------------------------------------------------- periodic
     def tick(self, t_s: float, dt_s: float) -> None:
@@ -682,143 +443,3 @@ class Commander:
             self._check_auto_disarm()
         if self.armed:
             self._fly(dt_s)
-
-    def _update_landed(self, on_ground: bool) -> None:
-        if not on_ground:
-            self._on_ground_since = math.inf
-            if self.landed:
-                self.landed = False
-                if self.armed:
-                    self._took_off_since_arming = True
-                    self._text(6, "Takeoff detected")
-            return
-        if self._on_ground_since == math.inf:
-            self._on_ground_since = self.t_s
-        if not self.landed and self.t_s - self._on_ground_since >= LAND_DETECT_S:
-            self.landed = True
-            self._landed_since = self.t_s
-            if self.armed:
-                self._text(6, "Landing detected")
-                self._on_landed()
-
-    def _on_landed(self) -> None:
-        if self._action in (_Action.LAND, _Action.RTL, _Action.HOLD, _Action.TAKEOFF):
-            self._action = _Action.IDLE
-            self._goto = None
-        self._refresh_idle()
-
-    def _update_battery(self, dt_s: float) -> None:
-        if self.armed:
-            hover_N = self._mass_kg * GRAVITY_M_S2
-            thrust = float(self._fleet.thrust_N[self.index])
-            self.current_A = IDLE_CURRENT_A + HOVER_CURRENT_A_PER_KG * self._mass_kg * max(thrust, 0.0) / hover_N
-        else:
-            self.current_A = 0.0
-        self.drained_mAh += self.current_A * dt_s / 3.6
-
-    def _check_offboard_loss(self) -> None:
-        if self._user_nav is not NavState.OFFBOARD or self.in_failsafe or self.offboard_signal:
-            return
-        act = self.params.get_int("COM_OBL_RC_ACT")
-        self._text(4, "Failsafe activated: no offboard signal")
-        if act == 7:
-            self._do_disarm("Disarmed by failsafe (offboard loss)")
-            return
-        if act == 6:
-            self._terminate("Flight termination: offboard loss")
-            return
-        display = {1: NavState.ALTCTL, 2: NavState.STAB, 3: NavState.AUTO_RTL, 4: NavState.AUTO_LAND,
-                   5: NavState.AUTO_LOITER}.get(act, NavState.POSCTL)
-        self._failsafe_nav = display
-        pos = self._pos()
-        self._yaw_hold = self._yaw()
-        self._goto = None
-        if display is NavState.AUTO_RTL:
-            self._start_rtl(pos)
-        elif display is NavState.AUTO_LOITER:
-            self._start_hold(pos)
-        else:
-            self._start_land(pos)  # Land, and the no-RC fallback of Position/Altitude/Stabilized
-        self._failsafe_action = self._action
-
-    def _check_auto_disarm(self) -> None:
-        if not self.landed:
-            return
-        if self._took_off_since_arming:
-            t_land = self.params["COM_DISARM_LAND"]
-            if t_land > 0 and self.t_s - self._landed_since >= t_land:
-                self._do_disarm("Disarmed by landing")
-        else:
-            t_pre = self.params["COM_DISARM_PRFLT"]
-            if t_pre > 0 and self.t_s - self._armed_t >= t_pre and self._action is not _Action.TAKEOFF:
-                self._do_disarm("Disarmed by auto preflight disarming")
-
-    def _refresh_idle(self) -> None:
-        if self.armed and self._action is _Action.IDLE:
-            # armed on the ground, waiting: push down (motors at idle), keep the heading
-            sp = Setpoint(_NAN3, (0.0, 0.0, 0.5), _NAN3, yaw_rad=self._yaw_hold)
-            self._apply(sp)
-
-    def _speeds(self) -> tuple[float, float, float]:
-        p = self.params
-        return (min(p["MPC_XY_CRUISE"], p["MPC_XY_VEL_MAX"]), p["MPC_Z_VEL_MAX_UP"], p["MPC_Z_VEL_MAX_DN"])
-
-    def _land_speed(self, pos: np.ndarray) -> float:
-        p = self.params
-        h = self.home_ned_m[2] - pos[2]
-        alt1, alt2 = p["MPC_LAND_ALT1"], p["MPC_LAND_ALT2"]
-        v_fast, v_land = p["MPC_Z_VEL_MAX_DN"], p["MPC_LAND_SPEED"]
-        if h >= alt1:
-            return v_fast
-        if h <= alt2 or alt1 <= alt2:
-            return v_land
-        return v_land + (v_fast - v_land) * (h - alt2) / (alt1 - alt2)
-
-    def _track_goto(self, dt_s: float, v_xy: float, v_up: float, v_dn: float) -> None:
-        assert self._goto is not None
-        self._goto.advance(dt_s, v_xy, v_up, v_dn)
-        g = self._goto
-        self._apply(Setpoint(tuple(g.ref.tolist()), tuple(g.vel.tolist()), _NAN3,  # type: ignore[arg-type]
-                             yaw_rad=self._yaw_hold, type_mask=0b110111000000))
-
-    def _fly(self, dt_s: float) -> None:
-        act = self._action
-        pos = self._pos()
-        v_xy, v_up, v_dn = self._speeds()
-        if act is _Action.TAKEOFF and self._goto is not None:
-            self._track_goto(dt_s, v_xy, self.params["MPC_TKO_SPEED"], v_dn)
-            if self._goto.reached and abs(pos[2] - self._goto.goal[2]) < TAKEOFF_ALT_TOL_M:
-                goal = self._goto.goal.copy()
-                # navigator: takeoff done -> Hold at the takeoff point
-                self._user_nav = NavState.AUTO_LOITER
-                self._nav_after_disarm = NavState.AUTO_LOITER
-                self._action = _Action.HOLD
-                self._goto = _Goto(goal, goal)
-        elif act is _Action.HOLD and self._goto is not None:
-            self._track_goto(dt_s, v_xy, v_up, v_dn)
-        elif act is _Action.LAND:
-            vz = self._land_speed(pos)
-            self._apply(Setpoint((float(self._land_xy[0]), float(self._land_xy[1]), math.nan),
-                                 (math.nan, math.nan, vz), _NAN3, yaw_rad=self._yaw_hold))
-        elif act is _Action.RTL and self._goto is not None:
-            self._fly_rtl(pos, dt_s, v_xy, v_up, v_dn)
-        elif act is _Action.IDLE:
-            self._refresh_idle()
-
-    def _fly_rtl(self, pos: np.ndarray, dt_s: float, v_xy: float, v_up: float, v_dn: float) -> None:
-        assert self._goto is not None
-        home = self.home_ned_m
-        if self._rtl_phase == "land":
-            vz = self._land_speed(pos)
-            self._apply(Setpoint((float(self._land_xy[0]), float(self._land_xy[1]), math.nan),
-                                 (math.nan, math.nan, vz), _NAN3, yaw_rad=self._yaw_hold))
-            return
-        self._track_goto(dt_s, v_xy, v_up, v_dn)
-        if not self._goto.reached:
-            return
-        if self._rtl_phase == "climb":
-            self._rtl_phase = "return"
-            self._goto = _Goto(self._goto.goal, np.array([home[0], home[1], self._goto.goal[2]]))
-        elif self._rtl_phase == "return" and float(np.linalg.norm(pos[:2] - home[:2])) < 1.0:
-            self._rtl_phase = "land"
-            self._land_xy = home[:2].copy()

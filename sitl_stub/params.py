@@ -55,7 +55,8 @@ class ParamSpec:
     default: float
 
 
-# What the stub's behaviour reads (sitl_stub.commander, sitl_stub.app, sitl_stub.endpoint).
+# What the stub's behaviour reads (sitl_stub.commander and its navigator/failsafe, sitl_stub.app,
+# sitl_stub.endpoint and its offboard/param_protocol).
 SIMULATED: dict[str, str] = {
     "BAT1_CAPACITY": "battery capacity [mAh]; <= 0 (PX4's -1, unknown) simulates 5000 mAh",
     "BAT1_N_CELLS": "number of battery cells",

@@ -18,7 +18,7 @@ import numpy as np
 import pymap3d
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_stub.endpoint import encode_v2
+from sitl_stub.wire import encode_v2
 from sitl_stub.world import GeoOrigin
 
 if TYPE_CHECKING:

@@ -189,7 +189,7 @@ def test_sitl_vehicle_urls_follow_the_stubs_port_scheme_beyond_ten() -> None:
     PX4 (px4-rc.mavlink) and sitl_stub send every instance i > 9 to 14549+K; the ground station's
     URLs for [sitl] missions must match, or vehicles 10.. never connect (no network needed here).
     """
-    from sitl_stub.endpoint import PortPlan
+    from sitl_stub.link import PortPlan
     from swarmgcs.config import mission_from_dict, vehicle_urls
 
     n, offset = 12, 100

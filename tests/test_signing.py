@@ -151,10 +151,10 @@ def test_the_stub_signs_each_vehicle_with_its_key_from_the_mission(tmp_path: Pat
 def test_the_stubs_fast_setpoint_path_checks_signatures_as_pymavlink_does() -> None:
     """sitl_stub decodes a lone SET_POSITION_TARGET_LOCAL_NED directly (no pymavlink parse); on a
     signed link only one signed with the key and not a replay, the rest left to pymavlink to refuse."""
-    from sitl_stub.endpoint import _Link
+    from sitl_stub.link import Link
 
     key = secrets.token_bytes(32)
-    link = object.__new__(_Link)  # only its codec state is used here
+    link = object.__new__(Link)  # only its codec state is used here
     link.mav = mavlink2.MAVLink(None, 1, 1)
     link.mav.robust_parsing = True  # as the stub's
 
