@@ -2,4 +2,5 @@
 
 from sitl_stub.cli import main
 
-main()
+if __name__ == "__main__":  # not when a --workers process (multiprocessing spawn) imports it
+    main()

@@ -31,7 +31,8 @@ if TYPE_CHECKING:
     from sitl_stub.zenoh_bridge import TruthPublisher
     from swarmgcs.config import Target
 
-__all__ = ["Stub", "StubConfig", "default_spawn_enu_m"]
+__all__ = ["Stub", "StubConfig", "default_spawn_enu_m", "open_zenoh", "publish_sensing", "publish_truth",
+           "ready_line"]
 
 _LIMIT_PARAMS = frozenset({"MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP", "MPC_Z_VEL_MAX_DN", "MPC_ACC_HOR_MAX",
                            "MPC_TILTMAX_AIR"})
@@ -79,6 +80,11 @@ class StubConfig:
     zenoh_security: Any = None  # a mission's [zenoh] (TLS, user/password) for the Zenoh session
     ready_delay_by_vehicle_s: dict[int, float] = field(default_factory=dict)  # index -> s (inf: never ready)
     target_vehicle_sysid: int | None = None  # fly the target as a MAVLink system (sitl_stub/target_vehicle.py)
+    workers: int = 1
+    """Processes the vehicles run in (``sitl-stub --workers``); > 1 runs ``sitl_stub.shards.ShardedStub``."""
+    index_base: int = 0
+    """Index of the first vehicle in the whole fleet when this config is one worker's shard of a
+    ``--workers`` run (sitl_stub/shards.py): sysids, ports, stream phases and fault seeds follow it."""
 
     @property
     def zenoh_enabled(self) -> bool:
@@ -106,7 +112,7 @@ class Stub:
             # SIH's home follows PX4_HOME_* (px4-rc.sihsim): the stub's origin
             home = {"SIH_LOC_LAT0": cfg.origin.lat_deg, "SIH_LOC_LON0": cfg.origin.lon_deg,
                     "SIH_LOC_H0": cfg.origin.alt_m}
-            ps = ParamStore({**home, **cfg.param_overrides, "MAV_SYS_ID": i + 1})
+            ps = ParamStore({**home, **cfg.param_overrides, "MAV_SYS_ID": cfg.index_base + i + 1})
             self.params.append(ps)
             ps.on_change(functools.partial(self._on_param_change, i))
         self.endpoints: EndpointHub | None = None
@@ -149,35 +155,7 @@ class Stub:
         )
 
     def ready_line(self) -> str:
-        cfg = self.cfg
-        plan = PortPlan(cfg.port_offset)
-        n = cfg.vehicles
-        last = n - 1
-
-        def rng(a: int, b: int) -> str:
-            return str(a) if a == b else f"{a}-{b}"
-
-        parts = [
-            f"sitl-stub ready: {n} vehicle{'s' if n > 1 else ''} ({cfg.airframe}) sysid {rng(1, n)}",
-            f"onboard udp {rng(plan.onboard_local(0), plan.onboard_local(last))} -> "
-            f"127.0.0.1:{rng(plan.onboard_remote(0), plan.onboard_remote(last))}",
-        ]
-        if cfg.gcs_link:
-            parts.append(f"gcs udp {rng(plan.gcs_local(0), plan.gcs_local(last))} -> 127.0.0.1:{plan.gcs_remote(0)}")
-        if cfg.target_vehicle_sysid is not None:
-            from sitl_stub.target_vehicle import TARGET_PORT
-
-            port = TARGET_PORT + cfg.port_offset
-            parts.append(f"target vehicle sysid {cfg.target_vehicle_sysid} -> 127.0.0.1:{port}")
-        parts.append(f"speed {cfg.speed:g}x")
-        keys = cfg.signing_key if isinstance(cfg.signing_key, tuple) else (cfg.signing_key,)
-        signed = sum(k is not None for k in keys)
-        parts.append("signing off" if not signed else "signing on" if signed == len(keys)
-                     else f"signing on for {signed} of {len(keys)} vehicles")
-        if cfg.zenoh_enabled:
-            eps = ",".join(cfg.zenoh_listen + cfg.zenoh_connect)
-            parts.append(f"zenoh {eps} prefix {cfg.zenoh_prefix}")
-        return "; ".join(parts)
+        return ready_line(self.cfg)
 
     # ------------------------------------------------------------------------------------------ hooks
     def _tick_commanders(self, t_s: float, dt_s: float, tick: int) -> None:
@@ -195,36 +173,21 @@ class Stub:
             pub.clock(t_s, self.cfg.speed)
         if tick % self._truth_every:
             return
-        if self.cfg.target is not None:
-            from swarmgcs.scenario.targets import target_state
-
-            p, v, a = target_state(self.cfg.target, t_s)
-            pub.target(schema.TargetTruth(t_s=t_s, sender=pub.sender, pos_enu_m=_t3(p), vel_enu_m_s=_t3(v),
-                                          acc_enu_m_s2=_t3(a)))
         f = self.fleet
-        pos = enu_to_ned(np.asarray(f.pos_ned_m)).tolist()  # NED -> ENU is the same swap
-        vel = enu_to_ned(np.asarray(f.vel_ned_m_s)).tolist()
-        eul = np.asarray(f.euler_rad).tolist()
-        og = np.asarray(f.on_ground).tolist()
-        for i, c in enumerate(self.commanders):
-            pub.vehicle(i, schema.VehicleTruth(
-                t_s=t_s, sender=pub.sender, id=i, sysid=i + 1, pos_enu_m=_t3(pos[i]), vel_enu_m_s=_t3(vel[i]),
-                euler_rad=_t3(eul[i]), armed=c.armed, on_ground=bool(og[i]), mode=c.nav_state.name))
+        publish_truth(pub, self.cfg.target, t_s, np.asarray(f.pos_ned_m), np.asarray(f.vel_ned_m_s),
+                      np.asarray(f.euler_rad), np.asarray(f.on_ground).tolist(),
+                      [c.armed for c in self.commanders], [c.nav_state.name for c in self.commanders])
 
     def _tick_sensing(self, t_s: float, dt_s: float, tick: int) -> None:
         pub = self.sensing
         if pub is None or self.cfg.target is None or not pub.due(t_s):
             return
-        from swarmgcs.scenario.targets import target_state
-
-        pos_enu = enu_to_ned(np.asarray(self.fleet.pos_ned_m))  # NED -> ENU is the same swap
-        target_enu = target_state(self.cfg.target, t_s)[0]
-        pub.publish(t_s, pos_enu, np.asarray(target_enu, dtype=float))
+        publish_sensing(pub, self.cfg.target, t_s, np.asarray(self.fleet.pos_ned_m))
 
     # ------------------------------------------------------------------------------------------ run
-    async def run(self, on_ready: Callable[[str], None] | None = None) -> None:
+    def build_vehicles(self, loop: asyncio.AbstractEventLoop) -> EndpointHub:
+        """The commanders and MAVLink endpoints (sockets not yet open), hooked to the world clock."""
         cfg = self.cfg
-        loop = asyncio.get_running_loop()
         hub_holder: list[EndpointHub] = []
 
         def text(i: int) -> Callable[[int, str], None]:
@@ -242,10 +205,17 @@ class Stub:
         ]
         hub = EndpointHub(loop=loop, frames=self.frames, fleet=self.fleet, commanders=self.commanders,
                           params=self.params, ports=PortPlan(cfg.port_offset), speed=cfg.speed,
-                          signing_key=cfg.signing_key, faults=cfg.faults, gcs_link=cfg.gcs_link, seed=cfg.seed)
+                          signing_key=cfg.signing_key, faults=cfg.faults, gcs_link=cfg.gcs_link, seed=cfg.seed,
+                          index_base=cfg.index_base)
         hub_holder.append(hub)
         self.endpoints = hub
         self.world.hooks[:] = [self._tick_commanders, hub.on_tick, self._tick_truth, self._tick_sensing]
+        return hub
+
+    async def run(self, on_ready: Callable[[str], None] | None = None) -> None:
+        cfg = self.cfg
+        loop = asyncio.get_running_loop()
+        hub = self.build_vehicles(loop)
         tv = None
         if cfg.target_vehicle_sysid is not None and cfg.target is not None:
             from sitl_stub.target_vehicle import TargetVehicle
@@ -257,19 +227,7 @@ class Stub:
             await hub.open()
             if tv is not None:
                 tv.open()
-            if cfg.zenoh_enabled:
-                from sitl_stub.zenoh_bridge import TruthPublisher
-
-                self.truth = TruthPublisher(cfg.zenoh_prefix, cfg.vehicles, listen=cfg.zenoh_listen,
-                                            connect=cfg.zenoh_connect, mode=cfg.zenoh_mode,
-                                            security=cfg.zenoh_security)
-                self.truth.__enter__()
-                if cfg.sensing is not None and cfg.target is not None:
-                    from sitl_stub.sensing import SensingPublisher
-
-                    self.sensing = SensingPublisher(cfg.zenoh_prefix, cfg.vehicles, cfg.sensing,
-                                                    session=self.truth.session, seed=cfg.sensing_seed)
-                    self.sensing.__enter__()
+            self.truth, self.sensing = open_zenoh(cfg)
             if on_ready is not None:
                 on_ready(self.ready_line())
             async with asyncio.TaskGroup() as tg:
@@ -304,3 +262,86 @@ class Stub:
 def _t3(v: object) -> tuple[float, float, float]:
     a = np.asarray(v, dtype=float).reshape(3)
     return float(a[0]), float(a[1]), float(a[2])
+
+
+def ready_line(cfg: StubConfig) -> str:
+    """The line ``sitl-stub`` prints once every port is open (ports, sysids, speed, signing, Zenoh)."""
+    plan = PortPlan(cfg.port_offset)
+    n = cfg.vehicles
+    last = n - 1
+
+    def rng(a: int, b: int) -> str:
+        return str(a) if a == b else f"{a}-{b}"
+
+    parts = [
+        f"sitl-stub ready: {n} vehicle{'s' if n > 1 else ''} ({cfg.airframe}) sysid {rng(1, n)}",
+        f"onboard udp {rng(plan.onboard_local(0), plan.onboard_local(last))} -> "
+        f"127.0.0.1:{rng(plan.onboard_remote(0), plan.onboard_remote(last))}",
+    ]
+    if cfg.gcs_link:
+        parts.append(f"gcs udp {rng(plan.gcs_local(0), plan.gcs_local(last))} -> 127.0.0.1:{plan.gcs_remote(0)}")
+    if cfg.target_vehicle_sysid is not None:
+        from sitl_stub.target_vehicle import TARGET_PORT
+
+        port = TARGET_PORT + cfg.port_offset
+        parts.append(f"target vehicle sysid {cfg.target_vehicle_sysid} -> 127.0.0.1:{port}")
+    parts.append(f"speed {cfg.speed:g}x")
+    keys = cfg.signing_key if isinstance(cfg.signing_key, tuple) else (cfg.signing_key,)
+    signed = sum(k is not None for k in keys)
+    parts.append("signing off" if not signed else "signing on" if signed == len(keys)
+                 else f"signing on for {signed} of {len(keys)} vehicles")
+    if cfg.zenoh_enabled:
+        eps = ",".join(cfg.zenoh_listen + cfg.zenoh_connect)
+        parts.append(f"zenoh {eps} prefix {cfg.zenoh_prefix}")
+    return "; ".join(parts)
+
+
+def publish_truth(pub: TruthPublisher, target: Target | None, t_s: float, pos_ned_m: np.ndarray,
+                  vel_ned_m_s: np.ndarray, euler_rad: np.ndarray, on_ground: list[bool], armed: list[bool],
+                  modes: list[str]) -> None:
+    """``target/truth`` (when there is a target) and every vehicle's ``uav/<id>/truth`` at ``t_s``."""
+    if target is not None:
+        from swarmgcs.scenario.targets import target_state
+
+        p, v, a = target_state(target, t_s)
+        pub.target(schema.TargetTruth(t_s=t_s, sender=pub.sender, pos_enu_m=_t3(p), vel_enu_m_s=_t3(v),
+                                      acc_enu_m_s2=_t3(a)))
+    pos = enu_to_ned(pos_ned_m).tolist()  # NED -> ENU is the same swap
+    vel = enu_to_ned(vel_ned_m_s).tolist()
+    eul = np.asarray(euler_rad).tolist()
+    for i in range(len(pos)):
+        pub.vehicle(i, schema.VehicleTruth(
+            t_s=t_s, sender=pub.sender, id=i, sysid=i + 1, pos_enu_m=_t3(pos[i]), vel_enu_m_s=_t3(vel[i]),
+            euler_rad=_t3(eul[i]), armed=bool(armed[i]), on_ground=bool(on_ground[i]), mode=modes[i]))
+
+
+def publish_sensing(pub: SensingPublisher, target: Target, t_s: float, pos_ned_m: np.ndarray) -> None:
+    """One sensing frame (if due) from every vehicle's world-NED position and the target's."""
+    from swarmgcs.scenario.targets import target_state
+
+    pos_enu = enu_to_ned(pos_ned_m)  # NED -> ENU is the same swap
+    target_enu = target_state(target, t_s)[0]
+    pub.publish(t_s, pos_enu, np.asarray(target_enu, dtype=float))
+
+
+def open_zenoh(cfg: StubConfig) -> tuple[TruthPublisher | None, SensingPublisher | None]:
+    """The truth publisher (and the sensing publisher on its session) if Zenoh endpoints are set."""
+    if not cfg.zenoh_enabled:
+        return None, None
+    from sitl_stub.zenoh_bridge import TruthPublisher
+
+    truth = TruthPublisher(cfg.zenoh_prefix, cfg.vehicles, listen=cfg.zenoh_listen, connect=cfg.zenoh_connect,
+                           mode=cfg.zenoh_mode, security=cfg.zenoh_security)
+    truth.__enter__()
+    if cfg.sensing is None or cfg.target is None:
+        return truth, None
+    from sitl_stub.sensing import SensingPublisher
+
+    try:
+        sensing = SensingPublisher(cfg.zenoh_prefix, cfg.vehicles, cfg.sensing, session=truth.session,
+                                   seed=cfg.sensing_seed)
+        sensing.__enter__()
+    except BaseException:
+        truth.close()
+        raise
+    return truth, sensing

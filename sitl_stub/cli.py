@@ -4,7 +4,9 @@
               [--port-offset K] [--zenoh-listen tcp/127.0.0.1:7447] [--link-fault SPEC] ...
 
 Prints one ready line naming the ports, then runs until Ctrl-C / SIGTERM (exit 0). Bad arguments
-or a bad mission: one clear message on stderr, exit 2. A port already in use: exit 1.
+or a bad mission: one clear message on stderr, exit 2. A port already in use: exit 1. With
+``--workers K`` (K > 1; default ``$SITL_STUB_WORKERS`` or 1) the vehicles run in K processes under
+one clock (sitl_stub/shards.py); a worker that dies or stops answering: a message naming it, exit 3.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ import argparse
 import asyncio
 import logging
 import math
+import os
 import re
 import signal
 import sys
@@ -25,7 +28,7 @@ from sitl_stub.link import LinkFaultSpec
 from sitl_stub.params import param_table
 from sitl_stub.world import GeoOrigin
 
-__all__ = ["build_config", "main", "parse_link_fault"]
+__all__ = ["build_config", "main", "parse_link_fault", "parse_workers"]
 
 
 class _ArgError(Exception):
@@ -97,6 +100,28 @@ def parse_ready_delays(specs: Sequence[str], n: int) -> tuple[float, dict[int, f
     return default, by
 
 
+def parse_workers(value: str | None, n: int) -> int:
+    """``--workers`` (or ``$SITL_STUB_WORKERS`` when it is not given): 1..64 or ``auto`` (one per CPU),
+    at most one per vehicle."""
+    where = "--workers"
+    if value is None:
+        value = os.environ.get("SITL_STUB_WORKERS")
+        where = "SITL_STUB_WORKERS"
+        if value is None or not value.strip():
+            return 1
+    value = value.strip()
+    if value == "auto":
+        k = os.cpu_count() or 1
+    else:
+        try:
+            k = int(value)
+        except ValueError:
+            raise _ArgError(f"{where} {value!r}: expected a number of processes 1..64 or 'auto'") from None
+        if not 1 <= k <= 64:
+            raise _ArgError(f"{where} {value!r}: expected a number of processes 1..64 or 'auto'")
+    return max(1, min(k, n))
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="sitl-stub",
@@ -131,6 +156,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--sensing", choices=["auto", "on", "off"], default="auto",
                    help="publish UVDAR-like relative sensing on Zenoh (auto: when the mission's "
                         "estimation.source or sensing.neighbors is \"sensing\")")
+    p.add_argument("--workers", default=None, metavar="K",
+                   help="run the vehicles in K processes under one lock-stepped clock (1..64, at most one per "
+                        "vehicle; 'auto': one per CPU); default $SITL_STUB_WORKERS or 1")
     p.add_argument("--log-level", default="WARNING", choices=["DEBUG", "INFO", "WARNING", "ERROR"])
     return p
 
@@ -254,6 +282,7 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
         if not 1 <= args.target_vehicle <= 255 or args.target_vehicle <= n:
             raise _ArgError(f"--target-vehicle {args.target_vehicle}: a sysid in {n + 1}..255 "
                             f"(1..{n} are the vehicles)")
+    workers = parse_workers(args.workers, n)
     if not (math.isfinite(args.rate_hz) and 50 <= args.rate_hz <= 2000):
         raise _ArgError("--rate-hz must be in [50, 2000]")
     overrides: dict[str, float] = {}
@@ -283,15 +312,21 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
         param_overrides=overrides, seed=args.seed, sensing=sensing,
         sensing_seed=(mission.fleet.seed + 303) if mission is not None else 0,
         zenoh_security=mission.zenoh if mission is not None and args.zenoh_auth_from_mission else None,
+        workers=workers,
     )
     return cfg, args.log_level
 
 
-async def _amain(cfg: object) -> int:
+async def _amain(cfg: object, log_level: str = "WARNING") -> int:
     from sitl_stub.app import Stub, StubConfig
+    from sitl_stub.shards import ShardedStub, WorkerError
 
     assert isinstance(cfg, StubConfig)
-    stub = Stub(cfg)
+    stub: Stub | ShardedStub
+    if cfg.workers > 1:
+        stub = ShardedStub(cfg, cfg.workers, log_level=log_level)
+    else:
+        stub = Stub(cfg)
     loop = asyncio.get_running_loop()
     task = asyncio.current_task()
     assert task is not None
@@ -316,6 +351,9 @@ async def _amain(cfg: object) -> int:
     except OSError as err:
         print(f"sitl-stub: {err}", file=sys.stderr)
         return 1
+    except WorkerError as err:
+        print(f"sitl-stub: error: {err}", file=sys.stderr, flush=True)
+        return 3
     return 0
 
 
@@ -327,7 +365,7 @@ def main(argv: Sequence[str] | None = None) -> None:
         raise SystemExit(2) from None
     logging.basicConfig(level=getattr(logging, level), format="sitl-stub %(levelname)s %(name)s: %(message)s")
     try:
-        code = asyncio.run(_amain(cfg))
+        code = asyncio.run(_amain(cfg, level))
     except KeyboardInterrupt:
         code = 0
     raise SystemExit(code)

@@ -85,21 +85,23 @@ class VehicleEndpoint:
     def __init__(self, hub: EndpointHub, index: int, commander: Commander, params: ParamStore,
                  faults: LinkFaultSpec | None, signing_key: bytes | None, seed: int) -> None:
         self.hub = hub
-        self.index = index
-        self.sysid = index + 1
+        self.index = index  # into this process's fleet, commanders and schedules
+        self.global_index = hub.index_base + index  # in the whole fleet (a --workers shard starts at index_base)
+        self.sysid = self.global_index + 1
         self.commander = commander
         self.params = params
         self.faults = Faults(faults, seed) if faults is not None and faults.active else None
         self.signing_key = signing_key
         self.text_id = 0
         plan = hub.ports
+        g = self.global_index
         self.links: dict[LinkKind, Link] = {
-            LinkKind.ONBOARD: Link(self, LinkKind.ONBOARD, plan.onboard_local(index),
-                                    (plan.host, plan.onboard_remote(index)), signing_key),
+            LinkKind.ONBOARD: Link(self, LinkKind.ONBOARD, plan.onboard_local(g), (plan.host, plan.onboard_remote(g)),
+                                   signing_key),
         }
         if hub.gcs_link:
-            self.links[LinkKind.GCS] = Link(self, LinkKind.GCS, plan.gcs_local(index),
-                                             (plan.host, plan.gcs_remote(index)), signing_key)
+            self.links[LinkKind.GCS] = Link(self, LinkKind.GCS, plan.gcs_local(g), (plan.host, plan.gcs_remote(g)),
+                                            signing_key)
         if len(self.links) == 2:  # signing stream timestamps are shared by all links (replay protection)
             self.links[LinkKind.GCS].mav.signing.stream_timestamps = (
                 self.links[LinkKind.ONBOARD].mav.signing.stream_timestamps)
@@ -135,7 +137,7 @@ class VehicleEndpoint:
                 sock.setblocking(False)
             except OSError as err:
                 sock.close()
-                raise OSError(err.errno, f"vehicle {self.index} {link.kind.name.lower()} link: cannot bind UDP "
+                raise OSError(err.errno, f"vehicle {self.global_index} {link.kind.name.lower()} link: cannot bind UDP "
                                          f"{link.local_port}: {err.strerror}") from None
             link.sock = sock
             loop.add_reader(sock.fileno(), link.read_ready)
@@ -335,8 +337,9 @@ class EndpointHub:
                  commanders: list[Commander], params: list[ParamStore], ports: PortPlan, speed: float,
                  signing_key: bytes | Sequence[bytes | None] | None = None,
                  faults: dict[int, LinkFaultSpec] | None = None,
-                 gcs_link: bool = True, seed: int = 0) -> None:
+                 gcs_link: bool = True, seed: int = 0, index_base: int = 0) -> None:
         self.loop = loop
+        self.index_base = index_base
         self.frames = frames
         self.fleet = fleet
         self.commanders = commanders
@@ -348,8 +351,8 @@ class EndpointHub:
         self.thrust_max_N = float(fleet.airframe.thrust_max_N)
         n = len(commanders)
         self.schedules: dict[LinkKind, streams.StreamSchedule] = {
-            LinkKind.ONBOARD: streams.StreamSchedule(n, onboard=True),
-            LinkKind.GCS: streams.StreamSchedule(n, onboard=False),
+            LinkKind.ONBOARD: streams.StreamSchedule(n, onboard=True, index_base=index_base),
+            LinkKind.GCS: streams.StreamSchedule(n, onboard=False, index_base=index_base),
         }
         self.param_senders: set[tuple[int, LinkKind]] = set()
         self.ftp_links: set[Link] = set()
@@ -361,7 +364,7 @@ class EndpointHub:
         if len(keys) != n:
             raise ValueError(f"{len(keys)} signing keys for {n} vehicles")
         self.vehicles = [
-            VehicleEndpoint(self, i, commanders[i], params[i], faults.get(i), keys[i], seed * 7919 + i)
+            VehicleEndpoint(self, i, commanders[i], params[i], faults.get(i), keys[i], seed * 7919 + index_base + i)
             for i in range(n)
         ]
         self._snap: streams.Snapshot | None = None

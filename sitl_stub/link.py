@@ -179,7 +179,7 @@ class Link:
                     return
             self._receive(data, addr)
         except Exception:  # a peer must never be able to break the endpoint
-            log.exception("vehicle %d %s link: error handling a datagram", self.vehicle.index, self.kind.name)
+            log.exception("vehicle %d %s link: error handling a datagram", self.vehicle.global_index, self.kind.name)
 
     def _fast_setpoint(self, data: bytes) -> mavlink2.MAVLink_message | None:
         """A datagram that is exactly one CRC-valid SET_POSITION_TARGET_LOCAL_NED (unsigned on a link
@@ -266,7 +266,7 @@ class Link:
             if good and len(addr) >= 2:
                 self.remote = (str(addr[0]), int(addr[1]))
         except Exception:
-            log.exception("vehicle %d %s link: error handling a message", self.vehicle.index, self.kind.name)
+            log.exception("vehicle %d %s link: error handling a message", self.vehicle.global_index, self.kind.name)
 
     def _parse(self, data: bytes) -> list[mavlink2.MAVLink_message]:
         mav = self.mav

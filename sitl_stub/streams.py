@@ -103,12 +103,13 @@ def _default_intervals(onboard: bool) -> np.ndarray:
 class StreamSchedule:
     """Next-due times and intervals of every stream for N vehicles on one kind of link."""
 
-    def __init__(self, n: int, *, onboard: bool, t0_s: float = 0.0) -> None:
+    def __init__(self, n: int, *, onboard: bool, t0_s: float = 0.0, index_base: int = 0) -> None:
         self.n = n
         self.default_interval_s = _default_intervals(onboard)
         self.interval_s = np.tile(self.default_interval_s, (n, 1))
-        # staggered phases in [0, 1) per (vehicle, stream); HEARTBEAT starts within 0.1-0.6 s
-        i = np.arange(n)[:, None]
+        # staggered phases in [0, 1) per (vehicle, stream) of the whole fleet (a --workers shard's
+        # vehicles start at index_base); HEARTBEAT starts within 0.1-0.6 s
+        i = index_base + np.arange(n)[:, None]
         k = np.arange(len(STREAMS))[None, :]
         phase = (i * 0.6180339887 + k * 0.3772) % 1.0
         finite = np.where(np.isfinite(self.interval_s), self.interval_s, 0.0)

@@ -9,8 +9,9 @@
   tangent planes of the WGS-84 ellipsoid, so world <-> local is an exact rigid transform
   (rotation ``R_i`` + translation) and geodetic positions come from pymap3d, consistent for all
   vehicles.
-- **Contacts**: vehicle-vehicle (centres closer than two body radii) and vehicle-target (closer than
-  body radius + target radius) are detected at ``contact_rate_hz`` and logged once per contact.
+- **Contacts** (``ContactMonitor``): vehicle-vehicle (centres closer than two body radii) and
+  vehicle-target (closer than body radius + target radius) are detected at ``contact_rate_hz`` and
+  logged once per contact.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import pymap3d
 if TYPE_CHECKING:
     from swarmgcs.scenario.fleet import Fleet
 
-__all__ = ["Contact", "Frames", "GeoOrigin", "World", "enu_to_ned"]
+__all__ = ["Contact", "ContactMonitor", "Frames", "GeoOrigin", "World", "enu_to_ned"]
 
 log = logging.getLogger("sitl_stub.world")
 
@@ -144,6 +145,41 @@ class Contact:
     distance_m: float
 
 
+class ContactMonitor:
+    """Vehicle-vehicle (centres closer than two body radii) and vehicle-target (closer than body radius
+    + target radius) contacts over all vehicles; each contact logged once, when it starts."""
+
+    def __init__(self, body_radius_m: float, target_radius_m: float, contacts: list[Contact]) -> None:
+        self.body_radius_m = body_radius_m
+        self.target_radius_m = target_radius_m
+        self.contacts = contacts
+        self._in_contact: set[tuple[int, int]] = set()
+
+    def check(self, t_s: float, pos: np.ndarray, target_ned: np.ndarray | None) -> None:
+        """``pos`` (N, 3) world NED of every vehicle; ``target_ned`` (3,) or None (no target)."""
+        n = pos.shape[0]
+        now: set[tuple[int, int]] = set()
+        if n > 1:
+            d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
+            ii, jj = np.nonzero(np.triu(d < 2 * self.body_radius_m, k=1))
+            for a, b in zip(ii.tolist(), jj.tolist(), strict=True):
+                now.add((a, b))
+                if (a, b) not in self._in_contact:
+                    self._contact(Contact(t_s, "vehicle-vehicle", a, b, float(d[a, b])))
+        if target_ned is not None:
+            dt = np.linalg.norm(pos - target_ned[None, :], axis=1)
+            for a in np.nonzero(dt < self.body_radius_m + self.target_radius_m)[0].tolist():
+                now.add((a, -1))
+                if (a, -1) not in self._in_contact:
+                    self._contact(Contact(t_s, "vehicle-target", a, -1, float(dt[a])))
+        self._in_contact = now
+
+    def _contact(self, c: Contact) -> None:
+        self.contacts.append(c)
+        other = "target" if c.b < 0 else f"vehicle {c.b}"
+        log.warning("t=%.2f s contact: vehicle %d with %s (%.2f m)", c.t_s, c.a, other, c.distance_m)
+
+
 TickHook = Callable[[float, float, int], None]  # (t_s, dt_s, tick index)
 
 
@@ -192,8 +228,9 @@ class World:
         self._contact_every = max(1, round(rate_hz / contact_rate_hz))
         self._max_batch = max_batch
         self._max_batch_wall_s = max_batch_wall_s
-        self._in_contact: set[tuple[int, int]] = set()
         self.stats = _Stats()
+        self.contacts = ContactMonitor(body_radius_m, target_radius_m, self.stats.contacts)
+        self.contacts_enabled = True  # a shard of a --workers run leaves contacts to the main process
         self.events: list[object] = []
 
     @property
@@ -210,7 +247,7 @@ class World:
         self.tick += 1
         for ev in events or ():
             log.info("fleet event: %s", ev)
-        if self.tick % self._contact_every == 0:
+        if self.contacts_enabled and self.tick % self._contact_every == 0:
             self._check_contacts()
         for hook in self.hooks:
             hook(self.t_s, self.dt_s, self.tick)
@@ -218,29 +255,8 @@ class World:
         self.stats.ticks += 1
 
     def _check_contacts(self) -> None:
-        pos = np.asarray(self.fleet.pos_ned_m)
-        n = pos.shape[0]
-        now: set[tuple[int, int]] = set()
-        if n > 1:
-            d = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=2)
-            ii, jj = np.nonzero(np.triu(d < 2 * self.body_radius_m, k=1))
-            for a, b in zip(ii.tolist(), jj.tolist(), strict=True):
-                now.add((a, b))
-                if (a, b) not in self._in_contact:
-                    self._contact(Contact(self.t_s, "vehicle-vehicle", a, b, float(d[a, b])))
-        if self.target_ned is not None:
-            tgt = self.target_ned(self.t_s)
-            dt = np.linalg.norm(pos - tgt[None, :], axis=1)
-            for a in np.nonzero(dt < self.body_radius_m + self.target_radius_m)[0].tolist():
-                now.add((a, -1))
-                if (a, -1) not in self._in_contact:
-                    self._contact(Contact(self.t_s, "vehicle-target", a, -1, float(dt[a])))
-        self._in_contact = now
-
-    def _contact(self, c: Contact) -> None:
-        self.stats.contacts.append(c)
-        other = "target" if c.b < 0 else f"vehicle {c.b}"
-        log.warning("t=%.2f s contact: vehicle %d with %s (%.2f m)", c.t_s, c.a, other, c.distance_m)
+        tgt = self.target_ned(self.t_s) if self.target_ned is not None else None
+        self.contacts.check(self.t_s, np.asarray(self.fleet.pos_ned_m), tgt)
 
     async def run(self) -> None:
         """Step the world forever, paced to ``speed`` x wall time. Cancel to stop."""
