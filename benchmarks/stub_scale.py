@@ -14,13 +14,21 @@ wall second, from the ATTITUDE ``time_boot_ms`` stamps), the stub's CPU (% of on
 machine runs: below 1.0, one core flies that N in real time), the generator's CPU and achieved
 setpoint rate. The last line is one JSON object.
 
+With ``--workers K ...`` every N also runs with the stub's vehicles in K processes
+(``sitl-stub --workers K``, one lock-stepped clock); the single-process figure is always measured in
+the same run for comparison. CPU then counts the main process and every worker, and the per-vehicle
+figure is CPU seconds per simulated second per vehicle, in % of one core.
+
     python benchmarks/stub_scale.py                  # N = 10, 50, 100, 200
     python benchmarks/stub_scale.py --n 100 --window 10 --gcs
+    python benchmarks/stub_scale.py --n 100 200 --workers 2
+    python benchmarks/stub_scale.py --n 100 --window 6 --profile /tmp/stub.prof   # cProfile of the stub
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import signal
@@ -47,9 +55,31 @@ def _proc_cpu_s(pid: int) -> float:
     return (int(parts[11]) + int(parts[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _start_stub(n: int, offset: int, gcs: bool) -> tuple[subprocess.Popen[str], str]:
-    cmd = [sys.executable, "-m", "sitl_stub.cli", "--vehicles", str(n), "--ready-delay", "0", "--port-offset",
-           str(offset)]
+def _children(pid: int) -> list[int]:
+    out: list[int] = []
+    try:
+        for tid in os.listdir(f"/proc/{pid}/task"):
+            with open(f"/proc/{pid}/task/{tid}/children") as f:
+                out.extend(int(c) for c in f.read().split())
+    except OSError:
+        pass
+    return out
+
+
+def _tree_cpu_s(pids: list[int]) -> float:
+    """CPU seconds of the stub and its workers (the pids alive for the whole window)."""
+    total = 0.0
+    for p in pids:
+        with contextlib.suppress(OSError):
+            total += _proc_cpu_s(p)
+    return total
+
+
+def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1,
+                profile: str | None = None) -> tuple[subprocess.Popen[str], str]:
+    prof = ["-m", "cProfile", "-o", profile] if profile else []
+    cmd = [sys.executable, *prof, "-m", "sitl_stub.cli", "--vehicles", str(n), "--ready-delay", "0",
+           "--port-offset", str(offset), "--workers", str(workers)]
     if not gcs:
         cmd.append("--no-gcs-link")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -63,8 +93,10 @@ def _start_stub(n: int, offset: int, gcs: bool) -> tuple[subprocess.Popen[str], 
     return proc, box[0].strip()
 
 
-def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool) -> dict[str, float]:
-    proc, _ready = _start_stub(n, offset, gcs)
+def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool, workers: int = 1,
+            profile: str | None = None) -> dict[str, float]:
+    proc, _ready = _start_stub(n, offset, gcs, workers, profile)
+    pids = [proc.pid, *_children(proc.pid)]
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
         sock.setsockopt(socket.SOL_SOCKET, 33, 64 << 20)  # SO_RCVBUFFORCE (root)
@@ -106,7 +138,7 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool)
             att_first.clear()
             att_last.clear()
             sent = 0
-            cpu0 = _proc_cpu_s(proc.pid)
+            cpu0 = _tree_cpu_s(pids)
             cpu_self0 = time.process_time()
         if now >= next_tick:
             for i in range(n):
@@ -143,7 +175,7 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool)
                 hb_armed[sysid] = bool(buf[10 + 4 + 2] & 128)  # HEARTBEAT base_mode (after custom_mode, type, ap)
         time.sleep(0.0005)
     wall = time.monotonic() - t_window
-    cpu_stub = (_proc_cpu_s(proc.pid) - cpu0) / wall * 100.0
+    cpu_stub = (_tree_cpu_s(pids) - cpu0) / wall * 100.0
     cpu_gen = (time.process_time() - cpu_self0) / wall * 100.0
     proc.send_signal(signal.SIGTERM)
     try:
@@ -154,8 +186,10 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool)
     per_vehicle = [counts.get(i + 1, 0) / wall for i in range(n)]
     att = [att_counts.get(i + 1, 0) / wall for i in range(n)]
     rtf = [(att_last[s] - att_first[s]) / 1000.0 / wall for s in att_first if s in att_last]
+    rtf_mean = sum(rtf) / len(rtf) if rtf else 0.0
     return {
         "n": n,
+        "workers": workers,
         "gcs_link": gcs,
         "window_s": round(wall, 2),
         "telemetry_msgs_per_s_per_vehicle_mean": round(sum(per_vehicle) / n, 1),
@@ -168,7 +202,9 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool)
         "stub_cpu_pct_of_core": round(cpu_stub, 1),
         # CPU seconds the stub spends per simulated second: independent of other load on the machine;
         # < 1.0 means one core can run this N in real time
-        "stub_cpu_s_per_sim_s": round(cpu_stub / 100.0 / (sum(rtf) / len(rtf)), 3) if rtf else 0.0,
+        "stub_cpu_s_per_sim_s": round(cpu_stub / 100.0 / rtf_mean, 3) if rtf else 0.0,
+        # the same per vehicle, in % of one core (issue 18's figure)
+        "stub_cpu_pct_per_sim_s_per_vehicle": round(cpu_stub / rtf_mean / n, 3) if rtf else 0.0,
         "loadgen_cpu_pct_of_core": round(cpu_gen, 1),
         "setpoints_hz_per_vehicle": round(sent / wall / n, 1),
         "armed": sum(hb_armed.values()),
@@ -182,20 +218,32 @@ def main() -> None:
     p.add_argument("--window", type=float, default=8.0)
     p.add_argument("--gcs", action="store_true", help="also run each vehicle's GCS link (18570+i -> 14550)")
     p.add_argument("--port-offset", type=int, default=5000)
+    p.add_argument("--workers", type=int, nargs="+", default=[],
+                   help="also run each N with the stub's vehicles in K processes (sitl-stub --workers K)")
+    p.add_argument("--profile", default=None, metavar="PATH",
+                   help="run the (single-process) stub under cProfile, writing PATH (first N only)")
     args = p.parse_args()
+    worker_counts = sorted({1, *(w for w in args.workers if w >= 1)})
     results = []
     print(f"# {' '.join([os.path.basename(sys.executable), *sys.argv])}  (cpu count {os.cpu_count()})")
     print(f"# PX4 onboard-link total: {ONBOARD_TOTAL_HZ:g} msg/s per vehicle; ATTITUDE 100 Hz; setpoints 50 Hz")
+    if args.profile:
+        worker_counts = [1]
     for n in args.n:
-        r = run_one(n, offset=args.port_offset, warmup_s=args.warmup, window_s=args.window, gcs=args.gcs)
-        results.append(r)
-        print(f"N={n:4d}: telemetry {r['telemetry_msgs_per_s_per_vehicle_mean']:6.1f} msg/s/vehicle "
-              f"(min {r['telemetry_msgs_per_s_per_vehicle_min']:.1f}, PX4 {ONBOARD_TOTAL_HZ:g}); "
-              f"ATTITUDE {r['attitude_hz_mean']:.1f} Hz (min {r['attitude_hz_min']:.1f}); "
-              f"RTF {r['rtf_mean']:.3f} (min {r['rtf_min']:.3f}); stub CPU {r['stub_cpu_pct_of_core']:.0f} % "
-              f"= {r['stub_cpu_s_per_sim_s']:.2f} CPU s per sim s; "
-              f"loadgen CPU {r['loadgen_cpu_pct_of_core']:.0f} %; setpoints {r['setpoints_hz_per_vehicle']:.1f} Hz; "
-              f"armed {r['armed']}/{n}", flush=True)
+        for w in worker_counts:
+            r = run_one(n, offset=args.port_offset, warmup_s=args.warmup, window_s=args.window, gcs=args.gcs,
+                        workers=w, profile=args.profile)
+            args.profile = None
+            results.append(r)
+            print(f"N={n:4d} workers {w}: telemetry {r['telemetry_msgs_per_s_per_vehicle_mean']:6.1f} msg/s/vehicle "
+                  f"(min {r['telemetry_msgs_per_s_per_vehicle_min']:.1f}, PX4 {ONBOARD_TOTAL_HZ:g}); "
+                  f"ATTITUDE {r['attitude_hz_mean']:.1f} Hz (min {r['attitude_hz_min']:.1f}); "
+                  f"RTF {r['rtf_mean']:.3f} (min {r['rtf_min']:.3f}); stub CPU {r['stub_cpu_pct_of_core']:.0f} % "
+                  f"= {r['stub_cpu_s_per_sim_s']:.2f} CPU s per sim s "
+                  f"({r['stub_cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle); "
+                  f"loadgen CPU {r['loadgen_cpu_pct_of_core']:.0f} %; "
+                  f"setpoints {r['setpoints_hz_per_vehicle']:.1f} Hz; "
+                  f"armed {r['armed']}/{n}", flush=True)
     cmd = "python benchmarks/stub_scale.py " + " ".join(sys.argv[1:])
     print(json.dumps({"benchmark": "stub_scale", "command": cmd.strip(), "results": results}))
 

@@ -90,6 +90,12 @@ class _Worker:
         except (EOFError, OSError):  # the main process is gone: nothing left to serve
             if not self.done.done():
                 self.done.set_result(1)
+        except Exception as err:  # a bug in a step: tell the main process (it ends the stub), then stop
+            log.exception("step failed")
+            with contextlib.suppress(Exception):
+                self.conn.send(("error", f"step failed: {type(err).__name__}: {err}"))
+            if not self.done.done():
+                self.done.set_result(1)
 
     def _step(self, m: int) -> None:
         world = self.stub.world

@@ -145,6 +145,7 @@ class ShardedStub:
         self.sensing: SensingPublisher | None = None
         self.target_vehicle: TargetVehicle | None = None
         self._failure: WorkerError | None = None
+        self._started = False
         self._stopping = False
         self._per_tick_wall_s = 0.0
         self._state = np.zeros((n, STATE_FIELDS))
@@ -201,7 +202,9 @@ class ShardedStub:
             while shard.conn.poll():
                 msg = shard.conn.recv()
                 kind = msg[0] if isinstance(msg, tuple) and msg else None
-                if kind == "state" or (kind == "stopped" and shard.pending is not None):
+                if kind == "error" and self._started:
+                    self._fail(f"{shard.describe()}: {msg[1] if len(msg) > 1 else 'failed'}")
+                elif kind == "state" or (kind == "stopped" and shard.pending is not None):
                     if shard.pending is not None and not shard.pending.done():
                         shard.pending.set_result(msg)
                     else:
@@ -257,6 +260,7 @@ class ShardedStub:
         errors = [a[1] for a in answers if a[0] == "error"]
         if errors:
             raise OSError(errors[0])  # e.g. a port in use: the single-process stub's message, exit 1
+        self._started = True
 
     async def _step(self, m: int) -> None:
         loop = asyncio.get_running_loop()
@@ -268,7 +272,11 @@ class ShardedStub:
                 self._fail(f"{s.describe()}: cannot send it a step: {err}")
         answers = await self._answers(f"step to tick {self.tick + m}", self.step_timeout_s)
         states = []
-        for s, (_kind, tick, arr) in zip(self.shards, answers, strict=True):
+        for s, answer in zip(self.shards, answers, strict=True):
+            if answer[0] != "state":
+                self._fail(f"{s.describe()}: {answer[1]}")
+                self._raise_if_failed()
+            _kind, tick, arr = answer
             if tick != self.tick + m or not isinstance(arr, np.ndarray) or arr.shape != (m, s.count, STATE_FIELDS):
                 self._fail(f"{s.describe()} answered step to tick {self.tick + m} with tick {tick}")
                 self._raise_if_failed()
