@@ -89,7 +89,9 @@ def test_two_workers_answer_fly_and_share_one_clock() -> None:
             assert set(latest) == {0, 1}, f"GCS link heard from shards {sorted(latest)}"
             assert worst_ms <= MAX_BATCH_MS, f"a shard ran {worst_ms} ms of sim time behind the other"
             span = [latest[w] - first[w] for w in (0, 1)]
-            assert abs(span[0] - span[1]) <= 40, f"sim time advanced {span} ms in the two shards"  # 2 periods
+            # (a 50 Hz stream's phase at each end, and the window may close mid-batch)
+            assert abs(span[0] - span[1]) <= 40 + MAX_BATCH_MS, f"sim time advanced {span} ms in the two shards"
+            assert min(span) > 2000, f"sim time advanced only {span} ms in 4 s at speed {SPEED}"
             # every vehicle flies: arm, NAV_TAKEOFF to MIS_TAKEOFF_ALT, then Hold
             for i, c in enumerate(onboard):
                 sysid = i + 1
