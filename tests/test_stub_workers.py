@@ -179,3 +179,28 @@ def test_workers_argument_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
     for bad in ("0", "65", "two", "nan", "-1"):
         with pytest.raises(_ArgError, match="--workers"):
             parse_workers(bad, 4)
+
+
+def test_shards_are_contiguous_and_keep_the_whole_fleets_identity() -> None:
+    from sitl_stub.app import StubConfig
+    from sitl_stub.link import LinkFaultSpec
+    from sitl_stub.shards import ShardedStub, shard_ranges
+
+    assert shard_ranges(5, 2) == [(0, 3), (3, 2)]
+    assert shard_ranges(200, 2) == [(0, 100), (100, 100)]
+    assert shard_ranges(3, 3) == [(0, 1), (1, 1), (2, 1)]
+    with pytest.raises(ValueError, match="workers"):
+        shard_ranges(2, 3)
+    keys = (b"a" * 32, None, b"c" * 32, b"d" * 32, None)
+    fault = LinkFaultSpec(loss_pct=5.0)
+    cfg = StubConfig(vehicles=5, signing_key=keys, faults={1: fault, 4: fault}, ready_delay_by_vehicle_s={3: 2.0},
+                     workers=2)
+    st = ShardedStub(cfg, 2)
+    a, b = st.shard_config(0, 3), st.shard_config(3, 2)
+    assert (a.vehicles, a.index_base, b.vehicles, b.index_base) == (3, 0, 2, 3)
+    assert a.signing_key == keys[:3] and b.signing_key == keys[3:]
+    assert a.faults == {1: fault} and b.faults == {1: fault}  # global 4 -> index 1 of the second shard
+    assert b.ready_delay_by_vehicle_s == {0: 2.0}
+    assert b.spawn_enu_m is not None and b.spawn_enu_m[0, 0] == pytest.approx(9.0)  # vehicle 3 of the default line
+    assert a.workers == b.workers == 1 and b.target is None and not b.zenoh_enabled
+    assert st.ready_line().endswith("; workers 2") and "sysid 1-5" in st.ready_line()
