@@ -219,7 +219,7 @@ class ShardedStub:
             asyncio.get_running_loop().remove_reader(shard.conn.fileno())
             if not self._stopping:
                 shard.proc.join(1.0)
-                self._fail(f"{shard.describe()} closed its pipe and {_exit_text(shard.proc.exitcode)}")
+                self._fail(f"{shard.describe()} {_exit_text(shard.proc.exitcode)}")  # as _on_exit says it
 
     def _fail(self, text: str) -> None:
         if self._failure is not None:
