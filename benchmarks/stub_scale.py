@@ -23,6 +23,7 @@ figure is CPU seconds per simulated second per vehicle, in % of one core.
     python benchmarks/stub_scale.py --n 100 --window 10 --gcs
     python benchmarks/stub_scale.py --n 100 200 --workers 2
     python benchmarks/stub_scale.py --n 100 --window 6 --profile /tmp/stub.prof   # cProfile of the stub
+    python benchmarks/stub_scale.py --n 1 100 --window 5 --inprocess [--profile /tmp/ticks.prof]
 """
 
 from __future__ import annotations
@@ -211,6 +212,58 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
     }
 
 
+def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) -> dict[str, float]:
+    """The stub's per-tick work without the wall clock, sockets or clients: N vehicles armed in
+    OFFBOARD hovering (setpoints kept fresh), every onboard stream sent to its (silent) port, the
+    world stepped ``window_s`` sim seconds as fast as it goes. CPU seconds per sim second, and with
+    ``profile`` a cProfile of the steps (``python -m pstats PATH``)."""
+    import asyncio
+    import cProfile
+    import math
+
+    from sitl_stub.app import Stub, StubConfig
+    from sitl_stub.modes import Setpoint
+
+    async def go() -> dict[str, float]:
+        stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False))
+        hub = stub.build_vehicles(asyncio.get_running_loop())
+        await hub.open()
+        try:
+            nan3 = (math.nan, math.nan, math.nan)
+            stub.world.step_once()
+            for i, c in enumerate(stub.commanders):
+                p = stub.fleet.pos_ned_m[i]
+                c.on_offboard_setpoint(Setpoint((float(p[0]), float(p[1]), float(p[2]) - 2.0), nan3, nan3))
+                c.handle_command(176, (1.0, 6.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+                c.arm()
+            for _ in range(50):
+                stub.world.step_once()
+            ticks = round(window_s / stub.world.dt_s)
+            sent0 = sum(lk.stats.tx_msgs + lk.stats.tx_errors for v in hub.vehicles for lk in v.links.values())
+            prof = cProfile.Profile() if profile else None
+            cpu0 = time.process_time()
+            if prof is not None:
+                prof.enable()
+            for k in range(ticks):
+                if k % 5 == 0:  # a 50 Hz setpoint stream keeps OFFBOARD alive
+                    for c in stub.commanders:
+                        c.last_setpoint_t = stub.world.t_s
+                stub.world.step_once()
+            if prof is not None and profile:
+                prof.disable()
+                prof.dump_stats(profile)
+            cpu = time.process_time() - cpu0
+            sent = sum(lk.stats.tx_msgs + lk.stats.tx_errors for v in hub.vehicles for lk in v.links.values()) - sent0
+            sim = ticks * stub.world.dt_s
+            return {"n": n, "sim_s": round(sim, 2), "cpu_s_per_sim_s": round(cpu / sim, 3),
+                    "cpu_pct_per_sim_s_per_vehicle": round(cpu / sim / n * 100.0, 3),
+                    "msgs_per_sim_s_per_vehicle": round(sent / sim / n, 1), "profiled": bool(profile)}
+        finally:
+            hub.close()
+
+    return asyncio.run(go())
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--n", type=int, nargs="+", default=[10, 50, 100, 200])
@@ -222,7 +275,17 @@ def main() -> None:
                    help="also run each N with the stub's vehicles in K processes (sitl-stub --workers K)")
     p.add_argument("--profile", default=None, metavar="PATH",
                    help="run the (single-process) stub under cProfile, writing PATH (first N only)")
+    p.add_argument("--inprocess", action="store_true",
+                   help="no clients, no wall clock: the stub's per-tick CPU in this process (see run_inprocess)")
     args = p.parse_args()
+    if args.inprocess:
+        for n in args.n:
+            r = run_inprocess(n, window_s=args.window, offset=args.port_offset, profile=args.profile)
+            print(f"N={n:4d} in-process: {r['cpu_s_per_sim_s']:.3f} CPU s per sim s "
+                  f"({r['cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle), "
+                  f"{r['msgs_per_sim_s_per_vehicle']:.1f} msg per sim s per vehicle", flush=True)
+            args.profile = None
+        return
     worker_counts = sorted({1, *(w for w in args.workers if w >= 1)})
     results = []
     print(f"# {' '.join([os.path.basename(sys.executable), *sys.argv])}  (cpu count {os.cpu_count()})")
