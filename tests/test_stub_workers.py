@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import signal
 import socket
+import struct
 import subprocess
 import time
 
@@ -68,7 +69,8 @@ def test_two_workers_answer_fly_and_share_one_clock() -> None:
                 assert c.wait_type("HEARTBEAT", 5, sysid) is not None, f"no HEARTBEAT from sysid {sysid}"
                 c.send(mavlink2.MAVLink_param_request_read_message(sysid, 1, b"MAV_SYS_ID", -1), sysid)
                 pv = c.wait_type("PARAM_VALUE", 3, sysid, lambda m: m.param_id == "MAV_SYS_ID")
-                assert pv is not None and pv.param_value == sysid
+                # an INT32 parameter travels byte-wise in the float (PX4's encoding)
+                assert pv is not None and struct.unpack("<i", struct.pack("<f", pv.param_value))[0] == sysid
                 assert c.ack_result(sysid, 520, 1) == ACCEPTED
             # one sim clock: on the shared GCS port, a datagram never carries a sim time more than
             # one batch behind the other shard's latest, and both shards advance the same sim time
