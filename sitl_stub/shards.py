@@ -5,8 +5,7 @@ slips when the machine cannot keep up, the real-time factor), the target (and th
 MAVLink), vehicle-vehicle and vehicle-target contacts, and everything on Zenoh (clock, truth,
 sensing). Each worker (``sitl_stub.shard_worker``) owns a contiguous range of vehicles: their UDP
 ports, physics, commanders and telemetry streams; to the ground station nothing differs from the
-single-process stub (same ports, sysids, stream phases and rates, same ready line but for its
-``workers K`` part).
+single-process stub (same ports, sysids, stream phases and rates, the same ready line).
 
 Lock-step: the main process sends every worker ``("step", m)`` and waits for every answer before the
 next batch, so sim time is the same in every shard (each counts the same ticks of the same ``dt``)
@@ -167,7 +166,8 @@ class ShardedStub:
         )
 
     def ready_line(self) -> str:
-        return f"{ready_line(self.cfg)}; workers {self.workers}"
+        """The single-process stub's line, unchanged (clients parse it); the workers are logged."""
+        return ready_line(self.cfg)
 
     @property
     def rtf(self) -> float:
@@ -381,6 +381,8 @@ class ShardedStub:
                                                     port_offset=cfg.port_offset, rate_hz=cfg.rate_hz)
                 self.target_vehicle.open()
             self.truth, self.sensing = open_zenoh(cfg)
+            log.info("%d vehicles in %d workers (pids %s)", cfg.vehicles, self.workers,
+                     ", ".join(str(sh.proc.pid) for sh in self.shards))
             if on_ready is not None:
                 on_ready(self.ready_line())
             await self._clock()

@@ -61,7 +61,7 @@ def test_two_workers_answer_fly_and_share_one_clock() -> None:
     try:
         with run_stub(["--vehicles", str(N), "--workers", "2", "--speed", str(SPEED), "--ready-delay", "1"],
                       n_vehicles=N, port_offset=k) as sp:
-            assert sp.ready_line.endswith("; workers 2"), sp.ready_line
+            assert "workers" not in sp.ready_line, sp.ready_line  # the ground station parses it unchanged
             assert len(_workers(sp)) == 2
             # every vehicle answers on its own link, with the whole fleet's sysid
             for i, c in enumerate(onboard):
@@ -184,7 +184,7 @@ def test_workers_argument_is_checked(monkeypatch: pytest.MonkeyPatch) -> None:
 
 
 def test_shards_are_contiguous_and_keep_the_whole_fleets_identity() -> None:
-    from sitl_stub.app import StubConfig
+    from sitl_stub.app import StubConfig, ready_line
     from sitl_stub.link import LinkFaultSpec
     from sitl_stub.shards import ShardedStub, shard_ranges
 
@@ -205,4 +205,4 @@ def test_shards_are_contiguous_and_keep_the_whole_fleets_identity() -> None:
     assert b.ready_delay_by_vehicle_s == {0: 2.0}
     assert b.spawn_enu_m is not None and b.spawn_enu_m[0, 0] == pytest.approx(9.0)  # vehicle 3 of the default line
     assert a.workers == b.workers == 1 and b.target is None and not b.zenoh_enabled
-    assert st.ready_line().endswith("; workers 2") and "sysid 1-5" in st.ready_line()
+    assert st.ready_line() == ready_line(cfg) and "sysid 1-5" in st.ready_line()
