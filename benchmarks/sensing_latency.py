@@ -7,7 +7,7 @@ a ``ZenohBus`` connected to it, one :class:`swarmgcs.sensing.SensingInput` + est
 vehicle). Multicast scouting is off. Two ground-station paths (``--path``), each in a run of its
 own, with the same publisher:
 
-- ``hub``: one :class:`swarmgcs.sensing.SensingHub` (one wildcard subscription, one thread taking
+- ``hub``: one :class:`swarmgcs.sensing_hub.SensingHub` (one wildcard subscription, one thread taking
   the samples off it in batches, one loop wake-up per batch, applied on arrival): what
   ``swarmgcs start`` uses (:class:`swarmgcs.inputs.SensedFleet`);
 - ``per-key``: each input's own two subscriptions (a zenoh-python callback thread each) and one
@@ -58,7 +58,8 @@ from swarmgcs import schema
 from swarmgcs.bus import ZenohBus, zenoh_config
 from swarmgcs.config import Sensing
 from swarmgcs.estimation import EstimatorParams
-from swarmgcs.sensing import SensingHub, SensingInput
+from swarmgcs.sensing import SensingInput
+from swarmgcs.sensing_hub import SensingHub
 
 PREFIX = "swarm/bench-sensing"
 PATHS = ("per-key", "hub")

@@ -26,7 +26,8 @@ import numpy as np
 
 from swarmgcs import schema
 from swarmgcs.estimation import ErrorAudit, EstimatorEvent, TargetEstimate
-from swarmgcs.sensing import SensingHub, SensingInput, sensing_prefix, stack_neighbor_offsets
+from swarmgcs.sensing import SensingInput, sensing_prefix, stack_neighbor_offsets
+from swarmgcs.sensing_hub import SensingHub
 
 if TYPE_CHECKING:
     from swarmgcs.bus import Latest, ZenohBus
@@ -66,7 +67,7 @@ class SensedFleet:
         self.audits: dict[int, ErrorAudit] = {}
         ids = list(owned)
         # one subscription for the whole fleet, or one per vehicle when this process flies a part of
-        # it (an agent): Zenoh then sends it only its own vehicles' sensing (swarmgcs.sensing.SensingHub)
+        # it (an agent): Zenoh then sends it only its own vehicles' sensing (swarmgcs.sensing_hub.SensingHub)
         every = set(ids) >= set(range(mission.fleet.count))
         self.hub = SensingHub(bus, sensing_prefix(mission), loop, vehicles=None if every else ids)
         try:

@@ -29,7 +29,8 @@ from swarmgcs.capture import interaction_from_offsets
 from swarmgcs.config import Sensing, load_mission
 from swarmgcs.estimation import EstimatorParams, Track
 from swarmgcs.inputs import SensedFleet
-from swarmgcs.sensing import SensingHub, SensingInput, SimClock, sensing_prefix, stack_neighbor_offsets
+from swarmgcs.sensing import SensingInput, SimClock, sensing_prefix, stack_neighbor_offsets
+from swarmgcs.sensing_hub import SensingHub
 
 PREFIX = "swarm/test-sensing"
 
