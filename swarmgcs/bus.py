@@ -2,11 +2,12 @@
 
 Sessions are loopback-only by default (multicast scouting off, explicit endpoints). Latest-value
 topics (the target, vehicles' truth, peers' states) are pulled, not pushed: each subscription has
-a one-slot ring channel that Zenoh's own threads fill on the Rust side (the newest sample
-replaces the one before), and the event loop takes and decodes the newest sample when it reads
-the value. No Python runs on Zenoh's threads for them (except the 10 Hz clock, pushed, which
-other threads read too): at 100 vehicles a push callback per sample was ~2 000 GIL acquisitions
-a second competing with the control loop (benchmarks/gcs_scale.py). Nothing can pile up.
+a small ring channel (:data:`PULL_RING` slots) that Zenoh's own threads fill on the Rust side,
+and the event loop takes, judges and decodes the waiting samples, oldest first, when it reads
+the value (so a lone hostile sample is always seen and counted). No Python runs on Zenoh's
+threads for them (except the 10 Hz clock, pushed, which other threads read too): at 100 vehicles
+a push callback per sample was ~2 000 GIL acquisitions a second competing with the control loop
+(benchmarks/gcs_scale.py). Nothing can pile up.
 Untrusted input: malformed samples (JSON has no NaN or infinity; msgspec refuses numbers out of
 range), wrong schema versions, stamps in the future (beyond :data:`FUTURE_TOLERANCE_S` of the
 simulator's clock, when it publishes one) and out-of-order stamps are rejected and counted per
@@ -60,6 +61,10 @@ T = TypeVar("T", schema.TargetTruth, schema.VehicleTruth, schema.Clock, schema.A
 FUTURE_TOLERANCE_S = 0.5
 # Consecutive older-but-mutually-ordered samples after which the held sample is dropped for them.
 RESYNC_AFTER = 5
+# Slots of a pulled subscription's ring channel: every sample that arrived between two reads is
+# judged (a lone hostile sample is counted, not overwritten unseen); a flood beyond this many per
+# read drops the oldest, which are never used either.
+PULL_RING = 16
 # A clock sample may run ahead of the held one by at most this (wall age x speed x 2 + 1 s): the
 # simulator never runs faster than its speed factor.
 _CLOCK_SLACK_S = 1.0
@@ -164,11 +169,11 @@ def clock_now(box: Latest[schema.Clock], max_ahead_s: float = 0.5) -> float | No
 class Latest(Generic[T]):
     """Newest decoded sample of one key.
 
-    With a ``source`` (a Zenoh subscriber on a one-slot ring channel) every read of ``value`` or
-    ``age_s()`` first takes the newest sample waiting there, so the arrival time is known to
+    With a ``source`` (a Zenoh subscriber on a ring channel of ``PULL_RING`` slots) every read of
+    ``value`` or ``age_s()`` first takes the samples waiting there, oldest first, so the arrival time is known to
     within the reader's period (the control loop reads the target at every tick, the monitor the
     vehicles' truth at 20 Hz). ``on_sample`` accepts one sample (decode, version and order checks).
-    ``received`` counts the samples taken (older ones replaced in the slot are never decoded).
+    ``received`` counts the samples taken.
     """
 
     def __init__(
@@ -215,8 +220,13 @@ class Latest(Generic[T]):
         except Exception:  # undeclared at shutdown: keep the last value
             self._source = None
             return
-        if sample is not None:
+        while sample is not None:  # every queued sample is judged: none is dropped unseen
             self.on_sample(sample)
+            try:
+                sample = src.try_recv()
+            except Exception:
+                self._source = None
+                return
 
     def on_sample(self, sample: Any) -> None:
         try:
@@ -328,14 +338,15 @@ class ZenohBus:
         future_s: float = FUTURE_TOLERANCE_S,
         allow: Callable[[str], bool] | None = None,
     ) -> Latest[T]:
-        """The newest sample of ``key``: pulled from a one-slot ring channel when read (read it
-        from one thread only, the event loop's), or with ``pull=False`` pushed by a callback on
-        Zenoh's thread (any thread may read it; for a low-rate topic read from several threads).
+        """The newest sample of ``key``: pulled from a ring channel of ``PULL_RING`` slots when read,
+        every queued sample judged in order (read it from one thread only, the event loop's), or
+        with ``pull=False`` pushed by a callback on Zenoh's thread (any thread may read it; for a
+        low-rate topic read from several threads).
         ``now``/``future_s``: reject samples stamped in the future (see :class:`Latest`);
         ``allow(sender)``: reject samples from other senders."""
         sub: Any
         if pull:
-            sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(1))
+            sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(PULL_RING))
             box: Latest[T] = Latest(key, kind, sub, now=now, future_s=future_s, allow=allow)
         else:
             box = Latest(key, kind, now=now, future_s=future_s, allow=allow)

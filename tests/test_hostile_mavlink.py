@@ -301,7 +301,9 @@ def test_corrupt_telemetry_from_the_vehicles_own_address_is_gated(tmp_path: Path
                 with relay.lock:
                     m = relay.last_lp
                 assert m is not None, "the relay has seen no LOCAL_POSITION_NED"
-                t = int(m.time_boot_ms) + 1
+                # stamped 0.3 s (vehicle time) after the relay's newest genuine sample: a genuine
+                # one forwarded meanwhile cannot make it look "time_backwards" instead of a jump
+                t = int(m.time_boot_ms) + 300
                 kind = ("non_finite", "out_of_range", "jump", "time_backwards")[k % 4]
                 pos = {"non_finite": (math.inf, m.y, m.z), "out_of_range": (1e6, m.y, m.z),
                        "jump": (m.x + 500.0, m.y, m.z), "time_backwards": (m.x, m.y, m.z)}[kind]
