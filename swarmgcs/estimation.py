@@ -51,12 +51,47 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from scipy.stats import chi2
 
 from swarmgcs import schema
 
 if TYPE_CHECKING:
     from swarmgcs.config import Mission
+
+
+def chi2_sf(x: float, dof: int) -> float:
+    """P(X > x) for X ~ χ² with ``dof`` = 2 or 3 degrees of freedom (closed forms)."""
+    if x <= 0.0:
+        return 1.0
+    if dof == 2:
+        return math.exp(-x / 2.0)
+    if dof == 3:
+        return math.erfc(math.sqrt(x / 2.0)) + math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0)
+    raise ValueError(f"dof must be 2 or 3, got {dof}")
+
+
+def chi2_ppf(p: float, dof: int) -> float:
+    """The χ² quantile: x with P(X <= x) = p, ``dof`` = 2 or 3, p in (0, 1).
+
+    The same figure as ``scipy.stats.chi2.ppf`` (to 1e-12 relative for p >= 0.5) without importing
+    scipy.stats, which costs the ground station's start about a second (docs/results.md,
+    "Suite time"). Bisection on the survival function, so p close to 1 keeps its precision."""
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"p must be in (0, 1), got {p}")
+    if dof == 2:
+        return -2.0 * math.log1p(-p)
+    q = 1.0 - p
+    lo, hi = 0.0, 1.0
+    while chi2_sf(hi, dof) > q:  # bracket: sf falls below q somewhere (sf(x) -> 0)
+        hi *= 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_sf(mid, dof) > q:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo <= 1e-13 * hi:
+            break
+    return 0.5 * (lo + hi)
 
 __all__ = [
     "BoundCheck",
@@ -278,8 +313,8 @@ class TargetEstimator:
         self._bound = BoundCheck.CONVERGING
         self._ever_within = False
         self._events: list[EstimatorEvent] = []
-        self._k_conf = math.sqrt(float(chi2.ppf(params.bound_confidence, params.dim)))
-        self._gate = float(chi2.ppf(params.gate_prob, 3))
+        self._k_conf = math.sqrt(chi2_ppf(params.bound_confidence, params.dim))
+        self._gate = chi2_ppf(params.gate_prob, 3)
         self.rejects: dict[Reject, int] = dict.fromkeys(Reject, 0)
         self.accepted = 0  # samples that passed the checks (valid or not)
         self.updates = 0  # Kalman updates

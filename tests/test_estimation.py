@@ -26,6 +26,8 @@ from swarmgcs.estimation import (
     TargetEstimator,
     Track,
     ca_matrices,
+    chi2_ppf,
+    chi2_sf,
 )
 from swarmgcs.scenario.targets import target_state
 
@@ -296,3 +298,19 @@ def test_params_from_mission_and_validation() -> None:
         EstimatorParams(b_v_m_s=0.1, b_a_m_s2=0.1, dim=4)
     with pytest.raises(ValueError, match="jerk_psd"):
         EstimatorParams(b_v_m_s=0.1, b_a_m_s2=0.1, jerk_psd=0.0)
+
+
+@pytest.mark.parametrize("dof", [2, 3])
+def test_chi2_quantiles_match_scipy(dof: int) -> None:
+    """The estimator's χ² bound and gate (closed forms, no scipy.stats import at start-up) are
+    scipy's figures, over the config's range of probabilities (0.5, 1)."""
+    from scipy.stats import chi2
+
+    for p in (0.5 + 1e-9, 0.6, 0.9, 0.95, 0.99, 0.999, 0.9999, 1 - 1e-8):
+        assert chi2_ppf(p, dof) == pytest.approx(float(chi2.ppf(p, dof)), rel=1e-12)
+    for x in (0.0, 0.1, 1.0, 7.8, 30.0):
+        assert chi2_sf(x, dof) == pytest.approx(float(chi2.sf(x, dof)), rel=1e-12, abs=1e-300)
+    with pytest.raises(ValueError):
+        chi2_ppf(1.0, dof)
+    with pytest.raises(ValueError):
+        chi2_ppf(0.5, 4)
