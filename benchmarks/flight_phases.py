@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import re
+import resource
 import sys
 import tempfile
 import time
@@ -97,6 +98,7 @@ def fly_once(mission_name: str, speed: float, offset: int, work: Path) -> dict[s
     if not wait_ports_free(stub_ports(offset, n), 120.0):
         raise SystemExit(f"ports of offset {offset} busy")
     t0 = time.time()
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     ch = StampedChild([*SWARMGCS, "start", str(path), "--no-live"], cwd=work)
     try:
         m = ch.wait_line(r"simulator up \((.*)\)\s*$", 60.0)
@@ -114,6 +116,7 @@ def fly_once(mission_name: str, speed: float, offset: int, work: Path) -> dict[s
         ch.join_output()
     finally:
         ch.stop()
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     run_dir = find_run_dir(ch.out)
     assert run_dir is not None, ch.tail()
     run_dir = run_dir if run_dir.is_absolute() else work / run_dir
@@ -136,6 +139,7 @@ def fly_once(mission_name: str, speed: float, offset: int, work: Path) -> dict[s
         "verdict -> exit": t_exit - verdict,
         "truth recorder close": t_close1 - t_close0,
         "total": t_close1 - t_ports,
+        "CPU s (ground station + simulator)": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
     }
     print(f"  exit {code}; {sitl_rtf(run_dir)}", file=sys.stderr)
     return phases
@@ -155,7 +159,7 @@ def main() -> None:
     print(f"{args.mission} at {args.speed:g}x, {args.runs} run(s): wall seconds per phase")
     for key in rows[0]:
         vals = [r[key] for r in rows]
-        print(f"  {key:28s} " + "  ".join(f"{v:6.2f}" for v in vals))
+        print(f"  {key:36s} " + "  ".join(f"{v:6.2f}" for v in vals))
 
 
 if __name__ == "__main__":

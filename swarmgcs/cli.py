@@ -174,13 +174,13 @@ def _run_options(args: argparse.Namespace, path: Any, **extra: Any) -> Any:
 
 def _view_address(args: argparse.Namespace) -> tuple[str, int] | None:
     """``--view [HOST:PORT]`` / ``--no-view``; by default on for interactive runs (stdout a terminal)."""
-    from swarmgcs.liveview import parse_hostport
-
     given = getattr(args, "view", None)
     if getattr(args, "no_view", True):
         return None
     if given is None and not (sys.stdout.isatty() and not args.json):
         return None
+    from swarmgcs.liveview import parse_hostport  # aiohttp: only when there is a page to serve
+
     if given and ":" not in given and not given.isdigit() and not _is_host(given):
         # `start --view compare_circle6` would otherwise take the mission's name for a host name
         raise ConfigError(f"--view {given!r}: expected HOST:PORT, :PORT or PORT (give the mission before --view)")
@@ -204,7 +204,6 @@ def cmd_start(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from swarmgcs.config import resolve_mission_path
-    from swarmgcs.supervisor import run_mission
 
     path = resolve_mission_path(args.mission)
     mission = load_mission(path)
@@ -217,6 +216,8 @@ def cmd_start(args: argparse.Namespace) -> int:
         from swarmgcs.agents import run_agents
 
         return run_agents(mission, path, Path(args.runs_dir), args.duration, args.json)
+    from swarmgcs.supervisor import run_mission  # after the checks: a refused file exits without it
+
     return run_mission(mission, _run_options(args, path, flight_log=not args.no_log))
 
 
