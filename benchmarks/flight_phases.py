@@ -40,6 +40,8 @@ from gcs_e2e_util import (
     Child,
     TruthRecorder,
     bundled,
+    child_pids,
+    cpu_seconds,
     find_run_dir,
     sitl_rtf,
     stub_zenoh_from_ready,
@@ -88,7 +90,35 @@ def _last(log: list[tuple[float, str]], pattern: str, n: int | None = None) -> f
     return hits[-1] if n is None else hits[min(n, len(hits)) - 1]
 
 
-def fly_once(mission_name: str, speed: float, offset: int, work: Path) -> dict[str, float]:
+class CpuSampler:
+    """CPU seconds of the ground station and of its simulator child, sampled every 0.5 s until stopped."""
+
+    def __init__(self, gcs_pid: int) -> None:
+        import threading
+
+        self.gcs_pid = gcs_pid
+        self.gcs_s = 0.0
+        self.sim_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.5):
+            try:
+                self.gcs_s = cpu_seconds(self.gcs_pid)
+                sims = child_pids(self.gcs_pid)
+                if sims:
+                    self.sim_s = max(self.sim_s, sum(cpu_seconds(p) for p in sims))
+            except (OSError, IndexError, ValueError):
+                continue
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+
+
+def fly_once(mission_name: str, speed: float, offset: int, work: Path, profile: Path | None = None) -> dict[str, float]:
     base = bundled(mission_name)
     n = int(base["fleet"]["count"])
     mission = {**base, "sitl": {"airframe": "f450", "speed": speed, "port_offset": offset},
@@ -99,7 +129,9 @@ def fly_once(mission_name: str, speed: float, offset: int, work: Path) -> dict[s
         raise SystemExit(f"ports of offset {offset} busy")
     t0 = time.time()
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
-    ch = StampedChild([*SWARMGCS, "start", str(path), "--no-live"], cwd=work)
+    gcs = SWARMGCS if profile is None else [sys.executable, "-m", "cProfile", "-o", str(profile), "-m", "swarmgcs"]
+    ch = StampedChild([*gcs, "start", str(path), "--no-live"], cwd=work)
+    sampler = CpuSampler(ch.pid)
     try:
         m = ch.wait_line(r"simulator up \((.*)\)\s*$", 60.0)
         assert m is not None, ch.tail()
@@ -109,6 +141,7 @@ def fly_once(mission_name: str, speed: float, offset: int, work: Path) -> dict[s
         rec = TruthRecorder(prefix=zp[1], connect=zp[0]).__enter__()
         code = ch.wait_exit(240.0)
         t_exit = time.time()
+        sampler.stop()
         assert code is not None, ch.tail()
         t_close0 = time.time()
         rec.__exit__(None, None, None)
@@ -140,6 +173,8 @@ def fly_once(mission_name: str, speed: float, offset: int, work: Path) -> dict[s
         "truth recorder close": t_close1 - t_close0,
         "total": t_close1 - t_ports,
         "CPU s (ground station + simulator)": (cpu1.ru_utime + cpu1.ru_stime) - (cpu0.ru_utime + cpu0.ru_stime),
+        "  of which ground station (sampled)": sampler.gcs_s,
+        "  of which simulator (sampled)": sampler.sim_s,
     }
     print(f"  exit {code}; {sitl_rtf(run_dir)}", file=sys.stderr)
     return phases
@@ -150,12 +185,13 @@ def main() -> None:
     ap.add_argument("--mission", default="compare_static6")
     ap.add_argument("--speed", type=float, default=3.0)
     ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--profile", type=Path, default=None, help="cProfile the ground station into this file")
     args = ap.parse_args()
     rows = []
     n = int(bundled(args.mission)["fleet"]["count"])
     for _ in range(args.runs):
         with tempfile.TemporaryDirectory(prefix="flight_phases_") as d, reserve_port_offset(n) as res:
-            rows.append(fly_once(args.mission, args.speed, res.offset, Path(d)))
+            rows.append(fly_once(args.mission, args.speed, res.offset, Path(d), args.profile))
     print(f"{args.mission} at {args.speed:g}x, {args.runs} run(s): wall seconds per phase")
     for key in rows[0]:
         vals = [r[key] for r in rows]

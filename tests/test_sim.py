@@ -1,17 +1,26 @@
-"""Offline double-integrator swarm: every paper scenario captures with no distancing violation."""
+"""Offline double-integrator swarm: every paper scenario captures with no distancing violation.
+
+The scenario batches (6 scenarios × random / adversarial_in / adversarial_out errors) are flown by
+a module fixture in two worker processes: a batch costs the same whatever its number of seeds
+(the runs are vectorised, the time goes into the per-step overhead), so the second core is what
+shortens them. Each test still judges its own batch."""
 
 from __future__ import annotations
 
 import json
+import multiprocessing
+import os
 import subprocess
 import sys
+from collections.abc import Iterator
+from concurrent.futures import BrokenExecutor, Future, ProcessPoolExecutor
 
 import numpy as np
 import pytest
 
 from swarmgcs.capture import balance_level
 from swarmgcs.config import load_mission, mission_from_dict
-from swarmgcs.sim import run_batch
+from swarmgcs.sim import SimResult, run_batch
 
 SCENARIOS = [
     "paper_matlab_static",
@@ -23,10 +32,48 @@ SCENARIOS = [
 ]
 
 
+RANDOM_SEEDS = 20
+WORST_CASE_SEEDS = 5
+Batch = tuple[str, str, int]  # (scenario, errors, number of seeds)
+
+
+def _batch_of(item: pytest.Item) -> Batch | None:
+    params = getattr(getattr(item, "callspec", None), "params", {})
+    name = getattr(item, "originalname", "")
+    if name == "test_scenario_captures_on_20_seeds_random_errors":
+        return params["name"], "random", RANDOM_SEEDS
+    if name == "test_scenario_holds_with_worst_case_errors":
+        return params["name"], params["errors"], WORST_CASE_SEEDS
+    return None
+
+
+@pytest.fixture(scope="module")
+def batches(request: pytest.FixtureRequest) -> Iterator[dict[Batch, Future[list[SimResult]]]]:
+    """The batches of the selected scenario tests of this module, flown in two worker processes
+    (spawned: no fork of a process with threads); a batch a broken pool could not fly is flown
+    here instead."""
+    wanted = [b for item in request.session.items if item.path == request.path and (b := _batch_of(item))]
+    workers = max(1, min(2, os.cpu_count() or 1))
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield {b: pool.submit(run_batch, load_mission(b[0]), list(range(b[2])), b[1]) for b in dict.fromkeys(wanted)}
+
+
+def _results(batches: dict[Batch, Future[list[SimResult]]], batch: Batch) -> list[SimResult]:
+    fut = batches.get(batch)
+    if fut is not None:
+        try:
+            return fut.result(timeout=500)
+        except BrokenExecutor:  # the pool itself failed (a worker died): fly the batch here
+            pass
+    name, errors, n = batch
+    return run_batch(load_mission(name), list(range(n)), errors=errors)
+
+
 @pytest.mark.parametrize("name", SCENARIOS)
-def test_scenario_captures_on_20_seeds_random_errors(name: str) -> None:
+def test_scenario_captures_on_20_seeds_random_errors(name: str, batches: dict[Batch, Future[list[SimResult]]]) -> None:
     mission = load_mission(name)
-    results = run_batch(mission, list(range(20)), errors="random")
+    results = _results(batches, (name, "random", RANDOM_SEEDS))
+    assert len(results) == RANDOM_SEEDS
     c2 = mission.capture.c ** 2
     for r in results:
         assert r.distancing_violations == 0, (r.seed, r.min_ellipsoidal_distance)
@@ -38,9 +85,10 @@ def test_scenario_captures_on_20_seeds_random_errors(name: str) -> None:
 
 @pytest.mark.parametrize("name", SCENARIOS)
 @pytest.mark.parametrize("errors", ["adversarial_in", "adversarial_out"])
-def test_scenario_holds_with_worst_case_errors(name: str, errors: str) -> None:
-    mission = load_mission(name)
-    results = run_batch(mission, list(range(5)), errors=errors)
+def test_scenario_holds_with_worst_case_errors(name: str, errors: str,
+                                              batches: dict[Batch, Future[list[SimResult]]]) -> None:
+    results = _results(batches, (name, errors, WORST_CASE_SEEDS))
+    assert len(results) == WORST_CASE_SEEDS
     for r in results:
         assert r.distancing_violations == 0 and r.min_ellipsoidal_distance > 1.0
         assert r.captured
