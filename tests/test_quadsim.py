@@ -1,6 +1,15 @@
-"""Paper §IV-A (MATLAB) scenario on the quadrotor model: swarmgcs.quadsim.run_quadrotor_capture."""
+"""Paper §IV-A (MATLAB) scenario on the quadrotor model: swarmgcs.quadsim.run_quadrotor_capture.
+
+The three simulations (the paper scenario with and without the PD term, the planar F450 mission)
+are independent: a module fixture flies them in two spawned worker processes at once."""
 
 from __future__ import annotations
+
+import multiprocessing
+import os
+from collections.abc import Iterator
+from concurrent.futures import BrokenExecutor, Future, ProcessPoolExecutor
+from typing import Any
 
 import numpy as np
 import pytest
@@ -23,12 +32,57 @@ TARGET = np.array([0.0, 0.0, 2.0])
 DURATION_S = 25.0
 
 
-@pytest.fixture(scope="module", params=[True, False], ids=["pd", "no-pd"])
-def run(request: pytest.FixtureRequest) -> QuadCaptureResult:
+def paper_run(use_pd_eq20: bool) -> QuadCaptureResult:
     return run_quadrotor_capture(
-        paper_matlab_spawn(), TARGET, PARAMS, airframe="crazyflie2", use_pd_eq20=request.param, duration_s=DURATION_S,
+        paper_matlab_spawn(), TARGET, PARAMS, airframe="crazyflie2", use_pd_eq20=use_pd_eq20, duration_s=DURATION_S,
         controller=paper_matlab_controller(PARAMS),
     )
+
+
+def planar_f450_run() -> Any:
+    """The bundled quickstart on `[sim] model = "quadrotor"` (F450), 30 s, seed 0."""
+    from swarmgcs.config import load_mission, mission_from_dict
+    from swarmgcs.sim import run_mission_quadrotor
+
+    data = load_mission("quickstart").model_dump()
+    data["sim"].update(model="quadrotor", airframe="f450", duration_s=30.0, settle_hold_s=5.0)
+    return run_mission_quadrotor(mission_from_dict(data), seed=0, target_t0_s=20.0)
+
+
+_RUNS = {"pd": (paper_run, True), "no-pd": (paper_run, False), "planar": (planar_f450_run,)}
+
+
+@pytest.fixture(scope="module")
+def runs(request: pytest.FixtureRequest) -> Iterator[dict[str, Future[Any]]]:
+    """The selected tests' simulations, started together in two worker processes."""
+    wanted: set[str] = set()
+    for item in request.session.items:
+        if item.path == request.path:
+            cs = getattr(item, "callspec", None)
+            if cs is not None and "run" in cs.params:
+                wanted.add("pd" if cs.params["run"] else "no-pd")
+            elif item.name.startswith("test_a_planar_f450_mission"):
+                wanted.add("planar")
+    workers = max(1, min(2, os.cpu_count() or 1))
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        yield {k: pool.submit(*_RUNS[k]) for k in _RUNS if k in wanted}
+
+
+def _result(runs: dict[str, Future[Any]], key: str) -> Any:
+    fut = runs.get(key)
+    if fut is not None:
+        try:
+            return fut.result(timeout=500)
+        except BrokenExecutor:  # the pool failed (a worker died): fly it here
+            pass
+    fn, *args = _RUNS[key]
+    return fn(*args)
+
+
+@pytest.fixture(scope="module", params=[True, False], ids=["pd", "no-pd"])
+def run(request: pytest.FixtureRequest, runs: dict[str, Future[Any]]) -> QuadCaptureResult:
+    result: QuadCaptureResult = _result(runs, "pd" if request.param else "no-pd")
+    return result
 
 
 def test_all_agents_settle_in_containment_without_violation(run: QuadCaptureResult) -> None:
@@ -80,16 +134,13 @@ def test_frames_and_input_checks() -> None:
         run_quadrotor_capture(np.zeros((2, 3)), TARGET, planar)
 
 
-def test_a_planar_f450_mission_flies_through_the_ground_stations_controller() -> None:
+def test_a_planar_f450_mission_flies_through_the_ground_stations_controller(runs: dict[str, Future[Any]]) -> None:
     """`[sim] model = "quadrotor"` on the bundled quickstart (planar ring, F450, circling target,
     random estimate errors): captured with no violation, every vehicle in the ring at the end."""
-    from swarmgcs.config import load_mission, mission_from_dict
-    from swarmgcs.sim import run_mission_quadrotor
+    from swarmgcs.config import load_mission
 
     m = load_mission("quickstart")
-    data = m.model_dump()
-    data["sim"].update(model="quadrotor", airframe="f450", duration_s=30.0, settle_hold_s=5.0)
-    r = run_mission_quadrotor(mission_from_dict(data), seed=0, target_t0_s=20.0)
+    r = _result(runs, "planar")
     c2 = m.capture.c**2
     assert r.captured and r.distancing_violations == 0 and r.min_ellipsoidal_distance > 1.0
     assert all(1.0 < s <= c2 for s in r.final_ellipsoidal_distance)
