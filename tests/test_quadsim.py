@@ -64,8 +64,11 @@ def runs(request: pytest.FixtureRequest) -> Iterator[dict[str, Future[Any]]]:
             elif item.name.startswith("test_a_planar_f450_mission"):
                 wanted.add("planar")
     workers = max(1, min(2, os.cpu_count() or 1))
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
         yield {k: pool.submit(*_RUNS[k]) for k in _RUNS if k in wanted}
+    finally:  # an interrupted run does not wait for the batches nobody will judge
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _result(runs: dict[str, Future[Any]], key: str) -> Any:

@@ -54,8 +54,11 @@ def batches(request: pytest.FixtureRequest) -> Iterator[dict[Batch, Future[list[
     here instead."""
     wanted = [b for item in request.session.items if item.path == request.path and (b := _batch_of(item))]
     workers = max(1, min(2, os.cpu_count() or 1))
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+    try:
         yield {b: pool.submit(run_batch, load_mission(b[0]), list(range(b[2])), b[1]) for b in dict.fromkeys(wanted)}
+    finally:  # an interrupted run does not wait for the batches nobody will judge
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _results(batches: dict[Batch, Future[list[SimResult]]], batch: Batch) -> list[SimResult]:
