@@ -438,8 +438,9 @@ def test_flood_is_bounded_and_counted() -> None:
 
 @pytest.mark.network
 def test_latest_value_box_pulls_the_newest_sample_and_rejects_bad_ones() -> None:
-    """``ZenohBus.latest``: a one-slot ring channel read by the event loop (no Python on Zenoh's
-    threads). A burst leaves only its newest sample; malformed and out-of-order samples are
+    """``ZenohBus.latest``: a ring channel read by the event loop (no Python on Zenoh's threads).
+    A burst is taken in order (none rejected, each decoded once at most: the ring drops the oldest
+    beyond ``PULL_RING``) and its newest sample held; malformed and out-of-order samples are
     rejected and counted; the value is kept."""
 
     def truth(t: float) -> bytes:
@@ -456,8 +457,8 @@ def test_latest_value_box_pulls_the_newest_sample_and_rejects_bad_ones() -> None
             for k in range(1, 51):  # a burst between two reads
                 pub.put(truth(float(k)))
             await _until(lambda: box.value is not None and box.value.t_s == 50.0, 5.0, "the burst's last sample")
-            # the slot keeps the newest: only the samples a read found there were decoded, not all 50
-            assert box.received - taken < 25
+            # taken oldest first, so no sample of the burst looked out of order; none decoded twice
+            assert box.rejects.total() == 0 and 1 <= box.received - taken <= 50
             assert box.age_s() < 1.0
             pub.put(b"{not json")
             await _until(lambda: box.value is not None and box.rejects.malformed == 1, 5.0, "malformed rejected")
