@@ -46,6 +46,7 @@ import os
 import platform
 import socket
 import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -151,10 +152,22 @@ def _publisher_frame_cost(n: int, frames: int = 50) -> float:
         return (time.perf_counter() - t0) / frames * 1e3
 
 
+_batch_t = threading.local()  # when the hub's thread got the batch it is delivering (--stages)
+
+
+class _TracedHub(SensingHub):
+    """A SensingHub that stamps each batch as its thread gets it (``--stages`` only)."""
+
+    def deliver(self, samples: Any) -> None:
+        _batch_t.t = time.monotonic()
+        super().deliver(samples)
+
+
 class _Traced(SensingInput):
     """A SensingInput that stamps each target sample at every stage (``--stages`` only: the extra
-    decode in Zenoh's thread costs a few µs per sample). trace[t_s] = [callback entry, handed over,
-    moved into the queue on the loop]; the hook adds the applied time."""
+    decode in the subscriber's thread costs a few µs per sample). trace[t_s] = [the hub's thread has
+    the batch (per-key: the callback has the sample), its turn in the batch, handed over, taken by
+    the loop]; the hook adds the applied time."""
 
     def __init__(self, *a: Any, **kw: Any) -> None:
         super().__init__(*a, **kw)
@@ -164,28 +177,30 @@ class _Traced(SensingInput):
         t_cb = time.monotonic()
         wake = super()._receive(sample, kind)
         if kind is schema.SensedTarget:
+            t_done = time.monotonic()
             try:
                 m = schema.decode(bytes(sample.payload.to_bytes()), schema.SensedTarget)
             except schema.SchemaError:
                 return wake
-            self.trace[m.t_s] = [t_cb, time.monotonic()]
+            self.trace[m.t_s] = [getattr(_batch_t, "t", t_cb), t_cb, t_done]
         return wake
 
     def _stamp_handover(self) -> None:
         t = time.monotonic()
         with self._lock:
-            items = list(self._handover)
+            items = [*self._queue._queue, *self._handover]  # type: ignore[attr-defined]
         for m in items:
-            if isinstance(m, schema.SensedTarget) and m.t_s in self.trace:
-                self.trace[m.t_s].append(t)
+            tr = self.trace.get(m.t_s) if isinstance(m, schema.SensedTarget) else None
+            if tr is not None and len(tr) == 3:
+                tr.append(t)
 
     def _transfer(self) -> None:
         self._stamp_handover()
         super()._transfer()
 
-    def _apply_handover(self) -> int:
+    def _take(self) -> list[schema.SensedTarget]:
         self._stamp_handover()
-        return super()._apply_handover()
+        return super()._take()
 
 
 async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: float,
@@ -205,7 +220,8 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
         first_last: dict[str, list[float]] = {"paced": [math.inf, -math.inf], "flood": [math.inf, -math.inf]}
         params = EstimatorParams(b_v_m_s=0.3, b_a_m_s2=0.3, stale_s=0.5)
         pos, _ = _positions(n)
-        with ZenohBus((), [ep]) as bus, SensingHub(bus, PREFIX, loop, switch_interval_s=hub_switch_s) as hub:
+        hub_kind = _TracedHub if stages else SensingHub
+        with ZenohBus((), [ep]) as bus, hub_kind(bus, PREFIX, loop, switch_interval_s=hub_switch_s) as hub:
             kind = _Traced if stages else SensingInput
             inputs = [kind(bus, PREFIX, i, Sensing(), loop, params=params, clock=time.monotonic,
                            queue_size=16, hub=hub if path == "hub" else None) for i in range(n)]
@@ -217,14 +233,14 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
             def applied() -> int:
                 return sum(st.target_accepted + st.neighbors_accepted for st in (si.stats for si in inputs))
 
-            stage_rows: list[list[float]] = []  # paced: [put, callback, handed over, queued, applied]
+            stage_rows: list[list[float]] = []  # paced: [put, batch, its turn, handed over, taken, applied]
 
             def hook(m: schema.SensedTarget) -> None:
                 now = time.monotonic()
                 lat[m.sender].append(now - m.t_s)
                 if stages and m.sender == "paced":
                     tr = inputs[m.id].trace.pop(m.t_s, None)  # type: ignore[attr-defined]
-                    if tr is not None and len(tr) == 3:
+                    if tr is not None and len(tr) == 4:
                         stage_rows.append([m.t_s, *tr, now])
                 fl = first_last[m.sender]
                 fl[0], fl[1] = min(fl[0], now), max(fl[1], now)
@@ -281,8 +297,9 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
     stage_figs: dict[str, Any] = {}
     if stages and stage_rows:
         a = np.array(stage_rows)
-        names = ["put->callback", "callback->handed_over", "handed_over->queued", "queued->applied", "total"]
-        d = [a[:, 1] - a[:, 0], a[:, 2] - a[:, 1], a[:, 3] - a[:, 2], a[:, 4] - a[:, 3], a[:, 4] - a[:, 0]]
+        names = ["put->thread_has_batch", "->its_turn_in_batch", "->decoded_handed_over", "->taken_by_loop",
+                 "->applied", "total"]
+        d = [*(a[:, k + 1] - a[:, k] for k in range(5)), a[:, 5] - a[:, 0]]
         stage_figs = {nm: {"p50": pct(list(x), 50), "p99": pct(list(x), 99), "max": pct(list(x), 100)}
                       for nm, x in zip(names, d, strict=True)}
         stage_figs["samples"] = len(stage_rows)

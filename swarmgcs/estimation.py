@@ -47,6 +47,7 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -70,6 +71,7 @@ __all__ = [
     "Track",
     "UpdateResult",
     "ca_matrices",
+    "update_many",
 ]
 
 _MAX_ABS_M = 1.0e4  # m: a relative position or own position beyond this is malformed
@@ -185,6 +187,20 @@ class UpdateResult:
     detail: str = ""
 
 
+_ACCEPTED = UpdateResult(True)
+
+
+@dataclass(frozen=True, slots=True)
+class _Measurement:
+    """A target sample that passed :meth:`TargetEstimator.update`'s checks."""
+
+    t_s: float
+    rel: tuple[float, float, float]  # sensed target − own, ENU
+    own: tuple[float, float, float]  # own position at t_s, ENU
+    sig_r: float
+    sig_b: float
+
+
 def ca_matrices(dt_s: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     """(F, Q) of the 3-axis constant-acceleration model over ``dt_s``, state [p, v, a] ∈ R⁹.
 
@@ -289,6 +305,15 @@ class TargetEstimator:
     # ------------------------------------------------------------------------------ ingest
     def update(self, sample: schema.SensedTarget, own_pos_enu_m: np.ndarray | None, now_s: float) -> UpdateResult:
         """Check and apply one sample; ``own_pos_enu_m`` is the vehicle's position at ``sample.t_s``."""
+        pre = self._check(sample, own_pos_enu_m, now_s)
+        if isinstance(pre, UpdateResult):
+            return pre
+        return self._apply(pre)
+
+    def _check(self, sample: schema.SensedTarget, own_pos_enu_m: np.ndarray | None,
+               now_s: float) -> UpdateResult | _Measurement:
+        """The checks of :meth:`update`: the result when they end it (a rejection, or a sample with
+        ``valid = False``, accepted with no Kalman step), else the measurement to apply."""
         t = sample.t_s
         sig_r, sig_b = sample.range_sigma_m, sample.bearing_sigma_rad
         rel = _vec3(sample.rel_pos_enu_m)
@@ -306,12 +331,17 @@ class TargetEstimator:
             self._t_last_sample = t
             self.accepted += 1
             self.no_detection += 1
-            return UpdateResult(True)
+            return _ACCEPTED
         own = _vec3(own_pos_enu_m) if own_pos_enu_m is not None else None
         if own is None:
             return self._reject(Reject.NO_OWN_STATE, "no own position at the sample time")
+        return _Measurement(t, rel, own, sig_r, sig_b)
+
+    def _apply(self, m: _Measurement) -> UpdateResult:
+        """The Kalman step of a checked measurement, one sample at a time."""
+        t, rel, own = m.t_s, m.rel, m.own
         y = np.array((own[0] + rel[0], own[1] + rel[1], own[2] + rel[2]))
-        R = self._meas_cov(rel, sig_r, sig_b)
+        R = self._meas_cov(rel, m.sig_r, m.sig_b)
         if not self._initialised:
             self._init(t, y, R, keep_motion=False)
         else:
@@ -321,7 +351,7 @@ class TargetEstimator:
         self._t_last_sample = t
         self._t_last_valid = t
         self.accepted += 1
-        return UpdateResult(True)
+        return _ACCEPTED
 
     def _reject(self, reason: Reject, detail: str) -> UpdateResult:
         self.rejects[reason] += 1
@@ -463,6 +493,135 @@ class TargetEstimator:
     @property
     def rejected(self) -> int:
         return sum(self.rejects.values())
+
+
+BATCH_MIN = 4  # fewer Kalman steps than this in a round: one at a time (numpy's per-call cost dominates)
+
+
+def update_many(
+    items: Sequence[tuple[TargetEstimator, schema.SensedTarget, np.ndarray | None, float]],
+) -> list[UpdateResult]:
+    """:meth:`TargetEstimator.update` for many (filter, sample, own position, now) at once.
+
+    The same checks and the same result per sample as one ``update`` call each, in order per
+    filter; the Kalman steps of the samples that reach one run as one numpy computation over
+    the batch (stacked 9x9 matrices), so a frame of N vehicles costs a few dozen numpy calls
+    instead of N times as many. A filter's k-th sample of the batch goes in round k (after its
+    earlier ones). A sample whose step leaves the common path (first detection, singular
+    innovation covariance, outside the gate, covariance breakdown) is applied on its own by
+    ``update``'s code, from the same state, so the batch changes no outcome.
+    """
+    out: list[UpdateResult] = [_ACCEPTED] * len(items)
+    rounds: list[list[int]] = []
+    seen: dict[int, int] = {}
+    for idx, item in enumerate(items):
+        r = seen.get(id(item[0]), 0)
+        seen[id(item[0])] = r + 1
+        if r == len(rounds):
+            rounds.append([])
+        rounds[r].append(idx)
+    for rnd in rounds:
+        steps: list[tuple[int, TargetEstimator, _Measurement]] = []
+        for idx in rnd:
+            est, sample, own, now = items[idx]
+            pre = est._check(sample, own, now)
+            if isinstance(pre, UpdateResult):
+                out[idx] = pre
+            elif not est._initialised:
+                out[idx] = est._apply(pre)
+            else:
+                steps.append((idx, est, pre))
+        if len(steps) < BATCH_MIN:
+            for idx, est, m in steps:
+                out[idx] = est._apply(m)
+            continue
+        ok = _kf_batch([e for _, e, _ in steps], [m for _, _, m in steps])
+        for (idx, est, m), done in zip(steps, ok, strict=True):
+            if not done:
+                out[idx] = est._apply(m)
+    return out
+
+
+def _kf_batch(ests: Sequence[TargetEstimator], ms: Sequence[_Measurement]) -> list[bool]:
+    """The common-path Kalman step of :meth:`TargetEstimator._kf_update` for M filters at once.
+
+    Commits each filter whose step stays on the common path (innovation covariance invertible,
+    χ² within the gate, covariance diagonal positive) and returns which did; the others are
+    left untouched for the one-sample code."""
+    t = np.array([m.t_s for m in ms])
+    rel = np.array([m.rel for m in ms])  # (M, 3)
+    y = np.array([m.own for m in ms]) + rel
+    sig_r = np.array([m.sig_r for m in ms])
+    sig_b = np.array([m.sig_b for m in ms])
+    par = [(e._t_state, e.p.jerk_psd, e.p.own_pos_sigma_m, e._gate) for e in ests]
+    t_state, q, own_sig, gate = np.array(par).T
+    X = np.array([e._x for e in ests])  # (M, 9)
+    P0 = np.array([e._P for e in ests])  # (M, 9, 9)
+    # R = σ_r² uuᵀ + (r σ_b)² (I − uuᵀ) + σ_own² I (as _meas_cov)
+    r = np.sqrt(np.einsum("mi,mi->m", rel, rel))
+    u = rel / np.maximum(r, 1e-9)[:, None]
+    t2 = np.maximum(r * sig_b, 1e-4) ** 2
+    c1 = sig_r * sig_r - t2
+    c2 = t2 + own_sig * own_sig
+    R = c1[:, None, None] * (u[:, :, None] * u[:, None, :]) + c2[:, None, None] * _EYE3
+    # F, Q of the CA model (as ca_matrices)
+    T = t - t_state
+    a = np.abs(T)
+    a2 = a * a
+    a3 = a2 * a
+    one, zero = np.ones_like(T), np.zeros_like(T)
+    f1 = np.stack((one, T, 0.5 * T * T, zero, one, T, zero, zero, one), axis=1)
+    q1 = np.stack((q * a3 * a2 / 20.0, q * a2 * a2 / 8.0, q * a3 / 6.0,
+                   q * a2 * a2 / 8.0, q * a3 / 3.0, q * a2 / 2.0,
+                   q * a3 / 6.0, q * a2 / 2.0, q * a), axis=1)
+    FQ = (np.concatenate((f1, q1)) @ _KRON_BASIS).reshape(2, len(ms), 9, 9)
+    F, Q = FQ[0], FQ[1]
+    with np.errstate(all="ignore"):  # rows that leave the common path may overflow; they are redone
+        x = np.einsum("mij,mj->mi", F, X)
+        P = F @ P0 @ F.transpose(0, 2, 1) + Q
+        innov = y - x[:, :3]
+        S = P[:, :3, :3] + R
+        S_inv, invertible = _inv3_sym_many(S)
+        nis = np.einsum("mi,mij,mj->m", innov, S_inv, innov)
+        K = P[:, :, :3] @ S_inv
+        Pn = P - K @ P[:, :3, :]
+        Pn = 0.5 * (Pn + Pn.transpose(0, 2, 1))
+        xn = x + np.einsum("mij,mj->mi", K, innov)
+        ok = invertible & np.isfinite(nis) & (nis <= gate) & np.all(np.diagonal(Pn, axis1=1, axis2=2) > 0.0, axis=1)
+    done = ok.tolist()
+    nis_l = nis.tolist()
+    for k, e in enumerate(ests):
+        if not done[k]:
+            continue
+        tk = ms[k].t_s
+        e._gated_in_row = 0
+        e._x = xn[k]
+        e._P = Pn[k]
+        e._t_state = tk
+        e._nis += _NIS_EMA * (nis_l[k] - e._nis)
+        e.updates += 1
+        e._t_last_sample = tk
+        e._t_last_valid = tk
+        e.accepted += 1
+    return done
+
+
+_EYE3 = np.eye(3)
+_EYE3.flags.writeable = False
+
+
+def _inv3_sym_many(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverses of symmetric 3x3 matrices (M, 3, 3) by their adjugates (as _inv3_sym), and which
+    were invertible (the others' rows are garbage)."""
+    a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+    d, e, f = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
+    A, B, C = d * f - e * e, c * e - b * f, b * e - c * d
+    det = a * A + b * B + c * C
+    good = np.isfinite(det) & (det > 1e-300)
+    k = 1.0 / np.where(good, det, 1.0)
+    D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
+    inv = np.stack((A, B, C, B, D, E, C, E, F), axis=1).reshape(-1, 3, 3) * k[:, None, None]
+    return inv, good
 
 
 class OwnStateBuffer:

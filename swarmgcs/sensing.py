@@ -5,14 +5,15 @@ uses)::
 
     Zenoh (Rust)          hub thread (one per subscription)     event loop
     ────────────          ─────────────────────────────────     ──────────
-    <prefix>/uav/*/sense/* recv() without the GIL, then up to   _dispatch: each waiting input's
-    -> FIFO channel        max_batch more without blocking;     hand-over -> bounded asyncio.Queue
-                           per sample: route by key, decode       (drop-oldest, counted), then
-                           (msgspec, strict), reject and count    drain(): timing checks,
-                           malformed / wrong version / wrong id;  TargetEstimator.update, latest
-                           accepted -> that vehicle's hand-over   neighbour set
-                           deque (≤ queue_size);
-                           one call_soon_threadsafe per batch ──▶ (one wake-up pending at most)
+    <prefix>/uav/*/sense/* recv() without the GIL, then up to   _dispatch, for every waiting input:
+    -> FIFO channel        max_batch more without blocking;     its neighbour sets applied (timing
+                           per sample: route by key, decode       checks, latest set kept); then
+                           (msgspec, strict), reject and count    every target sample of the batch
+                           malformed / wrong version / wrong id;  at once (apply_target_batch:
+                           accepted -> that vehicle's hand-over   timing checks per sample, the
+                           deque (≤ queue_size);                  Kalman steps vectorised over the
+                           one call_soon_threadsafe per batch ──▶ vehicles, update_many)
+                                                                  (one wake-up pending at most)
 
 Without a hub each input declares its own two subscriptions with callbacks (zenoh-python runs
 each on a Python thread of its own), hands its samples over the same way and wakes the loop once
@@ -61,6 +62,8 @@ from swarmgcs.estimation import (
     Reject,
     TargetEstimate,
     TargetEstimator,
+    UpdateResult,
+    update_many,
 )
 
 if TYPE_CHECKING:
@@ -72,6 +75,7 @@ __all__ = [
     "SensingInput",
     "SensingStats",
     "SimClock",
+    "apply_target_batch",
     "sensing_prefix",
     "stack_neighbor_offsets",
 ]
@@ -159,11 +163,30 @@ def sensing_prefix(mission: Mission) -> str:
     return f"{mission.zenoh.prefix.rstrip('/')}/{mission.name}"
 
 
-@dataclass(frozen=True, slots=True)
 class _Neighbors:
-    t_s: float
-    ids: np.ndarray  # (K,)
-    rel_m: np.ndarray  # (K, 3)
+    """The newest accepted neighbour set; its arrays are built when first asked for (a set is
+    applied at the sensing rate for every vehicle, read at the control rate)."""
+
+    __slots__ = ("_ids", "_ids_a", "_rel_a", "_rows", "t_s")
+
+    def __init__(self, t_s: float, ids: list[int], rows: list[tuple[float, float, float]]) -> None:
+        self.t_s = t_s
+        self._ids = ids
+        self._rows = rows
+        self._ids_a: np.ndarray | None = None
+        self._rel_a: np.ndarray | None = None
+
+    @property
+    def ids(self) -> np.ndarray:  # (K,)
+        if self._ids_a is None:
+            self._ids_a = np.array(self._ids, dtype=np.int64)
+        return self._ids_a
+
+    @property
+    def rel_m(self) -> np.ndarray:  # (K, 3)
+        if self._rel_a is None:
+            self._rel_a = np.array(self._rows, dtype=float).reshape(-1, 3)
+        return self._rel_a
 
 
 class SensingInput:
@@ -340,20 +363,6 @@ class SensingInput:
         if dropped:
             self._warn("dropped_oldest", f"queue full ({q.maxsize}): dropped {dropped} oldest sample(s)")
 
-    def _apply_handover(self) -> int:
-        """Loop side, for a hub that applies on arrival: what the queue holds, then the hand-over's
-        samples, in order, with no queue in between; returns how many."""
-        n = self.drain()
-        with self._lock:
-            items = list(self._handover)
-            self._handover.clear()
-            self._wakeup_pending = False
-        if self._closed:
-            return n
-        for msg in items:
-            self._process(msg)
-        return n + len(items)
-
     def drain(self) -> int:
         """Process every queued sample now; returns how many."""
         n = 0
@@ -372,27 +381,62 @@ class SensingInput:
             self._process(msg)
             self.drain()
 
-    def _process(self, msg: schema.SensedTarget | schema.SensedNeighbors) -> None:
+    def _take(self) -> list[schema.SensedTarget]:
+        """Loop side, for a hub that applies a batch on arrival: empty the queue, then the
+        hand-over, in order; apply the neighbour sets and return the target samples (for
+        :func:`apply_target_batch`)."""
+        items: list[schema.SensedTarget | schema.SensedNeighbors] = []
+        while not self._queue.empty():
+            items.append(self._queue.get_nowait())
+        with self._lock:
+            items.extend(self._handover)
+            self._handover.clear()
+            self._wakeup_pending = False
+        if self._closed:
+            return []
+        targets: list[schema.SensedTarget] = []
+        now: float | None = None
+        for msg in items:
+            if isinstance(msg, schema.SensedTarget):
+                targets.append(msg)
+                continue
+            if now is None:
+                now = self._now()  # None: this sample is counted as no_clock
+            if now is not None:
+                self._process_neighbors(msg, now)
+        return targets
+
+    def _now(self) -> float | None:
+        """The clock's "now", or None (counted as ``no_clock``) when it has none yet."""
         now = self._clock()
         if now is None or not math.isfinite(now):
             self._count("no_clock", "no clock yet: sample dropped")
+            return None
+        return now
+
+    def _process(self, msg: schema.SensedTarget | schema.SensedNeighbors) -> None:
+        now = self._now()
+        if now is None:
             return
         if isinstance(msg, schema.SensedTarget):
-            res = self.estimator.update(msg, self.own.at(msg.t_s), now)
-            if not res.accepted:
-                assert res.reason is not None
-                self._count(_REJECT_FIELD[res.reason], f"sense/target: {res.reason.value}: {res.detail}")
-            elif not msg.valid:
-                with self._lock:
-                    self._stats.no_detection += 1
-            else:
-                with self._lock:
-                    self._stats.target_accepted += 1
-                if self.on_update is not None:
-                    self.on_update(msg)
+            self._target_result(msg, self.estimator.update(msg, self.own.at(msg.t_s), now))
             self._emit_events()
         else:
             self._process_neighbors(msg, now)
+
+    def _target_result(self, msg: schema.SensedTarget, res: UpdateResult) -> None:
+        """Count one target sample's outcome and tell ``on_update`` of an applied one."""
+        if not res.accepted:
+            assert res.reason is not None
+            self._count(_REJECT_FIELD[res.reason], f"sense/target: {res.reason.value}: {res.detail}")
+        elif not msg.valid:
+            with self._lock:
+                self._stats.no_detection += 1
+        else:
+            with self._lock:
+                self._stats.target_accepted += 1
+            if self.on_update is not None:
+                self.on_update(msg)
 
     def _process_neighbors(self, msg: schema.SensedNeighbors, now: float) -> None:
         t = msg.t_s
@@ -418,9 +462,7 @@ class SensingInput:
         if self._neighbors is not None and t <= self._neighbors.t_s:
             self._count("out_of_order", f"sense/neighbors: t={t:.3f} <= {self._neighbors.t_s:.3f}")
             return
-        ids = np.array([nb.id for nb in nbs], dtype=np.int64)
-        rel = np.array(rows, dtype=float).reshape(-1, 3)
-        self._neighbors = _Neighbors(t, ids, rel)
+        self._neighbors = _Neighbors(t, [nb.id for nb in nbs], rows)
         with self._lock:
             self._stats.neighbors_accepted += 1
 
@@ -505,3 +547,36 @@ def stack_neighbor_offsets(
         off[i, : o.shape[0]] = o
         valid[i, : v.shape[0]] = v
     return off, valid
+
+
+def apply_target_batch(samples: Sequence[tuple[SensingInput, schema.SensedTarget]]) -> None:
+    """Apply many vehicles' target samples at once (the sensing hub's loop side): each input's
+    checks and counters as :meth:`SensingInput._process` gives them, with the Kalman steps of
+    the whole batch in one vectorised :func:`swarmgcs.estimation.update_many`. "Now" is read
+    once per clock per batch."""
+    nows: dict[int, float | None] = {}
+    items: list[tuple[TargetEstimator, schema.SensedTarget, np.ndarray | None, float]] = []
+    owners: list[tuple[SensingInput, schema.SensedTarget]] = []
+    for si, msg in samples:
+        key = id(si._clock)
+        if key not in nows:
+            nows[key] = si._clock()
+        now = nows[key]
+        if now is None or not math.isfinite(now):
+            si._count("no_clock", "no clock yet: sample dropped")
+            continue
+        items.append((si.estimator, msg, si.own.at(msg.t_s), now))
+        owners.append((si, msg))
+    results = update_many(items)
+    touched: dict[int, SensingInput] = {}
+    for (si, msg), res in zip(owners, results, strict=True):
+        touched[id(si)] = si
+        try:
+            si._target_result(msg, res)
+        except Exception:  # a failing on_update hook must not starve the other vehicles
+            log.exception("uav%d: sensing input failed while applying a sample", si.vehicle_id)
+    for si in touched.values():
+        try:
+            si._emit_events()
+        except Exception:
+            log.exception("uav%d: sensing event handler failed", si.vehicle_id)

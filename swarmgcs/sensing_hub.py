@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from swarmgcs import schema
-from swarmgcs.sensing import _LOG_EVERY_S, SensingInput
+from swarmgcs.sensing import _LOG_EVERY_S, SensingInput, apply_target_batch
 
 if TYPE_CHECKING:
     from swarmgcs.bus import ZenohBus
@@ -259,11 +259,21 @@ class SensingHub:
         with self._lock:
             dirty, self._dirty = self._dirty, []
             self._pending = False
+        if not self.apply_on_arrival:
+            for si in dirty:
+                try:
+                    si._transfer()
+                except Exception:  # one vehicle's failure must not starve the others
+                    log.exception("uav%d: sensing input failed while queueing samples", si.vehicle_id)
+            return
+        batch: list[tuple[SensingInput, schema.SensedTarget]] = []
         for si in dirty:
             try:
-                if self.apply_on_arrival:
-                    si._apply_handover()
-                else:
-                    si._transfer()
+                batch.extend((si, m) for m in si._take())
             except Exception:  # one vehicle's failure must not starve the others
                 log.exception("uav%d: sensing input failed while applying samples", si.vehicle_id)
+        if batch:
+            try:
+                apply_target_batch(batch)
+            except Exception:  # a bug in the batch must not take the loop down: count it, go on
+                log.exception("sensing hub: applying a batch of %d target samples failed", len(batch))

@@ -26,6 +26,7 @@ from swarmgcs.estimation import (
     TargetEstimator,
     Track,
     ca_matrices,
+    update_many,
 )
 from swarmgcs.scenario.targets import target_state
 
@@ -296,3 +297,55 @@ def test_params_from_mission_and_validation() -> None:
         EstimatorParams(b_v_m_s=0.1, b_a_m_s2=0.1, dim=4)
     with pytest.raises(ValueError, match="jerk_psd"):
         EstimatorParams(b_v_m_s=0.1, b_a_m_s2=0.1, jerk_psd=0.0)
+
+
+def test_batch_update_gives_what_one_sample_at_a_time_gives() -> None:
+    """update_many (the sensing hub's vectorised path) against update() on twin filters: the same
+    result per sample and the same state after it, through first detections, no-detections,
+    two samples of one filter in a batch, bad, early, late and out-of-order samples, outliers up
+    to the reset and a missing own position."""
+    rng = np.random.default_rng(7)
+    n = 12
+    params = EstimatorParams(b_v_m_s=0.3, b_a_m_s2=0.3)
+    batch = [TargetEstimator(params) for _ in range(n)]
+    single = [TargetEstimator(params) for _ in range(n)]
+    tgt = np.array([3.0, 4.0, 10.0])
+    outcomes: dict[str, int] = {}
+    for k in range(60):
+        t = 0.1 * (k + 1)
+        items: list[tuple[TargetEstimator, schema.SensedTarget, np.ndarray | None, float]] = []
+        twins: list[tuple[TargetEstimator, schema.SensedTarget, np.ndarray | None, float]] = []
+        for i in range(n):
+            own = np.array([float(i), -2.0, 10.0])
+            rel = tgt - own + rng.normal(0.0, 0.2, 3)
+            samples = [_msg(t, rel, vid=i)]
+            if i == 0 and k % 7 == 3:
+                samples = [_msg(t - 0.05, rel), _msg(t, rel)]  # two of one filter in one batch
+            elif i == 1 and k % 5 == 2:
+                samples = [_msg(t, rel, valid=False)]
+            elif i == 2 and 20 <= k < 27:
+                samples = [_msg(t, rel + 40.0)]  # outliers: gated, then a reset at max_gated
+            elif i == 3 and k == 30:
+                samples = [_msg(t - 5.0, rel), _msg(math.nan, rel), _msg(t + 1.0, rel), _msg(t, rel, sig_r=-1.0)]
+            elif i == 6 and k == 33:
+                samples = [_msg(t, rel), _msg(t - 0.01, rel)]
+            for m in samples:
+                o = None if (i == 5 and k == 32) else own
+                items.append((batch[i], m, o, t))
+                twins.append((single[i], m, o, t))
+        got = update_many(items)
+        want = [est.update(m, o, now) for est, m, o, now in twins]
+        assert got == want, f"frame {k}"
+        for r in want:
+            key = "accepted" if r.accepted else r.reason.value if r.reason else "?"
+            outcomes[key] = outcomes.get(key, 0) + 1
+        for b, s1 in zip(batch, single, strict=True):
+            np.testing.assert_allclose(b._x, s1._x, rtol=1e-9, atol=1e-12)
+            np.testing.assert_allclose(b._P, s1._P, rtol=1e-9, atol=1e-15)
+            assert (b._t_state, b._t_last_valid, b._gated_in_row, b.updates, b.accepted, b.resets, b.rejects) == (
+                s1._t_state, s1._t_last_valid, s1._gated_in_row, s1.updates, s1.accepted, s1.resets, s1.rejects)
+            assert b._nis == pytest.approx(s1._nis, rel=1e-9)
+            assert [e.kind for e in b.pop_events()] == [e.kind for e in s1.pop_events()]
+    # every branch above was taken
+    assert {"accepted", "outlier", "stale", "malformed", "future", "out_of_order", "no_own_state"} <= set(outcomes)
+    assert batch[2].resets >= 1  # after max_gated outliers (and again when the samples come back)
