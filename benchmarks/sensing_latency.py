@@ -1,26 +1,30 @@
 """Zenoh sensing path: sample latency (publish -> estimator update) and sustained samples/s.
 
 Two processes on loopback, as in a real run: a publisher child (the stub's side: ``sense()`` of
-the UVDAR-like model, one ``sense/target`` + one ``sense/neighbors`` message per vehicle per
-frame) listening on ``tcp/127.0.0.1:<free port>``, and this process (the ground station's side:
-a ``ZenohBus`` connected to it, one :class:`swarmgcs.sensing.SensingInput` + estimator per
-vehicle). Multicast scouting is off. Two ground-station paths (``--path``), each in a run of its
-own, with the same publisher:
+the UVDAR-like model; with ``--wire frame``, the default, one ``sense/frame`` message per vehicle
+per frame as sitl_stub publishes; ``--wire separate``: one ``sense/target`` + one
+``sense/neighbors`` message, as a UVDAR bridge may) listening on ``tcp/127.0.0.1:<free port>``,
+and this process (the ground station's side: a ``ZenohBus`` connected to it, one
+:class:`swarmgcs.sensing.SensingInput` + estimator per vehicle). Multicast scouting is off. Two
+ground-station paths (``--path``), each in a run of its own, with the same publisher:
 
 - ``hub``: one :class:`swarmgcs.sensing_hub.SensingHub` (one wildcard subscription, one thread taking
-  the samples off it in batches, one loop wake-up per batch, applied on arrival): what
-  ``swarmgcs start`` uses (:class:`swarmgcs.inputs.SensedFleet`);
-- ``per-key``: each input's own two subscriptions (a zenoh-python callback thread each) and one
+  the samples off it in batches, one loop wake-up per batch, the batch's target samples applied at
+  once, vectorised over vehicles): what ``swarmgcs start`` uses (:class:`swarmgcs.inputs.SensedFleet`);
+- ``per-key``: each input's own subscriptions (a zenoh-python callback thread each) and one
   consumer task per vehicle (``SensingInput.run``): the path before the hub.
 
 The timebase is the host's CLOCK_MONOTONIC (shared by both processes): each message is stamped
 with ``time.monotonic()`` just before its ``put``, and the latency is ``time.monotonic()`` when the
-estimator has applied it minus that stamp. It includes Zenoh (serialisation, TCP loopback, the
-subscriber thread), the hand-over into the event loop, the queue and the Kalman update.
-``--stages`` also splits it (target samples of the paced phase): put -> the subscriber's Python
-code has the sample (Zenoh, the thread's wake-up, the GIL), -> handed over (decode, checks),
--> moved into the queue on the loop, -> applied; it adds one decode per sample, so take the
-headline figures from a run without it.
+estimator has applied its target sample minus that stamp. It includes Zenoh (serialisation, TCP
+loopback, the subscriber thread), the hand-over into the event loop and the Kalman update.
+``--stages`` also splits it (target samples of the paced phase): put -> the hub's thread has the
+batch holding the sample (Zenoh, the thread's wake-up, the GIL; per-key: the callback has it),
+-> its turn in the batch (the samples before it routed and decoded), -> decoded, checked,
+handed over, -> taken by the loop (the wake-up, the GIL, the inputs before it), -> applied (the
+batch's Kalman steps); it adds one decode per sample, so take the headline figures from a run
+without it. "Samples" below are target samples and neighbour sets (a frame message carries one
+of each).
 
 Phases for each N in (10, 100):
 - ``paced``: frames at the sensing rate (10 Hz) for ``--paced-s`` seconds: latency p50/p99/max;
@@ -29,7 +33,7 @@ Phases for each N in (10, 100):
 Also the stub-side cost of one full ``SensingPublisher.publish`` frame (sense + encode + put).
 
 Reproduce:  python benchmarks/sensing_latency.py [--n 10 100] [--path per-key hub] [--paced-s 5]
-            [--flood-s 3] [--stages] [--hub-switch-ms 0] [--express]
+            [--flood-s 3] [--stages] [--hub-switch-ms 0] [--express] [--wire frame|separate]
 The last line printed is one JSON object with all figures.
 """
 
@@ -64,6 +68,7 @@ from swarmgcs.sensing_hub import SensingHub
 
 PREFIX = "swarm/bench-sensing"
 PATHS = ("per-key", "hub")
+WIRES = ("frame", "separate")
 
 
 def _free_port() -> int:
@@ -81,11 +86,16 @@ def _positions(n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------------------------------ publisher
-def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz: float, express: bool) -> None:
+def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz: float, express: bool,
+                  wire: str) -> None:
     """Child process: wait for "go" on stdin, then the paced and flood phases."""
     session = zenoh.open(zenoh_config([endpoint], []))
-    pubs_t = [session.declare_publisher(schema.key_sense_target(PREFIX, i), express=express) for i in range(n)]
-    pubs_n = [session.declare_publisher(schema.key_sense_neighbors(PREFIX, i), express=express) for i in range(n)]
+    if wire == "frame":
+        pubs_f = [session.declare_publisher(schema.key_sense_frame(PREFIX, i), express=express) for i in range(n)]
+    else:
+        pubs_t = [session.declare_publisher(schema.key_sense_target(PREFIX, i), express=express) for i in range(n)]
+        pubs_n = [session.declare_publisher(schema.key_sense_neighbors(PREFIX, i), express=express)
+                  for i in range(n)]
     pos, tgt = _positions(n)
     params = SensorParams(dropout_prob=0.0)
     rng = np.random.default_rng(0)
@@ -95,8 +105,8 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
     spans_s: list[float] = []  # paced frames: first put's stamp to the last put's return
 
     def frame(phase: str) -> int:
+        """One sensor frame; returns the samples sent (a target and a neighbour set per vehicle)."""
         f = sense(time.monotonic(), pos, tgt, params, rng)
-        sent = 0
         t_first = time.monotonic()
         for i in range(n):
             rel = f.target_rel_m[i]
@@ -104,16 +114,21 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
                                                              float(f.neighbor_rel_m[i, j, 1]),
                                                              float(f.neighbor_rel_m[i, j, 2])))
                   for j in np.flatnonzero(f.neighbor_mask[i])]
+            rel3 = (float(rel[0]), float(rel[1]), float(rel[2]))
             t = time.monotonic()
+            if wire == "frame":
+                pubs_f[i].put(schema.encode(schema.SensedFrame(
+                    t_s=t, sender=phase, id=i, rel_pos_enu_m=rel3, range_sigma_m=float(f.range_sigma_m[i]),
+                    bearing_sigma_rad=f.bearing_sigma_rad, valid=True, neighbors=nb)))
+                continue
             pubs_t[i].put(schema.encode(schema.SensedTarget(
-                t_s=t, sender=phase, id=i, rel_pos_enu_m=(float(rel[0]), float(rel[1]), float(rel[2])),
+                t_s=t, sender=phase, id=i, rel_pos_enu_m=rel3,
                 range_sigma_m=float(f.range_sigma_m[i]), bearing_sigma_rad=f.bearing_sigma_rad, valid=True)))
             pubs_n[i].put(schema.encode(schema.SensedNeighbors(t_s=time.monotonic(), sender=phase, id=i,
                                                                 neighbors=nb)))
-            sent += 2
         if phase == "paced":
             spans_s.append(time.monotonic() - t_first)
-        return sent
+        return 2 * n
 
     sent = {"paced": 0, "flood": 0}
     t0 = time.monotonic()
@@ -134,7 +149,7 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
                       "frame_put_span_ms_p50": round(spans[len(spans) // 2] * 1e3, 3),
                       "frame_put_span_ms_max": round(spans[-1] * 1e3, 3)}), flush=True)
     sys.stdin.readline()  # keep the session up until the parent has drained
-    for p in (*pubs_t, *pubs_n):
+    for p in (pubs_f if wire == "frame" else [*pubs_t, *pubs_n]):
         p.undeclare()
     session.close()
 
@@ -176,10 +191,13 @@ class _Traced(SensingInput):
     def _receive(self, sample: Any, kind: Any) -> bool:
         t_cb = time.monotonic()
         wake = super()._receive(sample, kind)
-        if kind is schema.SensedTarget:
+        if kind is schema.SensedTarget or kind is schema.SensedFrame:
             t_done = time.monotonic()
             try:
-                m = schema.decode(bytes(sample.payload.to_bytes()), schema.SensedTarget)
+                raw = bytes(sample.payload.to_bytes())
+                m: schema.SensedTarget | schema.SensedFrame = (
+                    schema.decode(raw, schema.SensedFrame) if kind is schema.SensedFrame
+                    else schema.decode(raw, schema.SensedTarget))
             except schema.SchemaError:
                 return wake
             self.trace[m.t_s] = [getattr(_batch_t, "t", t_cb), t_cb, t_done]
@@ -204,11 +222,12 @@ class _Traced(SensingInput):
 
 
 async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: float,
-                stages: bool = False, express: bool = False, hub_switch_s: float | None = None) -> dict[str, Any]:
+                stages: bool = False, express: bool = False, hub_switch_s: float | None = None,
+                wire: str = "frame") -> dict[str, Any]:
     ep = f"tcp/127.0.0.1:{_free_port()}"
     child = await asyncio.create_subprocess_exec(
         sys.executable, __file__, "--publisher", ep, "--n", str(n), "--paced-s", str(paced_s),
-        "--flood-s", str(flood_s), "--rate", str(rate_hz), *(["--express"] if express else []),
+        "--flood-s", str(flood_s), "--rate", str(rate_hz), "--wire", wire, *(["--express"] if express else []),
         stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE)
     assert child.stdin is not None and child.stdout is not None
     loop = asyncio.get_running_loop()
@@ -316,6 +335,7 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
         "vehicles": n,
         "path": path,
         "express": express,
+        "wire": wire,
         "switch_interval_ms": round(sys.getswitchinterval() * 1e3, 3),
         "paced_rate_hz": rate_hz,
         "paced_samples": sent["paced"],
@@ -353,6 +373,9 @@ def main() -> None:
     ap.add_argument("--flood-s", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=10.0)
     ap.add_argument("--express", action="store_true", help="publish with Zenoh's express flag (no batching)")
+    ap.add_argument("--wire", choices=WIRES, default="frame",
+                    help="frame: one sense/frame message per vehicle and frame, as sitl_stub publishes; "
+                         "separate: a sense/target and a sense/neighbors message (as a UVDAR bridge may)")
     ap.add_argument("--hub-switch-ms", type=float, default=0.0,
                     help="lower the GIL switch interval to this for the hub runs (SensingHub switch_interval_s; "
                          "default 0: Python's own, 5 ms, as swarmgcs runs); restored after each hub run")
@@ -361,7 +384,7 @@ def main() -> None:
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)  # per-sample rejection warnings would flood the output
     if args.publisher:
-        run_publisher(args.publisher, args.n[0], args.paced_s, args.flood_s, args.rate, args.express)
+        run_publisher(args.publisher, args.n[0], args.paced_s, args.flood_s, args.rate, args.express, args.wire)
         return
 
     rows = []
@@ -374,7 +397,7 @@ def main() -> None:
         before = sys.getswitchinterval()
         try:
             row = asyncio.run(bench(n, path, args.paced_s, args.flood_s, args.rate, args.stages, args.express,
-                                    args.hub_switch_ms / 1e3 if args.hub_switch_ms > 0 else None))
+                                    args.hub_switch_ms / 1e3 if args.hub_switch_ms > 0 else None, args.wire))
         finally:
             sys.setswitchinterval(before)
         rows.append(row)

@@ -270,14 +270,15 @@ def _occluded(pos: np.ndarray, rel_t: np.ndarray, r_t: np.ndarray, radius_m: flo
 @dataclass
 class PublisherStats:
     frames: int = 0  # sensor frames computed
-    target_msgs: int = 0
-    neighbor_msgs: int = 0
+    frame_msgs: int = 0  # uav/<id>/sense/frame messages put (one per active vehicle and frame)
     silent: int = 0  # vehicle-frames skipped in an outage
     put_errors: int = 0
 
 
 class SensingPublisher:
-    """Simulates the sensor at ``rate_hz`` and publishes ``uav/<id>/sense/{target,neighbors}``.
+    """Simulates the sensor at ``rate_hz`` and publishes ``uav/<id>/sense/frame`` (a
+    :class:`swarmgcs.schema.SensedFrame`: the vehicle's target measurement and its neighbours in
+    one message per vehicle and frame, docs/zenoh.md).
 
     Use as a context manager. Pass the stub's existing Zenoh ``session`` (shared with the truth
     publisher, so one set of listen endpoints serves both); without one it opens its own session
@@ -310,8 +311,7 @@ class SensingPublisher:
         self._shared = session
         self._own: zenoh.Session | None = None
         self._conf = None if session is not None else zenoh_config(listen, connect, mode=mode)
-        self._pub_t: list[Any] = []
-        self._pub_n: list[Any] = []
+        self._pub: list[Any] = []
         self._last_k: int | None = None
 
     def __enter__(self) -> SensingPublisher:
@@ -319,8 +319,7 @@ class SensingPublisher:
         if s is None:
             assert self._conf is not None
             self._own = s = zenoh.open(self._conf)
-        self._pub_t = [s.declare_publisher(schema.key_sense_target(self.prefix, i)) for i in range(self.n)]
-        self._pub_n = [s.declare_publisher(schema.key_sense_neighbors(self.prefix, i)) for i in range(self.n)]
+        self._pub = [s.declare_publisher(schema.key_sense_frame(self.prefix, i)) for i in range(self.n)]
         return self
 
     def __exit__(
@@ -329,7 +328,7 @@ class SensingPublisher:
         self.close()
 
     def close(self) -> None:
-        pubs, self._pub_t, self._pub_n = [*self._pub_t, *self._pub_n], [], []
+        pubs, self._pub = self._pub, []
         for p in pubs:
             try:
                 p.undeclare()
@@ -353,26 +352,29 @@ class SensingPublisher:
         self._last_k = k
         frame = sense(t_s, truth_pos, target_pos, self.params, self.rng)
         self.stats.frames += 1
-        if not self._pub_t:
+        if not self._pub:
             return frame
         rel_t = frame.target_rel_m.tolist()
         sig = frame.range_sigma_m.tolist()
         valid = frame.target_valid.tolist()
         active = frame.active.tolist()
+        rel_n = frame.neighbor_rel_m
+        ii, jj = np.nonzero(frame.neighbor_mask)  # row-major: each vehicle's neighbours in id order
+        nb_rel = rel_n[ii, jj].tolist()
+        per: list[list[schema.Neighbor]] = [[] for _ in range(len(active))]
+        for i, j, r in zip(ii.tolist(), jj.tolist(), nb_rel, strict=True):
+            per[i].append(schema.Neighbor(id=j, rel_pos_enu_m=(r[0], r[1], r[2])))
+        sb = frame.bearing_sigma_rad
         for i in range(min(self.n, len(active))):
             if not active[i]:
                 self.stats.silent += 1
                 continue
-            msg_t = schema.SensedTarget(
-                t_s=t_s, sender=self.sender, id=i, rel_pos_enu_m=_t3(rel_t[i]), range_sigma_m=float(sig[i]),
-                bearing_sigma_rad=frame.bearing_sigma_rad, valid=bool(valid[i]))
-            js = np.flatnonzero(frame.neighbor_mask[i])
-            nbrs = [schema.Neighbor(id=int(j), rel_pos_enu_m=_t3(frame.neighbor_rel_m[i, j].tolist())) for j in js]
-            msg_n = schema.SensedNeighbors(t_s=t_s, sender=self.sender, id=i, neighbors=nbrs)
-            if self._put(self._pub_t[i], msg_t):
-                self.stats.target_msgs += 1
-            if self._put(self._pub_n[i], msg_n):
-                self.stats.neighbor_msgs += 1
+            r = rel_t[i]
+            msg = schema.SensedFrame(t_s=t_s, sender=self.sender, id=i, rel_pos_enu_m=(r[0], r[1], r[2]),
+                                     range_sigma_m=sig[i], bearing_sigma_rad=sb, valid=bool(valid[i]),
+                                     neighbors=per[i])
+            if self._put(self._pub[i], msg):
+                self.stats.frame_msgs += 1
         return frame
 
     def _put(self, pub: Any, msg: schema.Message) -> bool:
@@ -384,6 +386,3 @@ class SensingPublisher:
             log.warning("zenoh put failed", exc_info=True)
             return False
 
-
-def _t3(v: Sequence[float]) -> tuple[float, float, float]:
-    return float(v[0]), float(v[1]), float(v[2])

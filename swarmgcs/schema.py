@@ -12,6 +12,7 @@ Key expressions, under a configurable prefix (``<prefix>/<key>``):
 - ``clock``: :class:`Clock` (sim time)
 - ``uav/<id>/sense/target``: :class:`SensedTarget` (UVDAR-like relative position of the target)
 - ``uav/<id>/sense/neighbors``: :class:`SensedNeighbors` (neighbours within the detection radius)
+- ``uav/<id>/sense/frame``: :class:`SensedFrame` (both of the above in one message: what sitl_stub sends)
 - ``uav/<id>/state``: :class:`AgentState` (a decentralised agent's shared state)
 
 Relative positions (``rel_pos_enu_m``) are world-aligned (mission ENU axes) and point from the
@@ -34,6 +35,7 @@ __all__ = [
     "Message",
     "Neighbor",
     "SchemaError",
+    "SensedFrame",
     "SensedNeighbors",
     "SensedTarget",
     "TargetTruth",
@@ -42,6 +44,7 @@ __all__ = [
     "encode",
     "key_agent_state",
     "key_clock",
+    "key_sense_frame",
     "key_sense_neighbors",
     "key_sense_target",
     "key_target_truth",
@@ -127,6 +130,28 @@ class SensedNeighbors(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     v: int = SCHEMA_VERSION
 
 
+class SensedFrame(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
+    """One vehicle's whole sensor frame at sim time ``t_s``: the fields of :class:`SensedTarget`
+    and the ``neighbors`` of :class:`SensedNeighbors` in one message (half the messages of the
+    two keys; a receiver treats it as those two, :meth:`split`)."""
+
+    t_s: float
+    sender: str
+    id: int
+    rel_pos_enu_m: tuple[float, float, float]
+    range_sigma_m: float
+    bearing_sigma_rad: float
+    valid: bool
+    neighbors: list[Neighbor]
+    v: int = SCHEMA_VERSION
+
+    def split(self) -> tuple[SensedTarget, SensedNeighbors]:
+        return (SensedTarget(t_s=self.t_s, sender=self.sender, id=self.id, rel_pos_enu_m=self.rel_pos_enu_m,
+                             range_sigma_m=self.range_sigma_m, bearing_sigma_rad=self.bearing_sigma_rad,
+                             valid=self.valid, v=self.v),
+                SensedNeighbors(t_s=self.t_s, sender=self.sender, id=self.id, neighbors=self.neighbors, v=self.v))
+
+
 class AgentState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     """A decentralised agent's shared state (``uav/<id>/state``), mission ENU."""
 
@@ -140,9 +165,9 @@ class AgentState(msgspec.Struct, frozen=True, forbid_unknown_fields=True):
     v: int = SCHEMA_VERSION
 
 
-Message = TargetTruth | VehicleTruth | Clock | SensedTarget | SensedNeighbors | AgentState
+Message = TargetTruth | VehicleTruth | Clock | SensedTarget | SensedNeighbors | SensedFrame | AgentState
 
-_T = TypeVar("_T", TargetTruth, VehicleTruth, Clock, SensedTarget, SensedNeighbors, AgentState)
+_T = TypeVar("_T", TargetTruth, VehicleTruth, Clock, SensedTarget, SensedNeighbors, SensedFrame, AgentState)
 _encoder = msgspec.json.Encoder()
 
 
@@ -180,6 +205,10 @@ def key_sense_target(prefix: str, vehicle_id: int) -> str:
 
 def key_sense_neighbors(prefix: str, vehicle_id: int) -> str:
     return f"{prefix.rstrip('/')}/uav/{vehicle_id}/sense/neighbors"
+
+
+def key_sense_frame(prefix: str, vehicle_id: int) -> str:
+    return f"{prefix.rstrip('/')}/uav/{vehicle_id}/sense/frame"
 
 
 def key_agent_state(prefix: str, vehicle_id: int) -> str:

@@ -1,4 +1,4 @@
-"""Ground-station side of relative sensing: one vehicle's ``sense/target`` and ``sense/neighbors``.
+"""Ground-station side of relative sensing: one vehicle's ``sense/frame``, ``sense/target``, ``sense/neighbors``.
 
 Data path (docs/zenoh.md), with a :class:`swarmgcs.sensing_hub.SensingHub` (what :class:`swarmgcs.inputs.SensedFleet`
 uses)::
@@ -65,6 +65,8 @@ from swarmgcs.estimation import (
     UpdateResult,
     update_many,
 )
+
+SensedKind = type[schema.SensedTarget] | type[schema.SensedNeighbors] | type[schema.SensedFrame]
 
 if TYPE_CHECKING:
     from swarmgcs.bus import Latest, ZenohBus
@@ -245,6 +247,7 @@ class SensingInput:
         self._subs.append(session.declare_subscriber(schema.key_sense_target(prefix, vehicle_id), self._on_target))
         self._subs.append(
             session.declare_subscriber(schema.key_sense_neighbors(prefix, vehicle_id), self._on_neighbors))
+        self._subs.append(session.declare_subscriber(schema.key_sense_frame(prefix, vehicle_id), self._on_frame))
 
     @classmethod
     def from_mission(
@@ -290,7 +293,10 @@ class SensingInput:
     def _on_neighbors(self, sample: Any) -> None:
         self._on_sample(sample, schema.SensedNeighbors)
 
-    def _on_sample(self, sample: Any, kind: type[schema.SensedTarget] | type[schema.SensedNeighbors]) -> None:
+    def _on_frame(self, sample: Any) -> None:
+        self._on_sample(sample, schema.SensedFrame)
+
+    def _on_sample(self, sample: Any, kind: SensedKind) -> None:
         """Zenoh's callback (own subscriptions): take the sample, wake the loop if none is pending."""
         if self._receive(sample, kind):
             try:
@@ -299,8 +305,9 @@ class SensingInput:
                 with self._lock:
                     self._wakeup_pending = False
 
-    def _receive(self, sample: Any, kind: type[schema.SensedTarget] | type[schema.SensedNeighbors]) -> bool:
-        """Decode, check and hand one sample over (off the loop: Zenoh's or the hub's thread).
+    def _receive(self, sample: Any, kind: SensedKind) -> bool:
+        """Decode, check and hand one sample over (off the loop: Zenoh's or the hub's thread); a
+        :class:`schema.SensedFrame` is handed over as its target and its neighbour parts.
 
         True when a transfer has to be scheduled on the loop (none was pending); the caller
         schedules it (one ``call_soon_threadsafe`` per input, or one per batch with a hub)."""
@@ -310,8 +317,10 @@ class SensingInput:
             raw = b""
             try:
                 raw = bytes(sample.payload.to_bytes())
-                msg: schema.SensedTarget | schema.SensedNeighbors
-                if kind is schema.SensedTarget:
+                msg: schema.SensedTarget | schema.SensedNeighbors | schema.SensedFrame
+                if kind is schema.SensedFrame:
+                    msg = schema.decode(raw, schema.SensedFrame)
+                elif kind is schema.SensedTarget:
                     msg = schema.decode(raw, schema.SensedTarget)
                 else:
                     msg = schema.decode(raw, schema.SensedNeighbors)
@@ -323,14 +332,17 @@ class SensingInput:
             if msg.id != self.vehicle_id:
                 self._count("wrong_id", f"{kind.__name__} for vehicle {msg.id} on vehicle {self.vehicle_id}'s key")
                 return False
+            parts = msg.split() if isinstance(msg, schema.SensedFrame) else (msg,)
             with self._lock:
                 if self._closed:
                     return False
-                dropped = len(self._handover) >= self._handover_max
-                if dropped:
-                    self._handover.popleft()
-                    self._stats.dropped_handover += 1
-                self._handover.append(msg)
+                dropped = 0
+                for part in parts:
+                    if len(self._handover) >= self._handover_max:
+                        self._handover.popleft()
+                        dropped += 1
+                    self._handover.append(part)
+                self._stats.dropped_handover += dropped
                 wake = not self._wakeup_pending
                 self._wakeup_pending = True
             if dropped:

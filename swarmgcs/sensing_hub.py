@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from swarmgcs import schema
-from swarmgcs.sensing import _LOG_EVERY_S, SensingInput, apply_target_batch
+from swarmgcs.sensing import _LOG_EVERY_S, SensedKind, SensingInput, apply_target_batch
 
 if TYPE_CHECKING:
     from swarmgcs.bus import ZenohBus
@@ -45,8 +45,8 @@ class HubStats:
     wakeups: int = 0  # call_soon_threadsafe calls
 
 
-_SensedKind = type[schema.SensedTarget] | type[schema.SensedNeighbors]
-_KIND_OF_TOPIC: dict[str, _SensedKind] = {
+_KIND_OF_TOPIC: dict[str, SensedKind] = {
+    "sense/frame": schema.SensedFrame,
     "sense/target": schema.SensedTarget,
     "sense/neighbors": schema.SensedNeighbors,
 }
@@ -237,7 +237,7 @@ class SensingHub:
                 with self._lock:
                     self._pending = False
 
-    def _route(self, key: str) -> tuple[SensingInput | None, _SensedKind | None]:
+    def _route(self, key: str) -> tuple[SensingInput | None, SensedKind | None]:
         """``<prefix>/uav/<id>/sense/<topic>`` -> (that vehicle's input, message type)."""
         if not key.startswith(self._head):
             return None, None

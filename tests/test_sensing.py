@@ -357,6 +357,33 @@ def test_bad_input_is_rejected_and_counted() -> None:
                 assert si.stats.received == base.received + total
                 await _until(lambda: si.queue_size == 0 and si.pending_handover == 0, 2.0)
                 s = si.stats
+                # sense/frame (what the stub sends): its target and neighbour parts judged as above,
+                # each on its own; a frame that does not decode, names another vehicle or has
+                # another version is one rejected sample
+                pf = stub.declare_publisher(schema.key_sense_frame(PREFIX, 0),
+                                            congestion_control=zenoh.CongestionControl.BLOCK)
+
+                def frame(t: float, **kw: Any) -> bytes:
+                    d: dict[str, Any] = {"t_s": t, "sender": "evil", "id": 0, "rel_pos_enu_m": [5.0, 0.0, 0.0],
+                                         "range_sigma_m": 0.3, "bearing_sigma_rad": 0.01, "valid": True,
+                                         "neighbors": [{"id": 2, "rel_pos_enu_m": [1.0, 0.0, 0.0]}], "v": 1}
+                    d.update(kw)
+                    return msgspec.json.encode(d)
+
+                bad_frames = [b"{}", b"\x00" * 70_000, frame(9.95, id=3), frame(9.95, v=2),
+                              frame(9.95, extra=1), frame(9.95, neighbors=[{"id": 0, "rel_pos_enu_m": [1, 0, 0]}]),
+                              frame(9.97, rel_pos_enu_m=[None, 0, 0]), frame(9.98)]
+                for payload in bad_frames:
+                    pf.put(payload)
+                await _until(lambda: si.stats.received >= s.received + len(bad_frames), 5.0, "the frames")
+                await _until(lambda: si.queue_size == 0 and si.pending_handover == 0, 2.0)
+                f = si.stats
+                assert (f.malformed - s.malformed, f.wrong_id - s.wrong_id, f.wrong_version - s.wrong_version) == (
+                    4 + 1, 1, 1)  # {}, zeros, extra field, null coordinate (none decodes); the self-neighbour part
+                # accepted: the target of the self-neighbour frame (9.95), both parts of the last one
+                assert (f.target_accepted - s.target_accepted, f.neighbors_accepted - s.neighbors_accepted) == (2, 1)
+                assert f.out_of_order == s.out_of_order and f.received == s.received + len(bad_frames)
+                pf.undeclare()
             want: dict[str, int] = {}
             for _, reason in bad_target + bad_neighbors:
                 want[reason] = want.get(reason, 0) + 1
@@ -509,7 +536,11 @@ def test_hub_routes_a_batch_by_key_and_wakes_the_loop_once() -> None:
                       for i in range(3)]
             for si in inputs:
                 si.set_own_state(10.0, np.zeros(3), np.zeros(3))
-            first = [_target_sample(i, 9.8) for i in range(3)] + [_neighbors_sample(1, 9.8)]
+            frame = {"t_s": 9.85, "sender": "s", "id": 0, "rel_pos_enu_m": [5.0, 0.0, 0.0], "range_sigma_m": 0.3,
+                     "bearing_sigma_rad": 0.01, "valid": True, "v": 1,
+                     "neighbors": [{"id": 2, "rel_pos_enu_m": [1.0, 0, 0]}]}  # both parts for vehicle 0
+            first = [*(_target_sample(i, 9.8) for i in range(3)), _neighbors_sample(1, 9.8),
+                     _KeyedSample(schema.key_sense_frame(PREFIX, 0), msgspec.json.encode(frame))]
             second = [
                 *(_target_sample(i, 9.9) for i in range(3)),
                 _target_sample(7, 9.9),  # no input for vehicle 7 here
@@ -529,13 +560,13 @@ def test_hub_routes_a_batch_by_key_and_wakes_the_loop_once() -> None:
             assert not sender.is_alive()
             # nothing has run on the loop yet: both batches wait behind one wake-up
             st = hub.stats
-            assert (st.batches, st.wakeups, st.received, st.largest_batch) == (2, 1, 13, 9)
+            assert (st.batches, st.wakeups, st.received, st.largest_batch) == (2, 1, 14, 9)
             assert st.unrouted == 4
-            assert [si.pending_handover for si in inputs] == [2, 3, 2]
+            assert [si.pending_handover for si in inputs] == [4, 3, 2]
             await _until(lambda: all(si.pending_handover == 0 and si.queue_size == 0 for si in inputs), 2.0,
                          "the hub's dispatch")
-            assert [si.stats.target_accepted for si in inputs] == [2, 2, 2]
-            assert [si.stats.neighbors_accepted for si in inputs] == [0, 1, 0]
+            assert [si.stats.target_accepted for si in inputs] == [3, 2, 2]
+            assert [si.stats.neighbors_accepted for si in inputs] == [1, 1, 0]
             assert inputs[0].stats.malformed == 1 and inputs[2].stats.wrong_id == 1
             assert sum(si.stats.rejected for si in inputs) == 2
             est = inputs[1].target_estimate(10.0)
