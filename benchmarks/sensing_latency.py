@@ -368,7 +368,7 @@ def main() -> None:
     ap.add_argument("--n", type=int, nargs="*", default=[10, 100])
     ap.add_argument("--path", nargs="*", choices=PATHS, default=list(PATHS),
                     help="hub: one SensingHub for every vehicle (what swarmgcs uses); per-key: each "
-                         "SensingInput's own two subscriptions and a consumer task (the path before the hub)")
+                         "SensingInput's own subscriptions and a consumer task (the path before the hub)")
     ap.add_argument("--paced-s", type=float, default=5.0)
     ap.add_argument("--flood-s", type=float, default=3.0)
     ap.add_argument("--rate", type=float, default=10.0)

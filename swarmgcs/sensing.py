@@ -15,11 +15,12 @@ uses)::
                            one call_soon_threadsafe per batch ──▶ vehicles, update_many)
                                                                   (one wake-up pending at most)
 
-Without a hub each input declares its own two subscriptions with callbacks (zenoh-python runs
-each on a Python thread of its own), hands its samples over the same way and wakes the loop once
-per input; its :meth:`SensingInput.run` task (or the reader's :meth:`SensingInput.drain`) applies
-them. The hub exists because that costs two Python threads per vehicle, each taking the GIL for
-each sample: at 100 vehicles a frame's 200 samples queued for the GIL and the loop (the p99 of
+Without a hub each input declares its own subscriptions (``sense/frame``, ``sense/target``,
+``sense/neighbors``) with callbacks (zenoh-python runs each on a Python thread of its own), hands
+its samples over the same way and wakes the loop once per input; its :meth:`SensingInput.run`
+task (or the reader's :meth:`SensingInput.drain`) applies them one at a time. The hub exists
+because that costs a Python thread per key and vehicle, each taking the GIL for each sample: at
+100 vehicles a frame's samples queued for the GIL and the loop (the p99 of
 ``benchmarks/sensing_latency.py``, docs/results.md).
 
 Decoding happens off the loop so a flood of garbage never reaches it. Both stages are bounded by

@@ -55,8 +55,8 @@ _KIND_OF_TOPIC: dict[str, SensedKind] = {
 class SensingHub:
     """The sensing keys of many vehicles on one subscription, one thread and one loop wake-up.
 
-    Without it each :class:`SensingInput` declares two subscriptions with Python callbacks, and
-    zenoh-python runs every such callback on a Python thread of its own: 200 threads at 100
+    Without it each :class:`SensingInput` declares a subscription per key with Python callbacks,
+    and zenoh-python runs every such callback on a Python thread of its own: hundreds of threads at 100
     vehicles, each taking the GIL for every sample and waking the loop for its vehicle, so a
     frame's samples queue for the GIL behind one another and behind the loop
     (benchmarks/sensing_latency.py, docs/zenoh.md). The hub declares one subscription per key
@@ -66,9 +66,11 @@ class SensingHub:
     Zenoh's threads). One thread per subscription blocks on it without the GIL, takes whatever
     has arrived (up to ``max_batch`` samples) under one GIL acquisition, routes each sample by
     its key to its vehicle's input (decoded and checked there, as before, then its bounded
-    hand-over) and wakes the loop once per batch. On the loop the hub moves each input's
-    samples into its queue and, with ``apply_on_arrival``, applies them there and then (no
-    per-vehicle task needed; :meth:`SensingInput.run` still works).
+    hand-over) and wakes the loop once per batch. On the loop, with ``apply_on_arrival``, the
+    hub applies them there and then: each input's neighbour sets, then the target samples of
+    every input at once (:func:`swarmgcs.sensing.apply_target_batch`, the Kalman steps
+    vectorised over the vehicles); no per-vehicle task is needed. Without it each input's
+    samples go into its queue for :meth:`SensingInput.run` or :meth:`SensingInput.drain`.
 
     The channel holds ``capacity`` samples: it only fills if the thread cannot get the GIL,
     then Zenoh waits (nothing is dropped silently; drops are counted in the inputs' bounded
@@ -255,7 +257,8 @@ class SensingHub:
 
     # ---------------------------------------------------------------------------- event loop
     def _dispatch(self) -> None:
-        """Loop side: apply every waiting input's samples (or move them into its queue)."""
+        """Loop side: apply every waiting input's samples, the target samples of all in one batch
+        (or move them into each input's queue)."""
         with self._lock:
             dirty, self._dirty = self._dirty, []
             self._pending = False
