@@ -548,13 +548,11 @@ def _kf_batch(ests: Sequence[TargetEstimator], ms: Sequence[_Measurement]) -> li
     Commits each filter whose step stays on the common path (innovation covariance invertible,
     χ² within the gate, covariance diagonal positive) and returns which did; the others are
     left untouched for the one-sample code."""
-    t = np.array([m.t_s for m in ms])
-    rel = np.array([m.rel for m in ms])  # (M, 3)
-    y = np.array([m.own for m in ms]) + rel
-    sig_r = np.array([m.sig_r for m in ms])
-    sig_b = np.array([m.sig_b for m in ms])
-    par = [(e._t_state, e.p.jerk_psd, e.p.own_pos_sigma_m, e._gate) for e in ests]
-    t_state, q, own_sig, gate = np.array(par).T
+    cols = np.array([(m.t_s, *m.rel, *m.own, m.sig_r, m.sig_b, e._t_state, e.p.jerk_psd, e.p.own_pos_sigma_m,
+                      e._gate) for e, m in zip(ests, ms, strict=True)])  # (M, 13): one conversion
+    t, sig_r, sig_b, t_state, q, own_sig, gate = (cols[:, k] for k in (0, 7, 8, 9, 10, 11, 12))
+    rel = cols[:, 1:4]  # (M, 3)
+    y = cols[:, 4:7] + rel
     X = np.array([e._x for e in ests])  # (M, 9)
     P0 = np.array([e._P for e in ests])  # (M, 9, 9)
     # R = σ_r² uuᵀ + (r σ_b)² (I − uuᵀ) + σ_own² I (as _meas_cov)
