@@ -239,11 +239,6 @@ def _vec3(v: Any) -> tuple[float, float, float] | None:
     return a, b, c
 
 
-def _finite3(v: Any) -> np.ndarray | None:
-    t = _vec3(v)
-    return None if t is None else np.array(t)
-
-
 def _inv3_sym(S: np.ndarray) -> np.ndarray | None:
     """Inverse of a symmetric 3x3 matrix by its adjugate (None if singular)."""
     (a, b, c), (_, d, e), (_, _, f) = S.tolist()
@@ -303,14 +298,15 @@ class TargetEstimator:
         self.resets = 0
 
     # ------------------------------------------------------------------------------ ingest
-    def update(self, sample: schema.SensedTarget, own_pos_enu_m: np.ndarray | None, now_s: float) -> UpdateResult:
+    def update(self, sample: schema.SensedTarget, own_pos_enu_m: np.ndarray | tuple[float, float, float] | None,
+               now_s: float) -> UpdateResult:
         """Check and apply one sample; ``own_pos_enu_m`` is the vehicle's position at ``sample.t_s``."""
         pre = self._check(sample, own_pos_enu_m, now_s)
         if isinstance(pre, UpdateResult):
             return pre
         return self._apply(pre)
 
-    def _check(self, sample: schema.SensedTarget, own_pos_enu_m: np.ndarray | None,
+    def _check(self, sample: schema.SensedTarget, own_pos_enu_m: np.ndarray | tuple[float, float, float] | None,
                now_s: float) -> UpdateResult | _Measurement:
         """The checks of :meth:`update`: the result when they end it (a rejection, or a sample with
         ``valid = False``, accepted with no Kalman step), else the measurement to apply."""
@@ -499,7 +495,7 @@ BATCH_MIN = 4  # fewer Kalman steps than this in a round: one at a time (numpy's
 
 
 def update_many(
-    items: Sequence[tuple[TargetEstimator, schema.SensedTarget, np.ndarray | None, float]],
+    items: Sequence[tuple[TargetEstimator, schema.SensedTarget, np.ndarray | tuple[float, float, float] | None, float]],
 ) -> list[UpdateResult]:
     """:meth:`TargetEstimator.update` for many (filter, sample, own position, now) at once.
 
@@ -626,15 +622,16 @@ class OwnStateBuffer:
     """Recent own (pos, vel) samples, to place a measurement at its own timestamp.
 
     ``at(t)`` interpolates linearly between the two samples around ``t``, or extrapolates the
-    nearest one with its velocity up to ``max_extrapolation_s``; otherwise None.
+    nearest one with its velocity up to ``max_extrapolation_s``; otherwise None. ``at_xyz`` is
+    the same as three floats (no numpy: one lookup per target sample on the sensing path).
     """
 
     def __init__(self, maxlen: int = 32, max_extrapolation_s: float = 0.5) -> None:
-        self._buf: deque[tuple[float, np.ndarray, np.ndarray]] = deque(maxlen=maxlen)
+        self._buf: deque[tuple[float, tuple[float, float, float], tuple[float, float, float]]] = deque(maxlen=maxlen)
         self.max_extrapolation_s = max_extrapolation_s
 
     def push(self, t_s: float, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> bool:
-        p, v = _finite3(pos_enu_m), _finite3(vel_enu_m_s)
+        p, v = _vec3(pos_enu_m), _vec3(vel_enu_m_s)
         if p is None or v is None or not math.isfinite(t_s):
             return False
         if self._buf and t_s <= self._buf[-1][0]:
@@ -646,21 +643,26 @@ class OwnStateBuffer:
         return True
 
     def at(self, t_s: float) -> np.ndarray | None:
+        xyz = self.at_xyz(t_s)
+        return None if xyz is None else np.array(xyz)
+
+    def at_xyz(self, t_s: float) -> tuple[float, float, float] | None:
         if not self._buf:
             return None
         buf = self._buf
-        if t_s >= buf[-1][0]:
-            t0, p0, v0 = buf[-1]
-            return p0 + v0 * (t_s - t0) if t_s - t0 <= self.max_extrapolation_s else None
-        if t_s <= buf[0][0]:
-            t0, p0, v0 = buf[0]
-            return p0 + v0 * (t_s - t0) if t0 - t_s <= self.max_extrapolation_s else None
+        end = buf[-1] if t_s >= buf[-1][0] else buf[0] if t_s <= buf[0][0] else None
+        if end is not None:
+            t0, p0, v0 = end
+            dt = t_s - t0
+            if abs(dt) > self.max_extrapolation_s:
+                return None
+            return p0[0] + v0[0] * dt, p0[1] + v0[1] * dt, p0[2] + v0[2] * dt
         for k in range(len(buf) - 1, 0, -1):
             ta, pa, _ = buf[k - 1]
             tb, pb, _ = buf[k]
             if ta <= t_s <= tb:
                 w = (t_s - ta) / (tb - ta)
-                return pa + w * (pb - pa)
+                return pa[0] + w * (pb[0] - pa[0]), pa[1] + w * (pb[1] - pa[1]), pa[2] + w * (pb[2] - pa[2])
         return None  # pragma: no cover - the bracketing loop always finds an interval
 
 

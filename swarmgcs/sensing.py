@@ -432,7 +432,7 @@ class SensingInput:
         if now is None:
             return
         if isinstance(msg, schema.SensedTarget):
-            self._target_result(msg, self.estimator.update(msg, self.own.at(msg.t_s), now))
+            self._target_result(msg, self.estimator.update(msg, self.own.at_xyz(msg.t_s), now))
             self._emit_events()
         else:
             self._process_neighbors(msg, now)
@@ -568,7 +568,7 @@ def apply_target_batch(samples: Sequence[tuple[SensingInput, schema.SensedTarget
     the whole batch in one vectorised :func:`swarmgcs.estimation.update_many`. "Now" is read
     once per clock per batch."""
     nows: dict[int, float | None] = {}
-    items: list[tuple[TargetEstimator, schema.SensedTarget, np.ndarray | None, float]] = []
+    items: list[tuple[TargetEstimator, schema.SensedTarget, tuple[float, float, float] | None, float]] = []
     owners: list[tuple[SensingInput, schema.SensedTarget]] = []
     for si, msg in samples:
         key = id(si._clock)
@@ -578,7 +578,7 @@ def apply_target_batch(samples: Sequence[tuple[SensingInput, schema.SensedTarget
         if now is None or not math.isfinite(now):
             si._count("no_clock", "no clock yet: sample dropped")
             continue
-        items.append((si.estimator, msg, si.own.at(msg.t_s), now))
+        items.append((si.estimator, msg, si.own.at_xyz(msg.t_s), now))
         owners.append((si, msg))
     results = update_many(items)
     touched: dict[int, SensingInput] = {}
