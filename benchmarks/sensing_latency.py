@@ -18,13 +18,15 @@ The timebase is the host's CLOCK_MONOTONIC (shared by both processes): each mess
 with ``time.monotonic()`` just before its ``put``, and the latency is ``time.monotonic()`` when the
 estimator has applied its target sample minus that stamp. It includes Zenoh (serialisation, TCP
 loopback, the subscriber thread), the hand-over into the event loop and the Kalman update.
-``--stages`` also splits it (target samples of the paced phase): put -> the hub's thread has the
-batch holding the sample (Zenoh, the thread's wake-up, the GIL; per-key: the callback has it),
--> its turn in the batch (the samples before it routed and decoded), -> decoded, checked,
-handed over, -> taken by the loop (the wake-up, the GIL, the inputs before it), -> applied (the
-batch's Kalman steps); it adds one decode per sample, so take the headline figures from a run
-without it. "Samples" below are target samples and neighbour sets (a frame message carries one
-of each).
+Also the frame age: applied minus the frame's sensing instant (the publisher's ``sense()`` call),
+which adds the time the publisher takes to put the frame's messages before this one ("put span":
+first put to last, p50). ``--stages`` also splits the latency (target samples of the paced
+phase): put -> the hub's thread has the batch holding the sample (Zenoh, the thread's wake-up,
+the GIL; per-key: the callback has it), -> its turn in the batch (the samples before it routed
+and decoded), -> decoded, checked, handed over, -> taken by the loop (the wake-up, the GIL, the
+inputs before it), -> applied (the batch's Kalman steps); it adds one decode per sample, so take
+the headline figures from a run without it. "Samples" below are target samples and neighbour
+sets (a frame message carries one of each).
 
 Phases for each N in (10, 100):
 - ``paced``: frames at the sensing rate (10 Hz) for ``--paced-s`` seconds: latency p50/p99/max;
@@ -41,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import bisect
 import contextlib
 import importlib.metadata
 import json
@@ -103,10 +106,12 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
     sys.stdin.readline()
 
     spans_s: list[float] = []  # paced frames: first put's stamp to the last put's return
+    starts_s: list[float] = []  # paced frames: the sensing instant (just before sense())
 
     def frame(phase: str) -> int:
         """One sensor frame; returns the samples sent (a target and a neighbour set per vehicle)."""
-        f = sense(time.monotonic(), pos, tgt, params, rng)
+        t_sense = time.monotonic()
+        f = sense(t_sense, pos, tgt, params, rng)
         t_first = time.monotonic()
         for i in range(n):
             rel = f.target_rel_m[i]
@@ -128,6 +133,7 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
                                                                 neighbors=nb)))
         if phase == "paced":
             spans_s.append(time.monotonic() - t_first)
+            starts_s.append(t_sense)
         return 2 * n
 
     sent = {"paced": 0, "flood": 0}
@@ -147,7 +153,7 @@ def run_publisher(endpoint: str, n: int, paced_s: float, flood_s: float, rate_hz
     spans = sorted(spans_s) or [math.nan]
     print(json.dumps({"sent": sent, "flood_wall_s": flood_wall,
                       "frame_put_span_ms_p50": round(spans[len(spans) // 2] * 1e3, 3),
-                      "frame_put_span_ms_max": round(spans[-1] * 1e3, 3)}), flush=True)
+                      "frame_put_span_ms_max": round(spans[-1] * 1e3, 3), "frame_starts_s": starts_s}), flush=True)
     sys.stdin.readline()  # keep the session up until the parent has drained
     for p in (pubs_f if wire == "frame" else [*pubs_t, *pubs_n]):
         p.undeclare()
@@ -236,6 +242,7 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
         if line.strip() != "ready":
             raise RuntimeError(f"publisher did not start: {line!r}")
         lat: dict[str, list[float]] = {"paced": [], "flood": []}
+        paced_pairs: list[tuple[float, float]] = []  # (put stamp, applied) of paced target samples
         first_last: dict[str, list[float]] = {"paced": [math.inf, -math.inf], "flood": [math.inf, -math.inf]}
         params = EstimatorParams(b_v_m_s=0.3, b_a_m_s2=0.3, stale_s=0.5)
         pos, _ = _positions(n)
@@ -257,6 +264,8 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
             def hook(m: schema.SensedTarget) -> None:
                 now = time.monotonic()
                 lat[m.sender].append(now - m.t_s)
+                if m.sender == "paced":
+                    paced_pairs.append((m.t_s, now))
                 if stages and m.sender == "paced":
                     tr = inputs[m.id].trace.pop(m.t_s, None)  # type: ignore[attr-defined]
                     if tr is not None and len(tr) == 4:
@@ -323,6 +332,9 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
                       for nm, x in zip(names, d, strict=True)}
         stage_figs["samples"] = len(stage_rows)
 
+    # frame age: applied minus the frame's sensing instant (includes the publisher's span of puts)
+    starts = sorted(report.get("frame_starts_s", []))
+    ages = [now - starts[k] for t_put, now in paced_pairs if (k := bisect.bisect_right(starts, t_put) - 1) >= 0]
     sent = report["sent"]
     tot = {k: sum(getattr(s, k) for s in stats) for k in (
         "received", "target_accepted", "neighbors_accepted", "stale", "dropped_oldest", "dropped_handover",
@@ -343,6 +355,8 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
         "latency_ms_p50": pct(lat["paced"], 50),
         "latency_ms_p99": pct(lat["paced"], 99),
         "latency_ms_max": pct(lat["paced"], 100),
+        "frame_age_ms_p50": pct(ages, 50),
+        "frame_age_ms_p99": pct(ages, 99),
         "flood_sent": sent["flood"],
         "flood_publish_per_s": round(sent["flood"] / report["flood_wall_s"]),
         "flood_target_updates": flood_applied,
@@ -392,7 +406,8 @@ def main() -> None:
     print(f"sensing latency: loopback Zenoh {zv}, python {platform.python_version()}, {platform.machine()}, "
           f"{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f}")
     print(f"{'N':>5} {'path':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'flood applied/s':>16} "
-          f"{'flood sent/s':>13} {'dropped':>8} {'stale':>7} {'stub frame ms':>14}")
+          f"{'flood sent/s':>13} {'dropped':>8} {'stale':>7} {'stub frame ms':>14} {'age p50/p99 ms':>15} "
+          f"{'put span ms':>12}")
     for n, path in [(n, path) for n in args.n for path in args.path]:
         before = sys.getswitchinterval()
         try:
@@ -405,7 +420,9 @@ def main() -> None:
               f"{row['latency_ms_max']:>8.2f} {row['flood_applied_samples_per_s']:>16,} "
               f"{row['flood_publish_per_s']:>13,} "
               f"{row['dropped_oldest'] + row['dropped_handover']:>8} {row['rejected_stale']:>7} "
-              f"{row['stub_publish_frame_ms']:>14.2f}")
+              f"{row['stub_publish_frame_ms']:>14.2f} "
+              f"{row['frame_age_ms_p50']:>7.2f}/{row['frame_age_ms_p99']:<7.2f} "
+              f"{row['publisher_frame_put_span_ms_p50']:>12.2f}")
         for name, fig in row.get("stages_ms", {}).items():
             if isinstance(fig, dict):
                 print(f"      {name:<24} p50 {fig['p50']:7.2f}  p99 {fig['p99']:7.2f}  max {fig['max']:7.2f} ms")
