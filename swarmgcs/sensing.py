@@ -1,24 +1,26 @@
-"""Ground-station side of relative sensing: one vehicle's ``sense/target`` and ``sense/neighbors``.
+"""Ground-station side of relative sensing: one vehicle's ``sense/frame``, ``sense/target``, ``sense/neighbors``.
 
 Data path (docs/zenoh.md), with a :class:`swarmgcs.sensing_hub.SensingHub` (what :class:`swarmgcs.inputs.SensedFleet`
 uses)::
 
     Zenoh (Rust)          hub thread (one per subscription)     event loop
     ────────────          ─────────────────────────────────     ──────────
-    <prefix>/uav/*/sense/* recv() without the GIL, then up to   _dispatch: each waiting input's
-    -> FIFO channel        max_batch more without blocking;     hand-over -> bounded asyncio.Queue
-                           per sample: route by key, decode       (drop-oldest, counted), then
-                           (msgspec, strict), reject and count    drain(): timing checks,
-                           malformed / wrong version / wrong id;  TargetEstimator.update, latest
-                           accepted -> that vehicle's hand-over   neighbour set
-                           deque (≤ queue_size);
-                           one call_soon_threadsafe per batch ──▶ (one wake-up pending at most)
+    <prefix>/uav/*/sense/* recv() without the GIL, then up to   _dispatch, for every waiting input:
+    -> FIFO channel        max_batch more without blocking;     its neighbour sets applied (timing
+                           per sample: route by key, decode       checks, latest set kept); then
+                           (msgspec, strict), reject and count    every target sample of the batch
+                           malformed / wrong version / wrong id;  at once (apply_target_batch:
+                           accepted -> that vehicle's hand-over   timing checks per sample, the
+                           deque (≤ queue_size);                  Kalman steps vectorised over the
+                           one call_soon_threadsafe per batch ──▶ vehicles, update_many)
+                                                                  (one wake-up pending at most)
 
-Without a hub each input declares its own two subscriptions with callbacks (zenoh-python runs
-each on a Python thread of its own), hands its samples over the same way and wakes the loop once
-per input; its :meth:`SensingInput.run` task (or the reader's :meth:`SensingInput.drain`) applies
-them. The hub exists because that costs two Python threads per vehicle, each taking the GIL for
-each sample: at 100 vehicles a frame's 200 samples queued for the GIL and the loop (the p99 of
+Without a hub each input declares its own subscriptions (``sense/frame``, ``sense/target``,
+``sense/neighbors``) with callbacks (zenoh-python runs each on a Python thread of its own), hands
+its samples over the same way and wakes the loop once per input; its :meth:`SensingInput.run`
+task (or the reader's :meth:`SensingInput.drain`) applies them one at a time. The hub exists
+because that costs a Python thread per key and vehicle, each taking the GIL for each sample: at
+100 vehicles a frame's samples queued for the GIL and the loop (the p99 of
 ``benchmarks/sensing_latency.py``, docs/results.md).
 
 Decoding happens off the loop so a flood of garbage never reaches it. Both stages are bounded by
@@ -61,7 +63,11 @@ from swarmgcs.estimation import (
     Reject,
     TargetEstimate,
     TargetEstimator,
+    UpdateResult,
+    update_many,
 )
+
+SensedKind = type[schema.SensedTarget] | type[schema.SensedNeighbors] | type[schema.SensedFrame]
 
 if TYPE_CHECKING:
     from swarmgcs.bus import Latest, ZenohBus
@@ -72,6 +78,7 @@ __all__ = [
     "SensingInput",
     "SensingStats",
     "SimClock",
+    "apply_target_batch",
     "sensing_prefix",
     "stack_neighbor_offsets",
 ]
@@ -159,11 +166,30 @@ def sensing_prefix(mission: Mission) -> str:
     return f"{mission.zenoh.prefix.rstrip('/')}/{mission.name}"
 
 
-@dataclass(frozen=True, slots=True)
 class _Neighbors:
-    t_s: float
-    ids: np.ndarray  # (K,)
-    rel_m: np.ndarray  # (K, 3)
+    """The newest accepted neighbour set; its arrays are built when first asked for (a set is
+    applied at the sensing rate for every vehicle, read at the control rate)."""
+
+    __slots__ = ("_ids", "_ids_a", "_rel_a", "_rows", "t_s")
+
+    def __init__(self, t_s: float, ids: list[int], rows: list[tuple[float, float, float]]) -> None:
+        self.t_s = t_s
+        self._ids = ids
+        self._rows = rows
+        self._ids_a: np.ndarray | None = None
+        self._rel_a: np.ndarray | None = None
+
+    @property
+    def ids(self) -> np.ndarray:  # (K,)
+        if self._ids_a is None:
+            self._ids_a = np.array(self._ids, dtype=np.int64)
+        return self._ids_a
+
+    @property
+    def rel_m(self) -> np.ndarray:  # (K, 3)
+        if self._rel_a is None:
+            self._rel_a = np.array(self._rows, dtype=float).reshape(-1, 3)
+        return self._rel_a
 
 
 class SensingInput:
@@ -222,6 +248,7 @@ class SensingInput:
         self._subs.append(session.declare_subscriber(schema.key_sense_target(prefix, vehicle_id), self._on_target))
         self._subs.append(
             session.declare_subscriber(schema.key_sense_neighbors(prefix, vehicle_id), self._on_neighbors))
+        self._subs.append(session.declare_subscriber(schema.key_sense_frame(prefix, vehicle_id), self._on_frame))
 
     @classmethod
     def from_mission(
@@ -267,7 +294,10 @@ class SensingInput:
     def _on_neighbors(self, sample: Any) -> None:
         self._on_sample(sample, schema.SensedNeighbors)
 
-    def _on_sample(self, sample: Any, kind: type[schema.SensedTarget] | type[schema.SensedNeighbors]) -> None:
+    def _on_frame(self, sample: Any) -> None:
+        self._on_sample(sample, schema.SensedFrame)
+
+    def _on_sample(self, sample: Any, kind: SensedKind) -> None:
         """Zenoh's callback (own subscriptions): take the sample, wake the loop if none is pending."""
         if self._receive(sample, kind):
             try:
@@ -276,8 +306,9 @@ class SensingInput:
                 with self._lock:
                     self._wakeup_pending = False
 
-    def _receive(self, sample: Any, kind: type[schema.SensedTarget] | type[schema.SensedNeighbors]) -> bool:
-        """Decode, check and hand one sample over (off the loop: Zenoh's or the hub's thread).
+    def _receive(self, sample: Any, kind: SensedKind) -> bool:
+        """Decode, check and hand one sample over (off the loop: Zenoh's or the hub's thread); a
+        :class:`schema.SensedFrame` is handed over as its target and its neighbour parts.
 
         True when a transfer has to be scheduled on the loop (none was pending); the caller
         schedules it (one ``call_soon_threadsafe`` per input, or one per batch with a hub)."""
@@ -287,8 +318,10 @@ class SensingInput:
             raw = b""
             try:
                 raw = bytes(sample.payload.to_bytes())
-                msg: schema.SensedTarget | schema.SensedNeighbors
-                if kind is schema.SensedTarget:
+                msg: schema.SensedTarget | schema.SensedNeighbors | schema.SensedFrame
+                if kind is schema.SensedFrame:
+                    msg = schema.decode(raw, schema.SensedFrame)
+                elif kind is schema.SensedTarget:
                     msg = schema.decode(raw, schema.SensedTarget)
                 else:
                     msg = schema.decode(raw, schema.SensedNeighbors)
@@ -300,14 +333,17 @@ class SensingInput:
             if msg.id != self.vehicle_id:
                 self._count("wrong_id", f"{kind.__name__} for vehicle {msg.id} on vehicle {self.vehicle_id}'s key")
                 return False
+            parts = msg.split() if isinstance(msg, schema.SensedFrame) else (msg,)
             with self._lock:
                 if self._closed:
                     return False
-                dropped = len(self._handover) >= self._handover_max
-                if dropped:
-                    self._handover.popleft()
-                    self._stats.dropped_handover += 1
-                self._handover.append(msg)
+                dropped = 0
+                for part in parts:
+                    if len(self._handover) >= self._handover_max:
+                        self._handover.popleft()
+                        dropped += 1
+                    self._handover.append(part)
+                self._stats.dropped_handover += dropped
                 wake = not self._wakeup_pending
                 self._wakeup_pending = True
             if dropped:
@@ -340,20 +376,6 @@ class SensingInput:
         if dropped:
             self._warn("dropped_oldest", f"queue full ({q.maxsize}): dropped {dropped} oldest sample(s)")
 
-    def _apply_handover(self) -> int:
-        """Loop side, for a hub that applies on arrival: what the queue holds, then the hand-over's
-        samples, in order, with no queue in between; returns how many."""
-        n = self.drain()
-        with self._lock:
-            items = list(self._handover)
-            self._handover.clear()
-            self._wakeup_pending = False
-        if self._closed:
-            return n
-        for msg in items:
-            self._process(msg)
-        return n + len(items)
-
     def drain(self) -> int:
         """Process every queued sample now; returns how many."""
         n = 0
@@ -372,27 +394,62 @@ class SensingInput:
             self._process(msg)
             self.drain()
 
-    def _process(self, msg: schema.SensedTarget | schema.SensedNeighbors) -> None:
+    def _take(self) -> list[schema.SensedTarget]:
+        """Loop side, for a hub that applies a batch on arrival: empty the queue, then the
+        hand-over, in order; apply the neighbour sets and return the target samples (for
+        :func:`apply_target_batch`)."""
+        items: list[schema.SensedTarget | schema.SensedNeighbors] = []
+        while not self._queue.empty():
+            items.append(self._queue.get_nowait())
+        with self._lock:
+            items.extend(self._handover)
+            self._handover.clear()
+            self._wakeup_pending = False
+        if self._closed:
+            return []
+        targets: list[schema.SensedTarget] = []
+        now: float | None = None
+        for msg in items:
+            if isinstance(msg, schema.SensedTarget):
+                targets.append(msg)
+                continue
+            if now is None:
+                now = self._now()  # None: this sample is counted as no_clock
+            if now is not None:
+                self._process_neighbors(msg, now)
+        return targets
+
+    def _now(self) -> float | None:
+        """The clock's "now", or None (counted as ``no_clock``) when it has none yet."""
         now = self._clock()
         if now is None or not math.isfinite(now):
             self._count("no_clock", "no clock yet: sample dropped")
+            return None
+        return now
+
+    def _process(self, msg: schema.SensedTarget | schema.SensedNeighbors) -> None:
+        now = self._now()
+        if now is None:
             return
         if isinstance(msg, schema.SensedTarget):
-            res = self.estimator.update(msg, self.own.at(msg.t_s), now)
-            if not res.accepted:
-                assert res.reason is not None
-                self._count(_REJECT_FIELD[res.reason], f"sense/target: {res.reason.value}: {res.detail}")
-            elif not msg.valid:
-                with self._lock:
-                    self._stats.no_detection += 1
-            else:
-                with self._lock:
-                    self._stats.target_accepted += 1
-                if self.on_update is not None:
-                    self.on_update(msg)
+            self._target_result(msg, self.estimator.update(msg, self.own.at_xyz(msg.t_s), now))
             self._emit_events()
         else:
             self._process_neighbors(msg, now)
+
+    def _target_result(self, msg: schema.SensedTarget, res: UpdateResult) -> None:
+        """Count one target sample's outcome and tell ``on_update`` of an applied one."""
+        if not res.accepted:
+            assert res.reason is not None
+            self._count(_REJECT_FIELD[res.reason], f"sense/target: {res.reason.value}: {res.detail}")
+        elif not msg.valid:
+            with self._lock:
+                self._stats.no_detection += 1
+        else:
+            with self._lock:
+                self._stats.target_accepted += 1
+            if self.on_update is not None:
+                self.on_update(msg)
 
     def _process_neighbors(self, msg: schema.SensedNeighbors, now: float) -> None:
         t = msg.t_s
@@ -418,9 +475,7 @@ class SensingInput:
         if self._neighbors is not None and t <= self._neighbors.t_s:
             self._count("out_of_order", f"sense/neighbors: t={t:.3f} <= {self._neighbors.t_s:.3f}")
             return
-        ids = np.array([nb.id for nb in nbs], dtype=np.int64)
-        rel = np.array(rows, dtype=float).reshape(-1, 3)
-        self._neighbors = _Neighbors(t, ids, rel)
+        self._neighbors = _Neighbors(t, [nb.id for nb in nbs], rows)
         with self._lock:
             self._stats.neighbors_accepted += 1
 
@@ -505,3 +560,36 @@ def stack_neighbor_offsets(
         off[i, : o.shape[0]] = o
         valid[i, : v.shape[0]] = v
     return off, valid
+
+
+def apply_target_batch(samples: Sequence[tuple[SensingInput, schema.SensedTarget]]) -> None:
+    """Apply many vehicles' target samples at once (the sensing hub's loop side): each input's
+    checks and counters as :meth:`SensingInput._process` gives them, with the Kalman steps of
+    the whole batch in one vectorised :func:`swarmgcs.estimation.update_many`. "Now" is read
+    once per clock per batch."""
+    nows: dict[int, float | None] = {}
+    items: list[tuple[TargetEstimator, schema.SensedTarget, tuple[float, float, float] | None, float]] = []
+    owners: list[tuple[SensingInput, schema.SensedTarget]] = []
+    for si, msg in samples:
+        key = id(si._clock)
+        if key not in nows:
+            nows[key] = si._clock()
+        now = nows[key]
+        if now is None or not math.isfinite(now):
+            si._count("no_clock", "no clock yet: sample dropped")
+            continue
+        items.append((si.estimator, msg, si.own.at_xyz(msg.t_s), now))
+        owners.append((si, msg))
+    results = update_many(items)
+    touched: dict[int, SensingInput] = {}
+    for (si, msg), res in zip(owners, results, strict=True):
+        touched[id(si)] = si
+        try:
+            si._target_result(msg, res)
+        except Exception:  # a failing on_update hook must not starve the other vehicles
+            log.exception("uav%d: sensing input failed while applying a sample", si.vehicle_id)
+    for si in touched.values():
+        try:
+            si._emit_events()
+        except Exception:
+            log.exception("uav%d: sensing event handler failed", si.vehicle_id)

@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any
 import zenoh
 
 from swarmgcs import schema
-from swarmgcs.sensing import _LOG_EVERY_S, SensingInput
+from swarmgcs.sensing import _LOG_EVERY_S, SensedKind, SensingInput, apply_target_batch
 
 if TYPE_CHECKING:
     from swarmgcs.bus import ZenohBus
@@ -45,8 +45,8 @@ class HubStats:
     wakeups: int = 0  # call_soon_threadsafe calls
 
 
-_SensedKind = type[schema.SensedTarget] | type[schema.SensedNeighbors]
-_KIND_OF_TOPIC: dict[str, _SensedKind] = {
+_KIND_OF_TOPIC: dict[str, SensedKind] = {
+    "sense/frame": schema.SensedFrame,
     "sense/target": schema.SensedTarget,
     "sense/neighbors": schema.SensedNeighbors,
 }
@@ -55,8 +55,8 @@ _KIND_OF_TOPIC: dict[str, _SensedKind] = {
 class SensingHub:
     """The sensing keys of many vehicles on one subscription, one thread and one loop wake-up.
 
-    Without it each :class:`SensingInput` declares two subscriptions with Python callbacks, and
-    zenoh-python runs every such callback on a Python thread of its own: 200 threads at 100
+    Without it each :class:`SensingInput` declares a subscription per key with Python callbacks,
+    and zenoh-python runs every such callback on a Python thread of its own: hundreds of threads at 100
     vehicles, each taking the GIL for every sample and waking the loop for its vehicle, so a
     frame's samples queue for the GIL behind one another and behind the loop
     (benchmarks/sensing_latency.py, docs/zenoh.md). The hub declares one subscription per key
@@ -66,9 +66,11 @@ class SensingHub:
     Zenoh's threads). One thread per subscription blocks on it without the GIL, takes whatever
     has arrived (up to ``max_batch`` samples) under one GIL acquisition, routes each sample by
     its key to its vehicle's input (decoded and checked there, as before, then its bounded
-    hand-over) and wakes the loop once per batch. On the loop the hub moves each input's
-    samples into its queue and, with ``apply_on_arrival``, applies them there and then (no
-    per-vehicle task needed; :meth:`SensingInput.run` still works).
+    hand-over) and wakes the loop once per batch. On the loop, with ``apply_on_arrival``, the
+    hub applies them there and then: each input's neighbour sets, then the target samples of
+    every input at once (:func:`swarmgcs.sensing.apply_target_batch`, the Kalman steps
+    vectorised over the vehicles); no per-vehicle task is needed. Without it each input's
+    samples go into its queue for :meth:`SensingInput.run` or :meth:`SensingInput.drain`.
 
     The channel holds ``capacity`` samples: it only fills if the thread cannot get the GIL,
     then Zenoh waits (nothing is dropped silently; drops are counted in the inputs' bounded
@@ -237,7 +239,7 @@ class SensingHub:
                 with self._lock:
                     self._pending = False
 
-    def _route(self, key: str) -> tuple[SensingInput | None, _SensedKind | None]:
+    def _route(self, key: str) -> tuple[SensingInput | None, SensedKind | None]:
         """``<prefix>/uav/<id>/sense/<topic>`` -> (that vehicle's input, message type)."""
         if not key.startswith(self._head):
             return None, None
@@ -255,15 +257,26 @@ class SensingHub:
 
     # ---------------------------------------------------------------------------- event loop
     def _dispatch(self) -> None:
-        """Loop side: apply every waiting input's samples (or move them into its queue)."""
+        """Loop side: apply every waiting input's samples, the target samples of all in one batch
+        (or move them into each input's queue)."""
         with self._lock:
             dirty, self._dirty = self._dirty, []
             self._pending = False
+        if not self.apply_on_arrival:
+            for si in dirty:
+                try:
+                    si._transfer()
+                except Exception:  # one vehicle's failure must not starve the others
+                    log.exception("uav%d: sensing input failed while queueing samples", si.vehicle_id)
+            return
+        batch: list[tuple[SensingInput, schema.SensedTarget]] = []
         for si in dirty:
             try:
-                if self.apply_on_arrival:
-                    si._apply_handover()
-                else:
-                    si._transfer()
+                batch.extend((si, m) for m in si._take())
             except Exception:  # one vehicle's failure must not starve the others
                 log.exception("uav%d: sensing input failed while applying samples", si.vehicle_id)
+        if batch:
+            try:
+                apply_target_batch(batch)
+            except Exception:  # a bug in the batch must not take the loop down: count it, go on
+                log.exception("sensing hub: applying a batch of %d target samples failed", len(batch))
