@@ -8,13 +8,17 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
+from swarmgcs import schema
+from swarmgcs.bus import Latest
 from swarmgcs.capture.controller import Controller, ControllerConfig, Measured, TargetEstimate
 from swarmgcs.config import load_mission
 from swarmgcs.frames import Geodetic, LocalFrame
 from swarmgcs.mavlink import LocalNedSetpoint
 from swarmgcs.mission import Phase, VehicleMission
 from swarmgcs.supervisor import RunOptions, Supervisor
+from swarmgcs.supervisor.clock import MissionClock
 
 
 class _Stream:
@@ -70,3 +74,44 @@ def test_tick_sends_the_controllers_setpoints_in_each_vehicles_frame(tmp_path: P
     # the controller's state lives on the supervisor, not on the vehicles
     assert sup.ctl_state.err_vel_m_s.shape == (4, 2)
     assert not hasattr(sup.vehicles[0], "ref_x")
+
+
+def test_mission_clock_on_the_simulators_clock_never_runs_backwards(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A simulator slower than its declared speed: the extrapolation from one ``clock`` sample runs
+    past the next sample's stamp; "now" stands still there instead of stepping back (a setpoint
+    stamped before a phase change must not come out later than it), then follows the simulator."""
+    box: Latest[schema.Clock] = Latest("k", schema.Clock)
+    clock = MissionClock(3.0)
+    clock.follow(box)
+    age = [0.0]
+    monkeypatch.setattr(box, "age_s", lambda: age[0])
+
+    class _Sample:
+        def __init__(self, t_s: float) -> None:
+            b = schema.encode(schema.Clock(t_s=t_s, sender="s", speed=3.0))
+            self.payload = type("P", (), {"to_bytes": lambda _self: b})()
+
+    box.on_sample(_Sample(10.0))
+    age[0] = 0.1  # 0.3 s of sim time at 3x: the simulator managed only 0.1 s (its next sample)
+    assert clock.now() == pytest.approx(10.3)
+    box.on_sample(_Sample(10.1))
+    age[0] = 0.0
+    assert clock.now() == pytest.approx(10.3)  # not 10.1: stands still
+    age[0] = 0.05
+    assert clock.now() == pytest.approx(10.3)  # 10.25 < 10.3
+    age[0] = 0.1
+    assert clock.now() == pytest.approx(10.4)  # then follows the simulator again
+    seen = [clock.now()]
+    for k in range(1, 30):  # a stalling simulator: samples 0.1 s apart, each read 0.4 s of wall later
+        box.on_sample(_Sample(10.1 + 0.1 * k))
+        for a in (0.0, 0.1, 0.2, 0.4):
+            age[0] = a
+            seen.append(clock.now())
+            assert seen[-1] <= 10.1 + 0.1 * k + 0.5 + 1e-9  # never beyond SimClock's look-ahead
+    assert seen == sorted(seen)
+    # a new timebase (a simulator restarted from t = 0) is followed, not held
+    box2: Latest[schema.Clock] = Latest("k", schema.Clock)
+    monkeypatch.setattr(box2, "age_s", lambda: 0.0)
+    box2.on_sample(_Sample(0.5))
+    clock.follow(box2)
+    assert clock.now() == pytest.approx(0.5)

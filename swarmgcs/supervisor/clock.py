@@ -7,6 +7,7 @@ speed (``swarmgcs.mission.MissionContext``)."""
 
 from __future__ import annotations
 
+import math
 import time
 from typing import Any
 
@@ -20,19 +21,32 @@ class MissionClock:
         self.speed = speed
         self.t0 = time.monotonic()  # wall time of the start of the run
         self._sim: SimClock | None = None
+        self._sim_floor_s = -math.inf  # the latest time returned from the simulator's clock
 
     def follow(self, box: Any) -> None:
         """Follow the simulator's clock sample (a ``swarmgcs.bus`` box), or none (None)."""
         self._sim = SimClock(box) if box is not None else None
+        self._sim_floor_s = -math.inf
 
     def now(self) -> float:
         """Mission time in sim seconds: the simulator's own clock (Zenoh ``clock``) when it publishes
         one, extrapolated from the newest sample by at most 0.5 s (:class:`SimClock`); else wall
         time × the declared speed. (A simulator that cannot keep up with its speed factor, or stalls,
-        must not make the ground station's clock run ahead.)"""
+        must not make the ground station's clock run ahead.)
+
+        On the simulator's clock it never runs backwards: the extrapolation runs at the declared
+        speed, so when the simulator is slower than that, the next sample is older than what was
+        already returned (by at most ``SimClock.max_ahead_s``); "now" then stands still until the
+        simulator catches up. Without that, a setpoint stamped on the extrapolation could come after
+        an event (a phase change) stamped later on the next sample, in the flight log and summary.
+        A sample older than that by more than ``max_ahead_s`` is a new timebase (not a late sample)
+        and is followed."""
         clock = self._sim
         if clock is not None:
             now = clock.now()
             if now is not None and clock.box.age_s() < 1.0:
+                if now < self._sim_floor_s <= now + clock.max_ahead_s:
+                    return self._sim_floor_s
+                self._sim_floor_s = now
                 return now
         return (time.monotonic() - self.t0) * self.speed
