@@ -649,6 +649,13 @@ class ClockMeter:
         rtf = (s[-1][1] - s[0][1]) / (s[-1][0] - s[0][0])
         return [StubSpeed(self.where, self.speed, rtf, stalls, s[-1][1], live=True)]
 
+    def sim_time_at(self, monotonic_s: float) -> float | None:
+        """The simulator's clock at ``time.monotonic() == monotonic_s``: the newest sample received
+        by then (None before the first)."""
+        with self._lock:
+            before = [t for mono, t in self._samples if mono <= monotonic_s]
+        return before[-1] if before else None
+
     def close(self) -> None:
         with suppress(Exception):
             self._sub.undeclare()

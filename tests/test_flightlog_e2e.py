@@ -4,13 +4,17 @@ A quickstart run SIGKILLed a few seconds into the capture (session fixture ``kil
 a ``flight.mcap`` that is readable up to at most 2 s (run clock) before the kill, and that
 ``swarmgcs report`` turns into every figure.
 
-The sim time at the kill is the log's own ``/run/meta.start_unix_s`` and the wall clock at the kill
-times the speed factor (the ground station's run clock is wall time x speed since its start).
+The log's run clock is the simulator's (``swarmgcs/supervisor/clock.py``: it follows the stub's Zenoh
+``clock``), so the time of the kill is taken on that clock too: the newest ``clock`` sample the
+test's own subscriber (``ClockMeter``) had received when it sent the SIGKILL. Wall time since the
+log's ``/run/meta.start_unix_s`` × speed is not that clock: it also counts the simulator's start-up
+(it boots after the log opens) and any slip, which on a loaded machine alone use up the 2 s.
 """
 
 from __future__ import annotations
 
 import subprocess
+import time
 from pathlib import Path
 
 import pytest
@@ -30,7 +34,22 @@ pytestmark = pytest.mark.e2e
 MAX_LOSS_S = 2.0  # acceptance: the log covers up to at most the last 2 s before the kill
 
 
+# nothing after the kill: the run clock runs at most 0.5 s past the simulator's newest clock sample
+# (SimClock.max_ahead_s), and the ground station may have had one sample (0.1 s) more than this test
+AFTER_KILL_S = 0.5 + 0.1
+
+
 def _kill_sim_time(fl: RecordedFlight) -> float:
+    """The simulator's clock when the test sent the SIGKILL (its newest sample by then)."""
+    assert fl.kill_unix_s is not None and fl.clock_meter is not None
+    kill_monotonic_s = fl.kill_unix_s - (time.time() - time.monotonic())
+    t = fl.clock_meter.sim_time_at(kill_monotonic_s)
+    assert t is not None, "the test's clock subscriber heard nothing before the kill"
+    return t
+
+
+def _kill_wall_time(fl: RecordedFlight) -> float:
+    """Wall time from the log's start to the kill × speed (printed beside the simulator's clock)."""
     meta = read_flightlog(fl.run_dir / "flight.mcap", topics={"/run/meta"})["/run/meta"][0][1]
     assert fl.kill_unix_s is not None
     return (fl.kill_unix_s - float(meta["start_unix_s"])) * fl.speed
@@ -50,9 +69,9 @@ def test_sigkilled_run_leaves_a_log_covering_up_to_the_last_seconds(killed_fligh
     assert not reader.complete and reader.error is None  # torn at the tail, nothing else wrong
     t_kill = _kill_sim_time(fl)
     t_last = max(last.values())
-    print(f"killed at run time {t_kill:.2f} s; {n} records, the last at {t_last:.2f} s "
-          f"({t_kill - t_last:.2f} s before the kill, speed {fl.speed:g}x)")
-    assert t_kill - MAX_LOSS_S <= t_last <= t_kill + 0.1
+    print(f"killed at sim time {t_kill:.2f} s (wall since the log's start x speed: {_kill_wall_time(fl):.2f} s); "
+          f"{n} records, the last at {t_last:.2f} s ({t_kill - t_last:.2f} s before the kill, speed {fl.speed:g}x)")
+    assert t_kill - MAX_LOSS_S <= t_last <= t_kill + AFTER_KILL_S
     # every stream the run was writing reaches that far, not only one of them
     for vid in range(N_VEHICLES):
         for kind in ("telemetry", "setpoint", "truth"):
