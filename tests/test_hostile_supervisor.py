@@ -346,16 +346,26 @@ def _every_vehicle_reattached_and_done(r: Any) -> tuple[dict[str, Any], list[dic
 
 def _stall_mid_capture(ch: Any) -> None:
     """Once every vehicle is in capture, stop the simulator (SIGSTOP) until the ground station's own
-    progress line says a vehicle is LOST, then let it go on (SIGCONT)."""
+    progress line says every vehicle is LOST, then let it go on (SIGCONT).
+
+    Every vehicle, not the first: the stub staggers the vehicles' heartbeats (up to 0.25 s of wall
+    time apart at 2x), so a progress line can show one LOST while another's link is not timed out
+    yet, and a vehicle heard again before its timeout is never LOST."""
     pid = _sitl_pid(ch)
     assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
     os.kill(pid, signal.SIGSTOP)
     try:
-        assert ch.wait_line(r"uav\d:LOST", 3.0), ch.tail()
+        # LOST after link_timeout_wall_s (1.5 s), shown by the next progress line (1 s period): a
+        # bound, generous for a loaded machine (the stall lasts as long as it takes)
+        every_lost = r"^\[\s*[\d.]+ s\] " + " ".join(rf"uav{i}:LOST" for i in range(N)) + r"\s*$"
+        assert ch.wait_line(every_lost, 15.0), ch.tail()
     finally:
         os.kill(pid, signal.SIGCONT)
 
 
+# The stall is a stall of the stub (a slip in its account): without this mark every failure of these
+# tests would be reported as "machine too slow" (tests/conftest.py), i.e. they could never fail.
+@pytest.mark.slow_stub_expected
 def test_simulator_stalled_3_s_vehicles_reattach_and_land(tmp_path: Path) -> None:
     """SIGSTOP of the simulator for 3 s mid-capture, then SIGCONT: every vehicle is LOST, heard again,
     re-attached and landed; truth: on the ground, disarmed; the simulator was never stopped under them."""
@@ -374,6 +384,7 @@ def test_simulator_stalled_3_s_vehicles_reattach_and_land(tmp_path: Path) -> Non
 
 
 @pytest.mark.soak
+@pytest.mark.slow_stub_expected
 def test_simulator_stalled_3_s_vehicles_resume_capture_when_the_mission_says_so(tmp_path: Path) -> None:
     """``control.on_reattach = "resume"``: the same 3 s stall mid-capture; every vehicle LOST, heard
     again and flown back into the capture (LOST → PRESTREAM → OFFBOARD → CAPTURE, event
