@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -201,6 +202,38 @@ def _phase_times(events: list[dict[str, Any]], vid: int, to: str) -> list[float]
     return [float(e["t_s"]) for e in events if e["kind"] == "phase" and e["vehicle"] == vid and e["to"] == to]
 
 
+def _setpoints_between(run_dir: Path, vid: int, first: Callable[[dict[str, Any]], bool],
+                       then: Callable[[dict[str, Any]], bool] | None = None) -> int:
+    """How many of vehicle ``vid``'s capture setpoints flight.mcap holds after the first event
+    matching ``first`` and before the next one matching ``then`` (None: to the end), in the order
+    the ground station wrote them (one queue, one writer thread: file order is write order).
+
+    Judged on that order, not on the records' times: the events' ``t_s`` are rounded to 1 ms and the
+    run clock stands still while it waits for a slow simulator, so a setpoint sent just after an
+    event can carry a time a fraction of a millisecond before the event's."""
+    import msgspec
+
+    from swarmgcs.flightlog import FlightLogReader
+
+    dec = msgspec.json.Decoder(dict[str, Any])
+    state, n = 0, 0
+    for m in FlightLogReader(run_dir / "flight.mcap").messages({"/events", f"/vehicle/{vid}/setpoint"}):
+        if m.topic == "/events":
+            ev = dec.decode(m.data)
+            if state == 0 and first(ev):
+                state = 1
+            elif state == 1 and then is not None and then(ev):
+                state = 2
+        elif state == 1:
+            n += 1
+    assert state == (1 if then is None else 2), f"the events bounding vehicle {vid}'s window are not in flight.mcap"
+    return n
+
+
+def _phase_to(vid: int, to: str) -> Callable[[dict[str, Any]], bool]:
+    return lambda e: e.get("kind") == "phase" and e.get("vehicle") == vid and e.get("to") == to
+
+
 def _z_at(log: dict[str, list[tuple[float, dict[str, Any]]]], topic: str, t_s: float) -> float:
     """z of the last record of ``topic`` at or before ``t_s``."""
     before = [m for t, m in log[topic] if t <= t_s]
@@ -287,7 +320,8 @@ def test_operator_land_lands_one_vehicle_mid_capture_while_the_others_go_on(oper
     for vid in (0, 2, 3):
         assert _z_at(log, f"/vehicle/{vid}/truth", t_done1) > 4.0, vid
     # the capture law stopped for uav1 at its END and went on for the others after uav1 was down
-    assert not any(t > t_end1 + 0.1 for t, _ in log["/vehicle/1/setpoint"])
+    assert _setpoints_between(op.run_dir, 1, _phase_to(1, "END")) == 0
+    assert log["/vehicle/1/setpoint"] and all(t <= t_end1 + 0.001 for t, _ in log["/vehicle/1/setpoint"])
     for vid in (0, 3):
         assert any(t > t_done1 + 1.0 for t, _ in log[f"/vehicle/{vid}/setpoint"]), vid
 
@@ -304,7 +338,8 @@ def test_operator_hold_then_resume(operator_flight: OperatorFlight) -> None:
     assert t_resume2 > t_hold2 + 2.0
     log = read_flightlog(op.run_dir / "flight.mcap", topics={"/vehicle/2/setpoint", "/vehicle/2/truth"})
     sp2 = [t for t, _ in log["/vehicle/2/setpoint"]]
-    assert not any(t_hold2 + 0.1 < t < t_resume2 for t in sp2)  # no capture setpoint while holding
+    # no capture setpoint while holding
+    assert _setpoints_between(op.run_dir, 2, _phase_to(2, "HOLD"), _phase_to(2, "CAPTURE")) == 0
     assert sum(1 for t in sp2 if t > t_resume2) > 0.5 * CONTROL_RATE_HZ * 2.0  # and again after the resume
     assert _z_at(log, "/vehicle/2/truth", t_resume2) > 4.0  # it hovered meanwhile
 
