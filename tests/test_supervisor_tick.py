@@ -4,6 +4,7 @@ finite measurement gets nothing, a vehicle whose estimate is lost gets the hold 
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Any
 
@@ -109,6 +110,12 @@ def test_mission_clock_on_the_simulators_clock_never_runs_backwards(monkeypatch:
             seen.append(clock.now())
             assert seen[-1] <= 10.1 + 0.1 * k + 0.5 + 1e-9  # never beyond SimClock's look-ahead
     assert seen == sorted(seen)
+    # a stalled simulator (no sample for seconds): "now" holds where it stopped, not wall time x speed
+    held = clock.now()
+    age[0] = 5.0
+    assert clock.now() == pytest.approx(held)
+    age[0] = 11.0  # gone for longer than STALE_S: wall time x speed runs on
+    assert clock.now() == pytest.approx((time.monotonic() - clock.t0) * 3.0, abs=0.1)
     # a new timebase (a simulator restarted from t = 0) is followed, not held
     box2: Latest[schema.Clock] = Latest("k", schema.Clock)
     monkeypatch.setattr(box2, "age_s", lambda: 0.0)

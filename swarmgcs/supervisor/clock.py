@@ -13,6 +13,9 @@ from typing import Any
 
 from swarmgcs.sensing import SimClock
 
+STALE_S = 10.0
+"""Wall seconds without a ``clock`` sample after which the simulator's clock is no longer followed."""
+
 
 class MissionClock:
     """Sim time of one run: from the simulator's clock when it is fresh, else from the wall clock."""
@@ -40,11 +43,18 @@ class MissionClock:
         simulator catches up. Without that, a setpoint stamped on the extrapolation could come after
         an event (a phase change) stamped later on the next sample, in the flight log and summary.
         A sample older than that by more than ``max_ahead_s`` is a new timebase (not a late sample)
-        and is followed."""
+        and is followed.
+
+        A simulator that stalls (its newest sample ages) holds "now" where it stopped, for up to
+        ``STALE_S`` of wall time: wall time × speed is another timebase (it counts the simulator's
+        start-up and every slip), and switching to it for a stall of a few seconds would stamp the
+        events of the stall (vehicles lost) seconds ahead of the simulator and then step back.
+        Beyond ``STALE_S`` the simulator's clock is taken as gone and wall time × speed runs on, so
+        that nothing waits on a clock that no longer comes."""
         clock = self._sim
         if clock is not None:
             now = clock.now()
-            if now is not None and clock.box.age_s() < 1.0:
+            if now is not None and clock.box.age_s() < STALE_S:
                 if now < self._sim_floor_s <= now + clock.max_ahead_s:
                     return self._sim_floor_s
                 self._sim_floor_s = now
