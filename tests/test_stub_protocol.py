@@ -296,7 +296,10 @@ def test_heartbeat_boot_and_readiness(stub: tuple[StubProcess, list[MavClient]])
     # still before the readiness delay (READY_DELAY sim s): pre-arm not OK, no 3D fix, arming refused
     c.collect(0.05)
     att = c.wait_type("ATTITUDE", 1, 3)
-    assert att is not None and att.time_boot_ms < (READY_DELAY - 2.0) * 1000, "machine too slow for this check"
+    assert att is not None
+    if att.time_boot_ms >= (READY_DELAY - 2.0) * 1000:  # the checks below need the stub still booting
+        pytest.skip(f"machine too slow: the stub was {att.time_boot_ms / 1000:.1f} sim s past boot before the "
+                    f"first pre-readiness check (needs < {READY_DELAY - 2.0:.0f} s)")
     ss = c.wait_type("SYS_STATUS", 1, 3)
     assert ss is not None and not ss.onboard_control_sensors_health & 0x10000000
     assert not ss.onboard_control_sensors_present & 0x20  # no GPS yet (PX4: present once the EKF uses it)
