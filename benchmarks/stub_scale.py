@@ -76,13 +76,15 @@ def _tree_cpu_s(pids: list[int]) -> float:
     return total
 
 
-def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1,
-                profile: str | None = None) -> tuple[subprocess.Popen[str], str]:
+def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1, profile: str | None = None,
+                frame_per_datagram: bool = False) -> tuple[subprocess.Popen[str], str]:
     prof = ["-m", "cProfile", "-o", profile] if profile else []
     cmd = [sys.executable, *prof, "-m", "sitl_stub.cli", "--vehicles", str(n), "--ready-delay", "0",
            "--port-offset", str(offset), "--workers", str(workers)]
     if not gcs:
         cmd.append("--no-gcs-link")
+    if frame_per_datagram:
+        cmd.append("--frame-per-datagram")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     box: list[str] = []
     t = threading.Thread(target=lambda: box.append(proc.stdout.readline() if proc.stdout else ""), daemon=True)
@@ -95,8 +97,8 @@ def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1,
 
 
 def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool, workers: int = 1,
-            profile: str | None = None) -> dict[str, float]:
-    proc, _ready = _start_stub(n, offset, gcs, workers, profile)
+            profile: str | None = None, frame_per_datagram: bool = False) -> dict[str, float]:
+    proc, _ready = _start_stub(n, offset, gcs, workers, profile, frame_per_datagram)
     pids = [proc.pid, *_children(proc.pid)]
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -156,24 +158,26 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
             for i in range(n):
                 sock.sendto(arm[i], addrs[i])
             t_arm = 0.0
-        # drain what has arrived (one message per datagram, as PX4 sends)
+        # drain what has arrived: one frame per datagram (PX4, --frame-per-datagram) or a vehicle's
+        # frames of one tick (the stub's default); frames are walked by their length byte
         while True:
             try:
                 nbytes = sock.recv_into(buf)
             except BlockingIOError:
                 break
-            if nbytes < 12 or buf[0] != 0xFD:
-                continue
-            sysid = buf[5]
-            msgid = buf[7] | (buf[8] << 8) | (buf[9] << 16)
-            counts[sysid] += 1
-            if msgid == ATTITUDE_ID:
-                att_counts[sysid] += 1
-                (tb,) = struct.unpack_from("<I", buf, 10)
-                att_first.setdefault(sysid, tb)
-                att_last[sysid] = tb
-            elif msgid == 0:
-                hb_armed[sysid] = bool(buf[10 + 4 + 2] & 128)  # HEARTBEAT base_mode (after custom_mode, type, ap)
+            o = 0
+            while o + 12 <= nbytes and buf[o] == 0xFD:
+                sysid = buf[o + 5]
+                msgid = buf[o + 7] | (buf[o + 8] << 8) | (buf[o + 9] << 16)
+                counts[sysid] += 1
+                if msgid == ATTITUDE_ID:
+                    att_counts[sysid] += 1
+                    (tb,) = struct.unpack_from("<I", buf, o + 10)
+                    att_first.setdefault(sysid, tb)
+                    att_last[sysid] = tb
+                elif msgid == 0:  # HEARTBEAT base_mode (after custom_mode, type, autopilot)
+                    hb_armed[sysid] = bool(buf[o + 10 + 4 + 2] & 128)
+                o += 12 + buf[o + 1] + (13 if buf[o + 2] & 1 else 0)
         time.sleep(0.0005)
     wall = time.monotonic() - t_window
     cpu_stub = (_tree_cpu_s(pids) - cpu0) / wall * 100.0
@@ -192,6 +196,7 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
         "n": n,
         "workers": workers,
         "gcs_link": gcs,
+        "frame_per_datagram": frame_per_datagram,
         "window_s": round(wall, 2),
         "telemetry_msgs_per_s_per_vehicle_mean": round(sum(per_vehicle) / n, 1),
         "telemetry_msgs_per_s_per_vehicle_min": round(min(per_vehicle), 1),
@@ -273,6 +278,8 @@ def main() -> None:
     p.add_argument("--port-offset", type=int, default=5000)
     p.add_argument("--workers", type=int, nargs="+", default=[],
                    help="also run each N with the stub's vehicles in K processes (sitl-stub --workers K)")
+    p.add_argument("--frame-per-datagram", action="store_true",
+                   help="run the stub with --frame-per-datagram (PX4's framing: one MAVLink frame per datagram)")
     p.add_argument("--profile", default=None, metavar="PATH",
                    help="run the (single-process) stub under cProfile, writing PATH (first N only)")
     p.add_argument("--inprocess", action="store_true",
@@ -295,7 +302,7 @@ def main() -> None:
     for n in args.n:
         for w in worker_counts:
             r = run_one(n, offset=args.port_offset, warmup_s=args.warmup, window_s=args.window, gcs=args.gcs,
-                        workers=w, profile=args.profile)
+                        workers=w, profile=args.profile, frame_per_datagram=args.frame_per_datagram)
             args.profile = None
             results.append(r)
             print(f"N={n:4d} workers {w}: telemetry {r['telemetry_msgs_per_s_per_vehicle_mean']:6.1f} msg/s/vehicle "

@@ -72,6 +72,8 @@ class StubConfig:
     truth_rate_hz: float = 20.0
     clock_rate_hz: float = 10.0
     gcs_link: bool = True
+    coalesce_datagrams: bool = True
+    """A vehicle's stream frames of one tick in one datagram per link (PX4 sends one frame per datagram)."""
     param_overrides: dict[str, float] = field(default_factory=dict)
     seed: int = 0
     sensing: SensorParams | None = None
@@ -206,6 +208,7 @@ class Stub:
         hub = EndpointHub(loop=loop, frames=self.frames, fleet=self.fleet, commanders=self.commanders,
                           params=self.params, ports=PortPlan(cfg.port_offset), speed=cfg.speed,
                           signing_key=cfg.signing_key, faults=cfg.faults, gcs_link=cfg.gcs_link, seed=cfg.seed,
+                          coalesce=cfg.coalesce_datagrams,
                           index_base=cfg.index_base)
         hub_holder.append(hub)
         self.endpoints = hub

@@ -33,12 +33,13 @@ import logging
 import math
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from typing import TYPE_CHECKING
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_stub import offboard, param_protocol, streams
+from sitl_stub import offboard, param_protocol, stream_batch, streams
 from sitl_stub.ftp import FtpServer, VirtualFs
 from sitl_stub.link import Faults, Link, LinkFaultSpec, LinkKind, LinkStats, PortPlan
 from sitl_stub.modes import (
@@ -76,6 +77,8 @@ __all__ = [  # the link and wire names are re-exported for existing importers
 log = logging.getLogger("sitl_stub.endpoint")
 
 _DO_SET_MODE_SECOND_ACK_S = 0.005  # wall seconds between PX4 v1.16's two DO_SET_MODE ACKs
+COALESCE_MAX_BYTES = 1400
+"""A coalesced datagram's size limit (an Ethernet MTU's worth after IP and UDP headers)."""
 _FTP_BURST_PER_TICK = 8  # burst-read packets per world tick and link (2000/s at 250 Hz)
 
 
@@ -337,8 +340,9 @@ class EndpointHub:
                  commanders: list[Commander], params: list[ParamStore], ports: PortPlan, speed: float,
                  signing_key: bytes | Sequence[bytes | None] | None = None,
                  faults: dict[int, LinkFaultSpec] | None = None,
-                 gcs_link: bool = True, seed: int = 0, index_base: int = 0) -> None:
+                 gcs_link: bool = True, seed: int = 0, index_base: int = 0, coalesce: bool = True) -> None:
         self.loop = loop
+        self.coalesce = coalesce
         self.index_base = index_base
         self.frames = frames
         self.fleet = fleet
@@ -385,11 +389,63 @@ class EndpointHub:
             self._snap_t = self.t_s
         return self._snap
 
+    def _send_due(self, snap: streams.Snapshot, kind: LinkKind, vi: np.ndarray, si: np.ndarray) -> None:
+        """Send the due (vehicle, stream) pairs in schedule order (vehicle by vehicle, streams in
+        ``STREAMS`` order). The frequent streams' payloads are packed in one batch per stream; with
+        ``coalesce`` a vehicle's frames of the tick on a ``fast`` link leave in one datagram (at most
+        ``COALESCE_MAX_BYTES``), otherwise one datagram per frame as PX4 sends them."""
+        batches: dict[int, Iterator[bytes | None]] = {}
+        if vi.size >= stream_batch.BATCH_MIN:
+            counts = np.bincount(si, minlength=len(streams.STREAMS)).tolist()
+            for k, build in stream_batch.BATCH_BUILDERS.items():
+                if counts[k] >= stream_batch.BATCH_MIN:
+                    batches[k] = iter(build(snap, vi[si == k]))
+        builders, codecs, classes = streams.BUILDERS, streams.CODECS, streams.MESSAGE_CLASSES
+        vehicles = self.vehicles
+        limit = COALESCE_MAX_BYTES if self.coalesce else 0
+        out: list[bytes] = []
+        out_bytes = 0
+        link: Link | None = None
+        fast = False
+        for i, k in zip(vi.tolist(), si.tolist(), strict=True):
+            lk = vehicles[i].links[kind]
+            if lk is not link:
+                if out:
+                    link.send_frames(out)  # type: ignore[union-attr]
+                    out, out_bytes = [], 0
+                link, fast = lk, lk.fast
+            batch = batches.get(k)
+            codec = codecs[k]
+            if batch is not None and codec is not None and fast:
+                payload = next(batch)
+                if payload is None:
+                    continue
+            else:
+                if batch is not None:
+                    next(batch)
+                args = builders[k](snap, i)
+                if args is None:
+                    continue
+                if codec is None or not fast:
+                    if out:  # (never: a link is fast for all its frames or for none) keep seq order
+                        lk.send_frames(out)
+                        out, out_bytes = [], 0
+                    lk.send(classes[k](*args))
+                    continue
+                payload = codec.pack(args)
+            frame = lk.frame(codec, payload)
+            if out and out_bytes + len(frame) > limit:
+                lk.send_frames(out)
+                out, out_bytes = [], 0
+            out.append(frame)
+            out_bytes += len(frame)
+        if out:
+            link.send_frames(out)  # type: ignore[union-attr]
+
     def on_tick(self, t_s: float, dt_s: float, tick: int) -> None:
         """World hook: send every stream message that is due, paced params and queued texts."""
         self.t_s = t_s
         snap: streams.Snapshot | None = None
-        builders = streams.BUILDERS
         vehicles = self.vehicles
         for kind, sched in self.schedules.items():
             if kind is LinkKind.GCS and not self.gcs_link:
@@ -399,10 +455,7 @@ class EndpointHub:
                 continue
             if snap is None:
                 snap = self.snapshot()
-            for i, k in zip(vi.tolist(), si.tolist(), strict=True):
-                m = builders[k](snap, i)
-                if m is not None:
-                    vehicles[i].links[kind].send(m)
+            self._send_due(snap, kind, vi, si)
         if self.param_senders:
             for i, kind in list(self.param_senders):
                 if not param_protocol.send_params_step(vehicles[i], kind):

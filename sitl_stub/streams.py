@@ -19,10 +19,12 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
+
+from sitl_stub.wire import Codec
 
 if TYPE_CHECKING:
     from sitl_stub.commander import Commander
@@ -31,13 +33,20 @@ if TYPE_CHECKING:
 
 __all__ = [
     "AUTOPILOT_CAPABILITIES",
+    "BUILDERS",
+    "CODECS",
     "FLIGHT_SW_VERSION",
+    "MESSAGE_CLASSES",
     "STREAMS",
     "Snapshot",
     "StreamDef",
     "StreamSchedule",
     "build_message",
+    "stream_message",
 ]
+
+Args = tuple[Any, ...]
+"""A message's constructor arguments, in pymavlink's order (``MESSAGE_CLASSES[k](*args)``)."""
 
 AUTOPILOT_CAPABILITIES = 59647  # measured on PX4 v1.16 SITL (docs/px4.md)
 FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # v1.16.0, FIRMWARE_VERSION_TYPE_OFFICIAL
@@ -202,20 +211,33 @@ class Snapshot:
         return np.asarray(self.fleet.vel_ned_m_s)
 
     @cached_property
+    def local_pos_arr(self) -> np.ndarray:
+        return self.frames.world_to_local(self.pos_w)
+
+    @cached_property
     def local_pos(self) -> list[list[float]]:
-        return self.frames.world_to_local(self.pos_w).tolist()
+        return self.local_pos_arr.tolist()
+
+    @cached_property
+    def local_vel_arr(self) -> np.ndarray:
+        return self.frames.vec_world_to_local(self.vel_w)
 
     @cached_property
     def local_vel(self) -> list[list[float]]:
-        return self.frames.vec_world_to_local(self.vel_w).tolist()
+        return self.local_vel_arr.tolist()
 
     @cached_property
     def vel(self) -> list[list[float]]:
         return self.vel_w.tolist()
 
     @cached_property
+    def geodetic_arr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lat_deg, lon_deg, alt_amsl_m), each (N,)."""
+        return self.frames.world_to_geodetic(self.pos_w)
+
+    @cached_property
     def geodetic(self) -> list[tuple[float, float, float]]:
-        lat, lon, alt = self.frames.world_to_geodetic(self.pos_w)
+        lat, lon, alt = self.geodetic_arr
         return list(zip(lat.tolist(), lon.tolist(), alt.tolist(), strict=True))
 
     @cached_property
@@ -227,30 +249,58 @@ class Snapshot:
         return self.euler_arr.tolist()
 
     @cached_property
+    def omega_arr(self) -> np.ndarray:
+        return np.asarray(self.fleet.omega_body_rad_s)
+
+    @cached_property
     def omega(self) -> list[list[float]]:
-        return np.asarray(self.fleet.omega_body_rad_s).tolist()
+        return self.omega_arr.tolist()
+
+    @cached_property
+    def quat_arr(self) -> np.ndarray:
+        return _quat_from_euler(self.euler_arr)
 
     @cached_property
     def quat(self) -> list[list[float]]:
-        return _quat_from_euler(self.euler_arr).tolist()
+        return self.quat_arr.tolist()
 
     @cached_property
     def rot(self) -> np.ndarray:
         return _rot_from_euler(self.euler_arr)
 
     @cached_property
-    def specific_force_body(self) -> list[list[float]]:
+    def specific_force_arr(self) -> np.ndarray:
         acc = np.asarray(self.fleet.acc_ned_m_s2) - np.array([0.0, 0.0, GRAVITY_M_S2])
-        return np.einsum("nji,nj->ni", self.rot, acc).tolist()
+        return np.einsum("nji,nj->ni", self.rot, acc)
+
+    @cached_property
+    def specific_force_body(self) -> list[list[float]]:
+        return self.specific_force_arr.tolist()
+
+    @cached_property
+    def mag_body_arr(self) -> np.ndarray:
+        m = np.broadcast_to(np.array(MAG_NED_GAUSS), self.pos_w.shape)
+        return np.einsum("nji,nj->ni", self.rot, m)
 
     @cached_property
     def mag_body(self) -> list[list[float]]:
-        m = np.broadcast_to(np.array(MAG_NED_GAUSS), self.pos_w.shape)
-        return np.einsum("nji,nj->ni", self.rot, m).tolist()
+        return self.mag_body_arr.tolist()
+
+    @cached_property
+    def vel_body_arr(self) -> np.ndarray:
+        return np.einsum("nji,nj->ni", self.rot, self.vel_w)
 
     @cached_property
     def vel_body(self) -> list[list[float]]:
-        return np.einsum("nji,nj->ni", self.rot, self.vel_w).tolist()
+        return self.vel_body_arr.tolist()
+
+    @cached_property
+    def home_z_arr(self) -> np.ndarray:
+        return np.array([c.home_ned_m[2] for c in self.cmd], dtype=float)
+
+    @cached_property
+    def ready(self) -> list[bool]:
+        return [c.ready for c in self.cmd]
 
     @cached_property
     def thrust(self) -> list[float]:
@@ -269,19 +319,19 @@ class Snapshot:
         return np.asarray(self.fleet.on_ground).tolist()
 
 
-def _heartbeat(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _heartbeat(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
-    return mavlink2.MAVLink_heartbeat_message(2, 12, c.base_mode, c.custom_mode, c.system_status, 3)
+    return (2, 12, c.base_mode, c.custom_mode, c.system_status, 3)
 
 
-def _attitude(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _attitude(s: Snapshot, i: int) -> Args:
     e, w = s.euler[i], s.omega[i]
-    return mavlink2.MAVLink_attitude_message(s.time_boot_ms, e[0], e[1], e[2], w[0], w[1], w[2])
+    return (s.time_boot_ms, e[0], e[1], e[2], w[0], w[1], w[2])
 
 
-def _attitude_quaternion(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _attitude_quaternion(s: Snapshot, i: int) -> Args:
     q, w = s.quat[i], s.omega[i]
-    return mavlink2.MAVLink_attitude_quaternion_message(
+    return (
         s.time_boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0])
 
 
@@ -289,14 +339,14 @@ def _heading_cdeg(yaw: float) -> int:
     return round(math.degrees(yaw) % 360.0 * 100.0) % 36000
 
 
-def _global_position_int(s: Snapshot, i: int) -> mavlink2.MAVLink_message | None:
+def _global_position_int(s: Snapshot, i: int) -> Args | None:
     c = s.cmd[i]
     if not c.ready:
         return None
     lat, lon, alt = s.geodetic[i]
     v = s.vel[i]
     rel = (c.home_ned_m[2] - s.pos_w[i, 2]) * 1000.0
-    return mavlink2.MAVLink_global_position_int_message(
+    return (
         s.time_boot_ms, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), round(rel),
         _i16(v[0] * 100.0), _i16(v[1] * 100.0), _i16(v[2] * 100.0), _heading_cdeg(s.euler[i][2]))
 
@@ -305,48 +355,48 @@ def _i16(x: float) -> int:
     return max(-32768, min(32767, round(x)))
 
 
-def _local_position_ned(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _local_position_ned(s: Snapshot, i: int) -> Args:
     p, v = s.local_pos[i], s.local_vel[i]
-    return mavlink2.MAVLink_local_position_ned_message(s.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
+    return (s.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
 
 
-def _highres_imu(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _highres_imu(s: Snapshot, i: int) -> Args:
     f, w, m = s.specific_force_body[i], s.omega[i], s.mag_body[i]
     alt = s.geodetic[i][2]
-    return mavlink2.MAVLink_highres_imu_message(
+    return (
         s.time_usec, f[0], f[1], f[2], w[0], w[1], w[2], m[0], m[1], m[2], pressure_hpa(alt), 0.0, alt, 25.0,
         0x1FFF, 0)
 
 
-def _odometry(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _odometry(s: Snapshot, i: int) -> Args:
     p, q, vb, w = s.local_pos[i], s.quat[i], s.vel_body[i], s.omega[i]
     nan21 = [math.nan] * 21
-    return mavlink2.MAVLink_odometry_message(
+    return (
         s.time_usec, 1, 12, p[0], p[1], p[2], q, vb[0], vb[1], vb[2], w[0], w[1], w[2], nan21, nan21, 0, 0, 0)
 
 
-def _altitude(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _altitude(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     alt = s.geodetic[i][2]
     local = -s.local_pos[i][2]
     rel = float(c.home_ned_m[2] - s.pos_w[i, 2])
     clearance = float(-s.pos_w[i, 2])
-    return mavlink2.MAVLink_altitude_message(s.time_usec, alt, alt, local, rel, math.nan, clearance)
+    return (s.time_usec, alt, alt, local, rel, math.nan, clearance)
 
 
-def _attitude_target(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _attitude_target(s: Snapshot, i: int) -> Args:
     q = s.quat[i]
     thrust = max(0.0, min(1.0, s.thrust[i] / s.thrust_max_N)) if s.thrust_max_N > 0 else 0.0
-    return mavlink2.MAVLink_attitude_target_message(s.time_boot_ms, 0, q, 0.0, 0.0, 0.0, thrust)
+    return (s.time_boot_ms, 0, q, 0.0, 0.0, 0.0, thrust)
 
 
-def _distance_sensor(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _distance_sensor(s: Snapshot, i: int) -> Args:
     h_cm = max(0, min(65535, round(-s.pos_w[i, 2] * 100.0 + 10.0)))
-    return mavlink2.MAVLink_distance_sensor_message(
+    return (
         s.time_boot_ms, 10, 4000, h_cm, 0, 0, 25, 0, 0.0, 0.0, [0.0, 0.0, 0.0, 0.0], 100)
 
 
-def _position_target_local_ned(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _position_target_local_ned(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     sp = c.active_setpoint
     if sp is None:
@@ -356,49 +406,49 @@ def _position_target_local_ned(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
         v = s.frames.world_to_local_vec(i, sp.vel_ned_m_s)
         a = s.frames.world_to_local_vec(i, sp.acc_ned_m_s2)
         yaw, yr, mask = sp.yaw_rad, sp.yaw_rate_rad_s, sp.type_mask
-    return mavlink2.MAVLink_position_target_local_ned_message(
+    return (
         s.time_boot_ms, 1, mask, p[0], p[1], p[2], v[0], v[1], v[2], a[0], a[1], a[2], yaw, yr)
 
 
-def _servo_output_raw(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _servo_output_raw(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     if c.armed:
         r = s.rotor[i]
         pwm = [1000 + round(1000.0 * max(0.0, min(1.0, w / s.rotor_max))) for w in r]
     else:
         pwm = [900, 900, 900, 900]
-    return mavlink2.MAVLink_servo_output_raw_message(
+    return (
         s.time_usec & 0xFFFFFFFF, 0, pwm[0], pwm[1], pwm[2], pwm[3], 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
-def _timesync(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
-    return mavlink2.MAVLink_timesync_message(0, s.time_usec * 1000)
+def _timesync(s: Snapshot, i: int) -> Args:
+    return (0, s.time_usec * 1000)
 
 
-def _vfr_hud(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _vfr_hud(s: Snapshot, i: int) -> Args:
     v = s.vel[i]
     gs = math.hypot(v[0], v[1])
     hdg = round(math.degrees(s.euler[i][2]) % 360.0) % 360
     thr = round(100.0 * max(0.0, min(1.0, s.thrust[i] / s.thrust_max_N))) if s.thrust_max_N > 0 else 0
-    return mavlink2.MAVLink_vfr_hud_message(gs, gs, hdg, thr, s.geodetic[i][2], -v[2])
+    return (gs, gs, hdg, thr, s.geodetic[i][2], -v[2])
 
 
-def _gps_raw_int(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _gps_raw_int(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     lat, lon, alt = s.geodetic[i]
     v = s.vel[i]
     vel = math.hypot(v[0], v[1])
     cog = round(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100.0) % 36000 if vel > 0.2 else UINT16_MAX
     if c.ready:
-        return mavlink2.MAVLink_gps_raw_int_message(
+        return (
             s.time_usec, 3, round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0), 70, 110,
             round(vel * 100.0), cog, 12, round(alt * 1000.0), 500, 800, 200, 0, 0)
-    return mavlink2.MAVLink_gps_raw_int_message(
+    return (
         s.time_usec, 1, 0, 0, 0, UINT16_MAX, UINT16_MAX, 0, UINT16_MAX, 0, 0, 0, 0, 0, 0, 0)
 
 
-def _extended_sys_state(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
-    return mavlink2.MAVLink_extended_sys_state_message(0, int(s.cmd[i].landed_state))
+def _extended_sys_state(s: Snapshot, i: int) -> Args:
+    return (0, int(s.cmd[i].landed_state))
 
 
 def sys_status_bits(c: Commander) -> tuple[int, int, int]:
@@ -418,58 +468,58 @@ def sys_status_bits(c: Commander) -> tuple[int, int, int]:
     return present, enabled, health
 
 
-def _sys_status(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _sys_status(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     present, enabled, health = sys_status_bits(c)
-    return mavlink2.MAVLink_sys_status_message(
+    return (
         present, enabled, health, 200, round(c.battery_voltage_V() * 1000.0), round(c.current_A * 100.0),
         round(c.battery_remaining_frac * 100.0), 0, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
-def _estimator_status(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _estimator_status(s: Snapshot, i: int) -> Args:
     flags = 0x1 | 0x2 | 0x4 | 0x8 | 0x20 | 0x80 | (0x10 | 0x100 if s.cmd[i].ready else 0x400)
-    return mavlink2.MAVLink_estimator_status_message(s.time_usec, flags, 0.05, 0.05, 0.05, 0.05, 0.0, 0.0, 0.3, 0.5)
+    return (s.time_usec, flags, 0.05, 0.05, 0.05, 0.05, 0.0, 0.0, 0.3, 0.5)
 
 
-def _mission_current(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
-    return mavlink2.MAVLink_mission_current_message(0, 0, 1, 0)
+def _mission_current(s: Snapshot, i: int) -> Args:
+    return (0, 0, 1, 0)
 
 
-def _odid_location(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _odid_location(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     lat, lon, alt = s.geodetic[i]
     v = s.vel[i]
     status = 2 if not c.landed else 1  # AIRBORNE / GROUND
     direction = round(math.degrees(math.atan2(v[1], v[0])) % 360.0 * 100.0) if math.hypot(v[0], v[1]) > 0.2 else 36100
     height = float(c.home_ned_m[2] - s.pos_w[i, 2])
-    return mavlink2.MAVLink_open_drone_id_location_message(
+    return (
         0, 0, bytes(20), status, direction, round(min(25425, math.hypot(v[0], v[1]) * 100)),
         round(max(-6200, min(6200, -v[2] * 100))), round(lat * 1e7) if c.ready else 0,
         round(lon * 1e7) if c.ready else 0, alt, alt, 0, height, 10, 4, 3, 3, (s.t_s % 3600.0), 1)
 
 
-def _odid_system(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _odid_system(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     lat, lon, _ = s.frames.spawn_geodetic[i].tolist()
-    return mavlink2.MAVLink_open_drone_id_system_message(
+    return (
         0, 0, bytes(20), 0, 0, round(lat * 1e7) if c.ready else 0, round(lon * 1e7) if c.ready else 0,
         1, 0, -1000.0, -1000.0, 0, 0, -1000.0, (s.unix_usec // 1_000_000 - 1546300800) & 0xFFFFFFFF)
 
 
-def _ping(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
-    return mavlink2.MAVLink_ping_message(s.time_usec, int(s.t_s) & 0xFFFFFFFF, 0, 0)
+def _ping(s: Snapshot, i: int) -> Args:
+    return (s.time_usec, int(s.t_s) & 0xFFFFFFFF, 0, 0)
 
 
-def _scaled_pressure(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
-    return mavlink2.MAVLink_scaled_pressure_message(
+def _scaled_pressure(s: Snapshot, i: int) -> Args:
+    return (
         s.time_boot_ms, pressure_hpa(s.geodetic[i][2]), 0.0, 2500, 0)
 
 
-def _system_time(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
-    return mavlink2.MAVLink_system_time_message(s.unix_usec, s.time_boot_ms)
+def _system_time(s: Snapshot, i: int) -> Args:
+    return (s.unix_usec, s.time_boot_ms)
 
 
-def _battery_status(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
+def _battery_status(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     cells = max(1, min(10, c.params.get_int("BAT1_N_CELLS")))
     v_cell_mV = round(c.battery_voltage_V() / cells * 1000.0)
@@ -477,32 +527,32 @@ def _battery_status(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
     cap = c.params["BAT1_CAPACITY"]
     frac = c.battery_remaining_frac
     t_rem = round(frac * cap / 1000.0 / max(c.current_A, 0.1) * 3600.0) if c.armed else 0
-    return mavlink2.MAVLink_battery_status_message(
+    return (
         0, 1, 3, 2500, voltages, round(c.current_A * 100.0), round(c.drained_mAh), -1, round(frac * 100.0), t_rem,
         1, [0, 0, 0, 0], 0, 0)
 
 
-def home_position(s: Snapshot, i: int) -> mavlink2.MAVLink_message | None:
+def home_position(s: Snapshot, i: int) -> Args | None:
     c = s.cmd[i]
     if not c.ready:
         return None
     hw = c.home_ned_m
     lat, lon, alt = s.frames.world_to_geodetic(hw[None, :])
     hl = s.frames.world_to_local_point(i, (float(hw[0]), float(hw[1]), float(hw[2])))
-    return mavlink2.MAVLink_home_position_message(
+    return (
         round(float(lat[0]) * 1e7), round(float(lon[0]) * 1e7), round(float(alt[0]) * 1000.0), hl[0], hl[1], hl[2],
         [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, s.time_usec)
 
 
-def _vibration(s: Snapshot, i: int) -> mavlink2.MAVLink_message:
-    return mavlink2.MAVLink_vibration_message(s.time_usec, 0.01, 0.01, 0.01, 0, 0, 0)
+def _vibration(s: Snapshot, i: int) -> Args:
+    return (s.time_usec, 0.01, 0.01, 0.01, 0, 0, 0)
 
 
-def gps_global_origin(s: Snapshot, i: int) -> mavlink2.MAVLink_message | None:
+def gps_global_origin(s: Snapshot, i: int) -> Args | None:
     if not s.cmd[i].ready:
         return None
     lat, lon, alt = s.frames.spawn_geodetic[i].tolist()
-    return mavlink2.MAVLink_gps_global_origin_message(round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
+    return (round(lat * 1e7), round(lon * 1e7), round(alt * 1000.0),
                                                       s.time_usec)
 
 
@@ -513,7 +563,8 @@ def autopilot_version(sysid: int) -> mavlink2.MAVLink_message:
         b"\x00" * 8, b"\x00" * 8, b"\x00" * 8, 0x26AC, 0x0011, uid, [0] * 18)
 
 
-Builder = Callable[[Snapshot, int], "mavlink2.MAVLink_message | None"]
+Builder = Callable[[Snapshot, int], "Args | None"]
+"""A stream's builder: the message's constructor arguments for vehicle ``i`` now, or None (not available)."""
 BUILDERS: tuple[Builder, ...] = (
     _heartbeat, _attitude, _attitude_quaternion, _global_position_int, _highres_imu, _local_position_ned,
     _odometry, _altitude, _attitude_target, _distance_sensor, _position_target_local_ned, _servo_output_raw,
@@ -522,6 +573,15 @@ BUILDERS: tuple[Builder, ...] = (
     _vibration, gps_global_origin,
 )
 assert len(BUILDERS) == len(STREAMS)
+MESSAGE_CLASSES: tuple[type[mavlink2.MAVLink_message], ...] = tuple(mavlink2.mavlink_map[s.msg_id] for s in STREAMS)
+CODECS: tuple[Codec | None, ...] = tuple(Codec.of(c) for c in MESSAGE_CLASSES)
+"""Each stream's payload packer (``sitl_stub.wire.Codec``); None: sent as a pymavlink message."""
+
+
+def stream_message(k: int, s: Snapshot, i: int) -> mavlink2.MAVLink_message | None:
+    """Stream ``k``'s message for vehicle ``i`` now as a pymavlink object, or None if unavailable."""
+    args = BUILDERS[k](s, i)
+    return None if args is None else MESSAGE_CLASSES[k](*args)
 
 
 def build_message(msg_id: int, s: Snapshot, i: int, sysid: int) -> mavlink2.MAVLink_message | None:
@@ -531,7 +591,7 @@ def build_message(msg_id: int, s: Snapshot, i: int, sysid: int) -> mavlink2.MAVL
     k = STREAM_INDEX.get(msg_id)
     if k is None:
         return None
-    return BUILDERS[k](s, i)
+    return stream_message(k, s, i)
 
 
 def wall_unix_s() -> float:

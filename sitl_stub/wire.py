@@ -18,6 +18,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 __all__ = [
     "ALWAYS_ACCEPTED_UNSIGNED",
     "COMPID",
+    "Codec",
     "allow_unsigned",
     "encode_v2",
     "mcrf4xx",
@@ -74,6 +75,61 @@ SPT_PAYLOAD = struct.Struct("<I11fHBBB")
 # setpoints and commands of all 91 (~400 000 datagrams/s at 50 Hz): one PX4 process per vehicle
 # reads and ignores them; the stub, one process for all, drops them on the raw bytes.
 TARGET_AT = {SPT_ID: 10 + 50, mavlink2.MAVLINK_MSG_ID_COMMAND_LONG: 10 + 30}
+
+
+class Codec:
+    """The payload packer of one pymavlink message class, from the constructor's arguments.
+
+    ``pack(args)`` is the payload ``cls(*args).pack(mav)`` would frame, byte for byte: the same
+    ``struct`` (the class's ``unpacker``), the same fields in the same wire order (generated from
+    the class's own tables: ``fieldnames``, ``ordered_fieldnames``, ``array_lengths``), without
+    the message object. ``frame(args, seq, sysid, compid)`` is the whole unsigned MAVLink 2 frame
+    (trailing-zero truncation, header, CRC with the class's CRC extra); ``frame_payload`` frames a
+    payload packed elsewhere (``sitl_stub.stream_batch``). Classes with a ``char[]``
+    field (pymavlink keeps a raw copy of those) are not supported: ``Codec.of`` gives None.
+    """
+
+    __slots__ = ("_crc_extra_byte", "_id_tail", "cls", "crc_extra", "frame", "msg_id", "pack")
+
+    def __init__(self, cls: type[mavlink2.MAVLink_message]) -> None:
+        names = list(cls.fieldnames)
+        parts: list[str] = []
+        for j, name in enumerate(cls.ordered_fieldnames):
+            a = names.index(name)
+            if cls.fieldtypes[a] == "char":
+                raise ValueError(f"{cls.msgname}: char[] field {name!r}")
+            length = cls.array_lengths[j]
+            if length:
+                parts.extend(f"a[{a}][{e}]" for e in range(length))
+            else:
+                parts.append(f"a[{a}]")
+        scope: dict[str, object] = {"_pack": cls.unpacker.pack}
+        exec(f"def pack(a):\n    return _pack({', '.join(parts)})\n", scope)  # generated from the class tables
+        self.cls = cls
+        self.pack: Callable[[tuple[object, ...]], bytes] = scope["pack"]  # type: ignore[assignment]
+        self.msg_id = int(cls.id)
+        self.crc_extra = int(cls.crc_extra)
+        self._crc_extra_byte = bytes((self.crc_extra,))
+        self._id_tail = struct.pack("<HB", self.msg_id & 0xFFFF, self.msg_id >> 16)
+        self.frame = self._frame
+
+    @classmethod
+    def of(cls, msg_cls: type[mavlink2.MAVLink_message]) -> Codec | None:
+        try:
+            return cls(msg_cls)
+        except ValueError:
+            return None
+
+    def _frame(self, args: tuple[object, ...], seq: int, sysid: int, compid: int) -> bytes:
+        return self.frame_payload(self.pack(args), seq, sysid, compid)
+
+    def frame_payload(self, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
+        """The unsigned MAVLink 2 frame of a full-length payload of this message."""
+        p = payload.rstrip(b"\x00") or payload[:1]
+        body = bytes((len(p), 0, 0, seq, sysid, compid)) + self._id_tail + p
+        assert mcrf4xx is not None
+        crc = mcrf4xx(body + self._crc_extra_byte, 0xFFFF)
+        return b"\xfd" + body + _CRC.pack(crc)
 
 
 def signing_timestamp_now() -> int:
