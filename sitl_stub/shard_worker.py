@@ -10,9 +10,11 @@ array: world-NED position, velocity, Euler angles, on-ground, armed, PX4 nav sta
 steps its event loop serves the UDP sockets, as the single-process stub does between world batches.
 
 Protocol on the pipe (pickled tuples): worker -> main ``("ready", None)`` or ``("error", text)`` once
-the sockets are bound, ``("state", tick, array)`` per step, ``("stopped", link_stats)`` after
-``("stop",)``. An end of file on the pipe (the main process died) ends the worker; so does the death
-of its parent (PR_SET_PDEATHSIG), so no worker outlives the stub holding its ports.
+the sockets are bound, ``("state", tick, array, cpu_s)`` per step (cpu_s: the CPU seconds the step
+took), ``("stopped", link_stats)`` after ``("stop",)``. Steps queue on the pipe (the main process
+sends the next before this one is answered); one is run per event-loop iteration. An end of file
+on the pipe (the main process died) ends the worker; so does the death of its parent
+(PR_SET_PDEATHSIG), so no worker outlives the stub holding its ports.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import logging
 import os
 import signal
 import sys
+import time
 from multiprocessing.connection import Connection
 from typing import TYPE_CHECKING
 
@@ -78,7 +81,9 @@ class _Worker:
     def _on_pipe(self) -> None:
         assert self.done is not None
         try:
-            while self.conn.poll():
+            # one message per readiness: the event loop serves the sockets between two steps (the
+            # pipe stays readable, so the next step comes on the next loop iteration)
+            if self.conn.poll():
                 msg = self.conn.recv()
                 if msg[0] == "step":
                     self._step(int(msg[1]))
@@ -99,11 +104,12 @@ class _Worker:
 
     def _step(self, m: int) -> None:
         world = self.stub.world
+        t0 = time.process_time()
         out = np.empty((m, self.n, STATE_FIELDS))
         for j in range(m):
             world.step_once()
             sample_state(self.stub, out[j])
-        self.conn.send(("state", world.tick, out))
+        self.conn.send(("state", world.tick, out, time.process_time() - t0))
 
     async def serve(self) -> int:
         loop = asyncio.get_running_loop()

@@ -7,13 +7,18 @@ sensing). Each worker (``sitl_stub.shard_worker``) owns a contiguous range of ve
 ports, physics, commanders and telemetry streams; to the ground station nothing differs from the
 single-process stub (same ports, sysids, stream phases and rates, the same ready line).
 
-Lock-step: the main process sends every worker ``("step", m)`` and waits for every answer before the
-next batch, so sim time is the same in every shard (each counts the same ticks of the same ``dt``)
-and no shard runs ahead. ``m`` is the number of ticks due by the wall clock, at most ``max_batch``
-and at most what fits in ``max_batch_wall_s`` at the last measured cost per tick, so that workers
-serve their sockets as often as the single-process stub does. The answers carry each vehicle's
-state after every tick of the batch (numpy arrays through the pipe); the main process then runs its
-hooks tick by tick, in the single-process order.
+Lock-step, pipelined: the main process sends every worker ``("step", m)`` as the wall clock makes
+ticks due, without waiting for the answers to the steps before, but never more than ``max_lead``
+ticks beyond the last tick every shard has answered. Sim time is the same in every shard (each
+counts the same ticks of the same ``dt``), ``--speed`` holds, and no shard runs more than
+``max_lead`` ticks (100 ms of sim time by default) ahead of the slowest; a worker always has its
+next step queued, so neither it nor the main process waits on the other's turn (a barrier per
+batch made two workers slower than one on two cores). ``m`` is at most ``max_batch`` and at most
+what fits in ``max_batch_wall_s`` at the worker's measured CPU per tick, and a worker runs one
+step per event-loop iteration, so that it serves its sockets as often as the single-process stub
+does. The answers carry each vehicle's state after every tick of the step (numpy arrays through
+the pipe); the main process runs its hooks tick by tick, in the single-process order, as soon as
+every shard has answered the tick.
 
 Failure is never silent and never a hang: a worker that exits (killed, crashed) is seen at once
 through its process sentinel, a step that is not answered within ``step_timeout_s`` fails, and
@@ -25,6 +30,7 @@ killed if it does not.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import dataclasses
 import logging
@@ -85,7 +91,13 @@ class _Shard:
     conn: Connection
     pending: asyncio.Future[Any] | None = None
     startup: list[Any] = field(default_factory=list)
+    answers: collections.deque[tuple[int, np.ndarray]] = field(default_factory=collections.deque)
+    """(tick after the batch, (m, count, STATE_FIELDS) states) of answered, not yet consumed steps."""
+    issued: collections.deque[tuple[int, float]] = field(default_factory=collections.deque)
+    """(tick after the batch, wall time sent) of steps sent and not yet answered."""
     stats: dict[str, int] = field(default_factory=dict)
+    per_tick_s: float = 0.0  # the worker's CPU per tick (EMA of its answers)
+    answered_tick: int = 0
 
     def describe(self) -> str:
         last = self.first + self.count - 1
@@ -108,7 +120,7 @@ class ShardedStub:
 
     def __init__(self, cfg: StubConfig, workers: int, *, log_level: str = "WARNING",
                  start_timeout_s: float = 60.0, step_timeout_s: float = 10.0, stop_timeout_s: float = 5.0,
-                 max_batch: int = 50, max_batch_wall_s: float = 0.01) -> None:
+                 max_batch: int = 25, max_batch_wall_s: float = 0.01, max_lead: int = 25) -> None:
         if cfg.vehicles < 1:
             raise ValueError("at least one vehicle")
         if not 1 <= workers <= MAX_WORKERS:
@@ -123,6 +135,7 @@ class ShardedStub:
         self.stop_timeout_s = stop_timeout_s
         self.max_batch = max_batch
         self.max_batch_wall_s = max_batch_wall_s
+        self.max_lead = max(1, max_lead)
         self.airframe = load_airframe(cfg.airframe)
         n = cfg.vehicles
         spawn = cfg.spawn_enu_m if cfg.spawn_enu_m is not None else default_spawn_enu_m(n)
@@ -146,8 +159,10 @@ class ShardedStub:
         self._failure: WorkerError | None = None
         self._started = False
         self._stopping = False
-        self._per_tick_wall_s = 0.0
+        self.issued_tick = 0
         self._state = np.zeros((n, STATE_FIELDS))
+        self._block: dict[int, np.ndarray] = {}
+        self._progress = asyncio.Event()
 
     # ------------------------------------------------------------------------------------ config
     def shard_config(self, first: int, count: int) -> StubConfig:
@@ -204,7 +219,9 @@ class ShardedStub:
                 kind = msg[0] if isinstance(msg, tuple) and msg else None
                 if kind == "error" and self._started:
                     self._fail(f"{shard.describe()}: {msg[1] if len(msg) > 1 else 'failed'}")
-                elif kind == "state" or (kind == "stopped" and shard.pending is not None):
+                elif kind == "state" and self._started:
+                    self._on_state(shard, msg)
+                elif kind == "stopped" and shard.pending is not None:
                     if shard.pending is not None and not shard.pending.done():
                         shard.pending.set_result(msg)
                     else:
@@ -226,6 +243,7 @@ class ShardedStub:
             return
         log.error("%s", text)
         self._failure = WorkerError(text)
+        self._progress.set()  # the clock wakes and raises it
         for s in self.shards:
             if s.pending is not None and not s.pending.done():
                 s.pending.set_exception(self._failure)
@@ -262,31 +280,60 @@ class ShardedStub:
             raise OSError(errors[0])  # e.g. a port in use: the single-process stub's message, exit 1
         self._started = True
 
-    async def _step(self, m: int) -> None:
-        loop = asyncio.get_running_loop()
+    def _send_step(self, m: int) -> None:
+        """Ask every worker for the next m ticks (answers are consumed as they come)."""
+        now = time.monotonic()
+        self.issued_tick += m
         for s in self.shards:
-            s.pending = loop.create_future()
+            s.issued.append((self.issued_tick, now))
             try:
                 s.conn.send(("step", m))
             except OSError as err:
                 self._fail(f"{s.describe()}: cannot send it a step: {err}")
-        answers = await self._answers(f"step to tick {self.tick + m}", self.step_timeout_s)
-        states = []
-        for s, answer in zip(self.shards, answers, strict=True):
-            if answer[0] != "state":
-                self._fail(f"{s.describe()}: {answer[1]}")
-                self._raise_if_failed()
-            _kind, tick, arr = answer
-            if tick != self.tick + m or not isinstance(arr, np.ndarray) or arr.shape != (m, s.count, STATE_FIELDS):
-                self._fail(f"{s.describe()} answered step to tick {self.tick + m} with tick {tick}")
-                self._raise_if_failed()
-            states.append(arr)
-        for j in range(m):
-            for s, arr in zip(self.shards, states, strict=True):
-                self._state[s.first:s.first + s.count] = arr[j]
-            self.tick += 1
-            self.t_s += self.dt_s  # the same accumulation as every worker's World: identical t_s
-            self._hooks(self.t_s, self.tick, self._state)
+
+    def _on_state(self, shard: _Shard, msg: tuple[Any, ...]) -> None:
+        if len(msg) != 4 or not shard.issued:
+            self._fail(f"{shard.describe()} sent a state unasked")
+            return
+        _kind, tick, arr, busy_s = msg
+        want, _t_sent = shard.issued.popleft()
+        m = want - shard.answered_tick
+        if tick != want or not isinstance(arr, np.ndarray) or arr.shape != (m, shard.count, STATE_FIELDS):
+            self._fail(f"{shard.describe()} answered step to tick {want} with tick {tick}")
+            return
+        shard.answers.append((tick, arr))
+        shard.answered_tick = tick
+        if isinstance(busy_s, float) and m > 0:
+            per_tick = busy_s / m
+            shard.per_tick_s = per_tick if shard.per_tick_s == 0 else 0.8 * shard.per_tick_s + 0.2 * per_tick
+        self._consume()
+        self._progress.set()
+
+    def _consume(self) -> None:
+        """Run the main process's part of every tick that all shards have answered, in tick order."""
+        while all(s.answers for s in self.shards):
+            end = min(s.answers[0][0] for s in self.shards)
+            m = end - self.tick
+            for s in self.shards:
+                tick, arr = s.answers[0]
+                j0 = arr.shape[0] - (tick - self.tick)  # this answer's row of self.tick + 1
+                self._block[s.index] = arr[j0:j0 + m]
+                if tick == end:
+                    s.answers.popleft()
+            for j in range(m):
+                for s in self.shards:
+                    self._state[s.first:s.first + s.count] = self._block[s.index][j]
+                self.tick += 1
+                self.t_s += self.dt_s  # the same accumulation as every worker's World: identical t_s
+                self._hooks(self.t_s, self.tick, self._state)
+
+    def _check_late(self) -> None:
+        """Fail if a step has gone unanswered for step_timeout_s."""
+        now = time.monotonic()
+        late = [s for s in self.shards if s.issued and now - s.issued[0][1] > self.step_timeout_s]
+        if late:
+            self._fail(f"{', '.join(s.describe() for s in late)}: no answer to step to tick "
+                       f"{late[0].issued[0][0]} within {self.step_timeout_s:g} s")
 
     def _stop_workers(self) -> None:
         """Tell every worker to stop; wait (bounded), then kill what is left."""
@@ -302,10 +349,13 @@ class ShardedStub:
         deadline = time.monotonic() + self.stop_timeout_s
         for s in self.shards:
             with contextlib.suppress(OSError, EOFError, ValueError):
-                if s.conn.poll(max(0.0, deadline - time.monotonic())):
+                # answers to steps still in flight come first: read up to "stopped" (bounded)
+                while s.conn.poll(max(0.0, deadline - time.monotonic())):
                     msg = s.conn.recv()
-                    if isinstance(msg, tuple) and msg and msg[0] == "stopped" and isinstance(msg[1], dict):
-                        s.stats = msg[1]
+                    if isinstance(msg, tuple) and msg and msg[0] == "stopped":
+                        if len(msg) > 1 and isinstance(msg[1], dict):
+                            s.stats = msg[1]
+                        break
             s.proc.join(max(0.0, deadline - time.monotonic()))
             if s.proc.is_alive():
                 log.warning("%s did not stop within %.0f s: killed", s.describe(), self.stop_timeout_s)
@@ -340,33 +390,38 @@ class ShardedStub:
 
     # ------------------------------------------------------------------------------------ clock
     async def _clock(self) -> None:
+        """Pace the issued ticks to the wall clock; at most ``max_lead`` ticks issued beyond the last
+        tick every shard has answered (so no shard runs further ahead), batches of at most
+        ``max_batch`` ticks and ~``max_batch_wall_s`` of a worker's work."""
         loop = asyncio.get_running_loop()
         period = self.dt_s / self.cfg.speed
         self._wall_start = time.monotonic()
         t_ref = loop.time()
-        k = 0
         while True:
             self._raise_if_failed()
+            self._check_late()
+            self._raise_if_failed()
             now = loop.time()
+            k = self.issued_tick
             due = math.floor((now - t_ref) / period) + 1 - k  # tick k+1 is due at t_ref + k * period
-            if due <= 0:
-                await asyncio.sleep(t_ref + k * period - now)
+            room = self.max_lead - (k - self.tick)
+            if due > 0 and room > 0:
+                cap = self.max_batch
+                per_tick = max(s.per_tick_s for s in self.shards)
+                if per_tick > 0:
+                    cap = max(1, min(cap, int(self.max_batch_wall_s / per_tick)))
+                self._send_step(min(due, room, cap))
+                if t_ref + self.issued_tick * period < loop.time() - 0.25:
+                    # more than 0.25 s behind the wall clock: slip instead of bursting (as World.run)
+                    self.slips += 1
+                    t_ref = loop.time() - self.issued_tick * period
+                await asyncio.sleep(0)
                 continue
-            cap = self.max_batch
-            if self._per_tick_wall_s > 0:
-                cap = max(1, min(cap, int(self.max_batch_wall_s / self._per_tick_wall_s)))
-            m = min(due, cap)
-            w0 = time.perf_counter()
-            await self._step(m)
-            per_tick = (time.perf_counter() - w0) / m
-            self._per_tick_wall_s = per_tick if self._per_tick_wall_s == 0 else (
-                0.8 * self._per_tick_wall_s + 0.2 * per_tick)
-            k += m
-            if t_ref + k * period < loop.time() - 0.25:
-                # more than 0.25 s behind the wall clock: slip instead of bursting (as World.run)
-                self.slips += 1
-                t_ref = loop.time() - k * period
-            await asyncio.sleep(0)
+            # wait for the next tick's time, or (no room) for an answer; bounded either way
+            wait_s = t_ref + k * period - now if due <= 0 else self.step_timeout_s
+            self._progress.clear()
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._progress.wait(), timeout=min(max(wait_s, 0.0), 1.0))
 
     # ------------------------------------------------------------------------------------ run
     async def run(self, on_ready: Callable[[str], None] | None = None) -> None:
