@@ -218,16 +218,39 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
 
 
 def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) -> dict[str, float]:
-    """The stub's per-tick work without the wall clock, sockets or clients: N vehicles armed in
-    OFFBOARD hovering (setpoints kept fresh), every onboard stream sent to its (silent) port, the
-    world stepped ``window_s`` sim seconds as fast as it goes. CPU seconds per sim second, and with
-    ``profile`` a cProfile of the steps (``python -m pstats PATH``)."""
+    """The stub's per-tick work without the wall clock or clients: N vehicles armed in OFFBOARD
+    hovering (setpoints kept fresh), every onboard stream sent to its port, where a thread of this
+    process reads and discards it (a port nobody listens on costs the sender an ICMP error per
+    datagram, which a real client does not), the world stepped ``window_s`` sim seconds as fast as
+    it goes. CPU seconds per sim second of the stepping thread (``time.thread_time``: the sender's
+    side of the kernel's loopback delivery included, the reader thread not), and with ``profile`` a
+    cProfile of the steps (``python -m pstats PATH``)."""
     import asyncio
     import cProfile
     import math
+    import select
 
     from sitl_stub.app import Stub, StubConfig
     from sitl_stub.modes import Setpoint
+
+    sinks = []
+    for j in range(min(n, 10)):  # the onboard remotes: 14540 + offset + min(i, 9)
+        sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sk.bind(("127.0.0.1", 14540 + offset + j))
+        sk.setblocking(False)
+        sinks.append(sk)
+    stop = threading.Event()
+
+    def drain() -> None:
+        buf = bytearray(65536)
+        while not stop.is_set():
+            for sk in select.select(sinks, [], [], 0.05)[0]:
+                with contextlib.suppress(BlockingIOError):
+                    while True:
+                        sk.recv_into(buf)
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
 
     async def go() -> dict[str, float]:
         stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False))
@@ -246,7 +269,7 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) 
             ticks = round(window_s / stub.world.dt_s)
             sent0 = sum(lk.stats.tx_msgs + lk.stats.tx_errors for v in hub.vehicles for lk in v.links.values())
             prof = cProfile.Profile() if profile else None
-            cpu0 = time.process_time()
+            cpu0 = time.thread_time()
             if prof is not None:
                 prof.enable()
             for k in range(ticks):
@@ -257,7 +280,7 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) 
             if prof is not None and profile:
                 prof.disable()
                 prof.dump_stats(profile)
-            cpu = time.process_time() - cpu0
+            cpu = time.thread_time() - cpu0
             sent = sum(lk.stats.tx_msgs + lk.stats.tx_errors for v in hub.vehicles for lk in v.links.values()) - sent0
             sim = ticks * stub.world.dt_s
             return {"n": n, "sim_s": round(sim, 2), "cpu_s_per_sim_s": round(cpu / sim, 3),
@@ -266,7 +289,13 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) 
         finally:
             hub.close()
 
-    return asyncio.run(go())
+    try:
+        return asyncio.run(go())
+    finally:
+        stop.set()
+        reader.join(1.0)
+        for sk in sinks:
+            sk.close()
 
 
 def main() -> None:
