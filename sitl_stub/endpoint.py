@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_stub import offboard, param_protocol, stream_batch, streams
+from sitl_stub import offboard, param_protocol, stream_batch, streams, wire
 from sitl_stub.ftp import FtpServer, VirtualFs
 from sitl_stub.link import Faults, Link, LinkFaultSpec, LinkKind, LinkStats, PortPlan
 from sitl_stub.modes import (
@@ -371,6 +371,9 @@ class EndpointHub:
             VehicleEndpoint(self, i, commanders[i], params[i], faults.get(i), keys[i], seed * 7919 + index_base + i)
             for i in range(n)
         ]
+        self._links: dict[LinkKind, list[Link]] = {  # every vehicle's link of each kind it has
+            kind: [v.links[kind] for v in self.vehicles] for kind in LinkKind
+            if all(kind in v.links for v in self.vehicles)}
         self._snap: streams.Snapshot | None = None
         self._snap_t = -1.0
 
@@ -394,27 +397,37 @@ class EndpointHub:
         ``STREAMS`` order). The frequent streams' payloads are packed in one batch per stream; with
         ``coalesce`` a vehicle's frames of the tick on a ``fast`` link leave in one datagram (at most
         ``COALESCE_MAX_BYTES``), otherwise one datagram per frame as PX4 sends them."""
-        batches: dict[int, Iterator[bytes | None]] = {}
+        nstreams = len(streams.STREAMS)
+        batches: list[Iterator[bytes | None] | None] = [None] * nstreams
         if vi.size >= stream_batch.BATCH_MIN:
-            counts = np.bincount(si, minlength=len(streams.STREAMS)).tolist()
+            counts = np.bincount(si, minlength=nstreams).tolist()
             for k, build in stream_batch.BATCH_BUILDERS.items():
                 if counts[k] >= stream_batch.BATCH_MIN:
                     batches[k] = iter(build(snap, vi[si == k]))
         builders, codecs, classes = streams.BUILDERS, streams.CODECS, streams.MESSAGE_CLASSES
-        vehicles = self.vehicles
+        links = self._links[kind]
         limit = COALESCE_MAX_BYTES if self.coalesce else 0
+        crc16 = wire.mcrf4xx
+        assert crc16 is not None
         out: list[bytes] = []
         out_bytes = 0
         link: Link | None = None
         fast = False
+        seq = 0
+        ids = b""
         for i, k in zip(vi.tolist(), si.tolist(), strict=True):
-            lk = vehicles[i].links[kind]
+            lk = links[i]
             if lk is not link:
-                if out:
-                    link.send_frames(out)  # type: ignore[union-attr]
-                    out, out_bytes = [], 0
+                if link is not None and fast:
+                    link.mav.seq = seq
+                    if out:
+                        link.send_frames(out)
+                        out, out_bytes = [], 0
                 link, fast = lk, lk.fast
-            batch = batches.get(k)
+                mav = lk.mav
+                seq = mav.seq
+                ids = bytes((mav.srcSystem, mav.srcComponent))
+            batch = batches[k]
             codec = codecs[k]
             if batch is not None and codec is not None and fast:
                 payload = next(batch)
@@ -426,21 +439,24 @@ class EndpointHub:
                 args = builders[k](snap, i)
                 if args is None:
                     continue
-                if codec is None or not fast:
-                    if out:  # (never: a link is fast for all its frames or for none) keep seq order
-                        lk.send_frames(out)
-                        out, out_bytes = [], 0
+                if codec is None or not fast:  # (a link is fast for all its frames or for none)
                     lk.send(classes[k](*args))
                     continue
                 payload = codec.pack(args)
-            frame = lk.frame(codec, payload)
+            # Codec.frame_payload, inlined: the link's next frame (its sequence number)
+            p = payload.rstrip(b"\x00") or payload[:1]
+            body = bytes((len(p), 0, 0, seq)) + ids + codec.id_tail + p
+            frame = b"\xfd" + body + crc16(body + codec.crc_extra_byte, 0xFFFF).to_bytes(2, "little")
+            seq = (seq + 1) & 0xFF
             if out and out_bytes + len(frame) > limit:
                 lk.send_frames(out)
                 out, out_bytes = [], 0
             out.append(frame)
             out_bytes += len(frame)
-        if out:
-            link.send_frames(out)  # type: ignore[union-attr]
+        if link is not None and fast:
+            link.mav.seq = seq
+            if out:
+                link.send_frames(out)
 
     def on_tick(self, t_s: float, dt_s: float, tick: int) -> None:
         """World hook: send every stream message that is due, paced params and queued texts."""

@@ -89,7 +89,7 @@ class Codec:
     field (pymavlink keeps a raw copy of those) are not supported: ``Codec.of`` gives None.
     """
 
-    __slots__ = ("_crc_extra_byte", "_id_tail", "cls", "crc_extra", "frame", "msg_id", "pack")
+    __slots__ = ("cls", "crc_extra", "crc_extra_byte", "frame", "id_tail", "msg_id", "pack")
 
     def __init__(self, cls: type[mavlink2.MAVLink_message]) -> None:
         names = list(cls.fieldnames)
@@ -109,8 +109,8 @@ class Codec:
         self.pack: Callable[[tuple[object, ...]], bytes] = scope["pack"]  # type: ignore[assignment]
         self.msg_id = int(cls.id)
         self.crc_extra = int(cls.crc_extra)
-        self._crc_extra_byte = bytes((self.crc_extra,))
-        self._id_tail = struct.pack("<HB", self.msg_id & 0xFFFF, self.msg_id >> 16)
+        self.crc_extra_byte = bytes((self.crc_extra,))
+        self.id_tail = struct.pack("<HB", self.msg_id & 0xFFFF, self.msg_id >> 16)
         self.frame = self._frame
 
     @classmethod
@@ -126,9 +126,9 @@ class Codec:
     def frame_payload(self, payload: bytes, seq: int, sysid: int, compid: int) -> bytes:
         """The unsigned MAVLink 2 frame of a full-length payload of this message."""
         p = payload.rstrip(b"\x00") or payload[:1]
-        body = bytes((len(p), 0, 0, seq, sysid, compid)) + self._id_tail + p
+        body = bytes((len(p), 0, 0, seq, sysid, compid)) + self.id_tail + p
         assert mcrf4xx is not None
-        crc = mcrf4xx(body + self._crc_extra_byte, 0xFFFF)
+        crc = mcrf4xx(body + self.crc_extra_byte, 0xFFFF)
         return b"\xfd" + body + _CRC.pack(crc)
 
 
