@@ -164,8 +164,10 @@ class Stub:
         if tick % self._commander_every:
             return
         dt = dt_s * self._commander_every
-        for c in self.commanders:
-            c.tick(t_s, dt)
+        on_ground = np.asarray(self.fleet.on_ground).tolist()
+        thrust = np.asarray(self.fleet.thrust_N).tolist()
+        for i, c in enumerate(self.commanders):
+            c.tick(t_s, dt, on_ground=on_ground[i], thrust_N=thrust[i])
 
     def _tick_truth(self, t_s: float, dt_s: float, tick: int) -> None:
         pub = self.truth

@@ -431,13 +431,16 @@ class Commander(Failsafes):
             self._apply(sp)
 
     # ----------------------------------------------------------------------------- periodic
-    def tick(self, t_s: float, dt_s: float) -> None:
-        """Advance to sim time ``t_s`` (``dt_s`` since the previous tick)."""
+    def tick(self, t_s: float, dt_s: float, *, on_ground: bool | None = None, thrust_N: float | None = None) -> None:
+        """Advance to sim time ``t_s`` (``dt_s`` since the previous tick). ``on_ground`` and
+        ``thrust_N`` are this vehicle's from the fleet, read here when not given (the stub reads
+        them for every vehicle at once)."""
         self.t_s = t_s
         i = self.index
-        on_ground = bool(self._fleet.on_ground[i])
+        if on_ground is None:
+            on_ground = bool(self._fleet.on_ground[i])
         self._update_landed(on_ground)
-        self._update_battery(dt_s)
+        self._update_battery(dt_s, thrust_N)
         if self.armed:
             self._check_offboard_loss()
             self._check_auto_disarm()

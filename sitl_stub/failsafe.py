@@ -74,10 +74,10 @@ class Failsafes(Navigator):
             self._goto = None
         self._refresh_idle()
 
-    def _update_battery(self, dt_s: float) -> None:
+    def _update_battery(self, dt_s: float, thrust_N: float | None = None) -> None:
         if self.armed:
             hover_N = self._mass_kg * GRAVITY_M_S2
-            thrust = float(self._fleet.thrust_N[self.index])
+            thrust = float(self._fleet.thrust_N[self.index]) if thrust_N is None else thrust_N
             self.current_A = IDLE_CURRENT_A + HOVER_CURRENT_A_PER_KG * self._mass_kg * max(thrust, 0.0) / hover_N
         else:
             self.current_A = 0.0
