@@ -4,8 +4,9 @@ The ground station must see no difference: every vehicle answers on its own port
 sysid (MAV_SYS_ID follows the whole fleet's index, not the shard's), flies (arm, NAV_TAKEOFF to
 MIS_TAKEOFF_ALT, Hold), and all shards share one sim clock. The clock check reads every vehicle's
 GCS link on one socket (PX4's shared port 14550): datagrams reach it in the order they were sent,
-and a lock-stepped shard cannot send tick k+1 before every shard has finished tick k's batch, so
-at every arrival the sender's sim time is within one batch of the other shard's latest. A worker
+and a lock-stepped shard never runs more than ``max_lead`` ticks (100 ms of sim time) beyond the
+slowest shard, so at every arrival the sender's sim time is within that lead (and a 50 Hz stream's
+phase) of the other shard's latest. A worker
 killed mid-flight ends the stub (exit 3) with a message naming it; a stub killed with SIGKILL
 leaves no worker behind holding its ports.
 """
@@ -29,7 +30,7 @@ N = 4
 SPEED = 2.0
 ACCEPTED = 0
 SHARD = {1: 0, 2: 0, 3: 1, 4: 1}  # sysid -> worker: 4 vehicles over 2 workers, contiguous
-MAX_BATCH_MS = 50 * 4  # sitl_stub.shards: at most 50 ticks of 4 ms (250 Hz) per lock-step batch
+MAX_BATCH_MS = 50 * 4  # sitl_stub.shards: a shard at most max_lead = 25 ticks of 4 ms (250 Hz) ahead; 2x margin
 
 
 def _wall(sim_s: float) -> float:
