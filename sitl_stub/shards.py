@@ -306,8 +306,10 @@ class ShardedStub:
         if isinstance(busy_s, float) and m > 0:
             per_tick = busy_s / m
             shard.per_tick_s = per_tick if shard.per_tick_s == 0 else 0.8 * shard.per_tick_s + 0.2 * per_tick
+        before = self.tick
         self._consume()
-        self._progress.set()
+        if self.tick != before:
+            self._progress.set()
 
     def _consume(self) -> None:
         """Run the main process's part of every tick that all shards have answered, in tick order."""
@@ -417,11 +419,14 @@ class ShardedStub:
                     t_ref = loop.time() - self.issued_tick * period
                 await asyncio.sleep(0)
                 continue
-            # wait for the next tick's time, or (no room) for an answer; bounded either way
-            wait_s = t_ref + k * period - now if due <= 0 else self.step_timeout_s
+            if due <= 0:  # ahead of the wall clock: sleep until the next tick is due
+                await asyncio.sleep(t_ref + k * period - now)
+                continue
+            # no room: wait until every shard has answered one more tick (bounded; _check_late fails
+            # a step that stays unanswered)
             self._progress.clear()
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(self._progress.wait(), timeout=min(max(wait_s, 0.0), 1.0))
+                await asyncio.wait_for(self._progress.wait(), timeout=1.0)
 
     # ------------------------------------------------------------------------------------ run
     async def run(self, on_ready: Callable[[str], None] | None = None) -> None:
