@@ -18,7 +18,7 @@ import random
 import socket
 from dataclasses import dataclass, field
 from enum import IntEnum
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 from pymavlink.dialects.v20 import common as mavlink2
 
@@ -38,7 +38,6 @@ from sitl_stub.wire import (
 if TYPE_CHECKING:
     from sitl_stub.endpoint import VehicleEndpoint
     from sitl_stub.ftp import FtpServer
-    from sitl_stub.wire import Codec
 
 __all__ = ["Faults", "Link", "LinkFaultSpec", "LinkKind", "LinkStats", "PortPlan"]
 
@@ -307,25 +306,6 @@ class Link:
     def fast(self) -> bool:
         """Frames can go straight to the socket: open, unsigned, no link faults."""
         return self.sock is not None and self.vehicle.faults is None and not self.mav.signing.sign_outgoing
-
-    def send_args(self, codec: Codec | None, cls: type[mavlink2.MAVLink_message], args: tuple[Any, ...]) -> None:
-        """Send ``cls(*args)``: framed straight from the arguments by ``codec`` (the same bytes as
-        ``send``) on a ``fast`` link, through ``send`` otherwise."""
-        if codec is None or not self.fast:
-            self.send(cls(*args))
-            return
-        self.send_payload(codec, codec.pack(args))
-
-    def send_payload(self, codec: Codec, payload: bytes) -> None:
-        """Send the message whose full-length payload is ``payload`` (``fast`` links only)."""
-        self.send_frames([self.frame(codec, payload)])
-
-    def frame(self, codec: Codec, payload: bytes) -> bytes:
-        """The next frame of this link (its sequence number) for a full-length ``payload``."""
-        mav = self.mav
-        buf = codec.frame_payload(payload, mav.seq, mav.srcSystem, mav.srcComponent)
-        mav.seq = (mav.seq + 1) & 0xFF
-        return buf
 
     def send_frames(self, frames: list[bytes]) -> None:
         """One datagram of whole frames (``fast`` links only)."""
