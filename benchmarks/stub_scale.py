@@ -24,6 +24,7 @@ figure is CPU seconds per simulated second per vehicle, in % of one core.
     python benchmarks/stub_scale.py --n 100 200 --workers 2
     python benchmarks/stub_scale.py --n 100 --window 6 --profile /tmp/stub.prof   # cProfile of the stub
     python benchmarks/stub_scale.py --n 1 100 --window 5 --inprocess [--profile /tmp/ticks.prof]
+    python benchmarks/stub_scale.py --n 100 --window 4 --inprocess --off sendto   # what one part costs
 """
 
 from __future__ import annotations
@@ -217,14 +218,16 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
     }
 
 
-def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) -> dict[str, float]:
+def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, frame_per_datagram: bool = False,
+                  off: str | None = None) -> dict[str, float]:
     """The stub's per-tick work without the wall clock or clients: N vehicles armed in OFFBOARD
     hovering (setpoints kept fresh), every onboard stream sent to its port, where a thread of this
     process reads and discards it (a port nobody listens on costs the sender an ICMP error per
     datagram, which a real client does not), the world stepped ``window_s`` sim seconds as fast as
     it goes. CPU seconds per sim second of the stepping thread (``time.thread_time``: the sender's
     side of the kernel's loopback delivery included, the reader thread not), and with ``profile`` a
-    cProfile of the steps (``python -m pstats PATH``)."""
+    cProfile of the steps (``python -m pstats PATH``). ``off``: one part switched off to see what
+    it costs ("sendto": frames built but not sent; "commanders"; "streams": no telemetry at all)."""
     import asyncio
     import cProfile
     import math
@@ -253,8 +256,15 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) 
     reader.start()
 
     async def go() -> dict[str, float]:
-        stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False))
+        stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False,
+                               coalesce_datagrams=not frame_per_datagram))
         hub = stub.build_vehicles(asyncio.get_running_loop())
+        if off == "sendto":
+            for v in hub.vehicles:
+                for lk in v.links.values():
+                    lk.send_frames = lambda frames: None  # type: ignore[method-assign]
+        elif off == "streams":
+            stub.world.hooks.remove(hub.on_tick)
         await hub.open()
         try:
             nan3 = (math.nan, math.nan, math.nan)
@@ -272,6 +282,8 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) 
             cpu0 = time.thread_time()
             if prof is not None:
                 prof.enable()
+            if off == "commanders":
+                stub.world.hooks.remove(stub._tick_commanders)
             for k in range(ticks):
                 if k % 5 == 0:  # a 50 Hz setpoint stream keeps OFFBOARD alive
                     for c in stub.commanders:
@@ -311,12 +323,15 @@ def main() -> None:
                    help="run the stub with --frame-per-datagram (PX4's framing: one MAVLink frame per datagram)")
     p.add_argument("--profile", default=None, metavar="PATH",
                    help="run the (single-process) stub under cProfile, writing PATH (first N only)")
+    p.add_argument("--off", choices=("sendto", "commanders", "streams"), default=None,
+                   help="with --inprocess: switch one part off to see what it costs")
     p.add_argument("--inprocess", action="store_true",
                    help="no clients, no wall clock: the stub's per-tick CPU in this process (see run_inprocess)")
     args = p.parse_args()
     if args.inprocess:
         for n in args.n:
-            r = run_inprocess(n, window_s=args.window, offset=args.port_offset, profile=args.profile)
+            r = run_inprocess(n, window_s=args.window, offset=args.port_offset, profile=args.profile,
+                              frame_per_datagram=args.frame_per_datagram, off=args.off)
             print(f"N={n:4d} in-process: {r['cpu_s_per_sim_s']:.3f} CPU s per sim s "
                   f"({r['cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle), "
                   f"{r['msgs_per_sim_s_per_vehicle']:.1f} msg per sim s per vehicle", flush=True)
