@@ -24,6 +24,7 @@ figure is CPU seconds per simulated second per vehicle, in % of one core.
     python benchmarks/stub_scale.py --n 100 200 --workers 2
     python benchmarks/stub_scale.py --n 100 --window 6 --profile /tmp/stub.prof   # cProfile of the stub
     python benchmarks/stub_scale.py --n 1 100 --window 5 --inprocess [--profile /tmp/ticks.prof]
+    python benchmarks/stub_scale.py --n 100 --window 4 --inprocess --off sendto   # what one part costs
 """
 
 from __future__ import annotations
@@ -76,13 +77,15 @@ def _tree_cpu_s(pids: list[int]) -> float:
     return total
 
 
-def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1,
-                profile: str | None = None) -> tuple[subprocess.Popen[str], str]:
+def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1, profile: str | None = None,
+                frame_per_datagram: bool = False) -> tuple[subprocess.Popen[str], str]:
     prof = ["-m", "cProfile", "-o", profile] if profile else []
     cmd = [sys.executable, *prof, "-m", "sitl_stub.cli", "--vehicles", str(n), "--ready-delay", "0",
            "--port-offset", str(offset), "--workers", str(workers)]
     if not gcs:
         cmd.append("--no-gcs-link")
+    if frame_per_datagram:
+        cmd.append("--frame-per-datagram")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     box: list[str] = []
     t = threading.Thread(target=lambda: box.append(proc.stdout.readline() if proc.stdout else ""), daemon=True)
@@ -95,8 +98,8 @@ def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1,
 
 
 def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool, workers: int = 1,
-            profile: str | None = None) -> dict[str, float]:
-    proc, _ready = _start_stub(n, offset, gcs, workers, profile)
+            profile: str | None = None, frame_per_datagram: bool = False) -> dict[str, float]:
+    proc, _ready = _start_stub(n, offset, gcs, workers, profile, frame_per_datagram)
     pids = [proc.pid, *_children(proc.pid)]
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -156,24 +159,26 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
             for i in range(n):
                 sock.sendto(arm[i], addrs[i])
             t_arm = 0.0
-        # drain what has arrived (one message per datagram, as PX4 sends)
+        # drain what has arrived: one frame per datagram (PX4, --frame-per-datagram) or a vehicle's
+        # frames of one tick (the stub's default); frames are walked by their length byte
         while True:
             try:
                 nbytes = sock.recv_into(buf)
             except BlockingIOError:
                 break
-            if nbytes < 12 or buf[0] != 0xFD:
-                continue
-            sysid = buf[5]
-            msgid = buf[7] | (buf[8] << 8) | (buf[9] << 16)
-            counts[sysid] += 1
-            if msgid == ATTITUDE_ID:
-                att_counts[sysid] += 1
-                (tb,) = struct.unpack_from("<I", buf, 10)
-                att_first.setdefault(sysid, tb)
-                att_last[sysid] = tb
-            elif msgid == 0:
-                hb_armed[sysid] = bool(buf[10 + 4 + 2] & 128)  # HEARTBEAT base_mode (after custom_mode, type, ap)
+            o = 0
+            while o + 12 <= nbytes and buf[o] == 0xFD:
+                sysid = buf[o + 5]
+                msgid = buf[o + 7] | (buf[o + 8] << 8) | (buf[o + 9] << 16)
+                counts[sysid] += 1
+                if msgid == ATTITUDE_ID:
+                    att_counts[sysid] += 1
+                    (tb,) = struct.unpack_from("<I", buf, o + 10)
+                    att_first.setdefault(sysid, tb)
+                    att_last[sysid] = tb
+                elif msgid == 0:  # HEARTBEAT base_mode (after custom_mode, type, autopilot)
+                    hb_armed[sysid] = bool(buf[o + 10 + 4 + 2] & 128)
+                o += 12 + buf[o + 1] + (13 if buf[o + 2] & 1 else 0)
         time.sleep(0.0005)
     wall = time.monotonic() - t_window
     cpu_stub = (_tree_cpu_s(pids) - cpu0) / wall * 100.0
@@ -192,6 +197,7 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
         "n": n,
         "workers": workers,
         "gcs_link": gcs,
+        "frame_per_datagram": frame_per_datagram,
         "window_s": round(wall, 2),
         "telemetry_msgs_per_s_per_vehicle_mean": round(sum(per_vehicle) / n, 1),
         "telemetry_msgs_per_s_per_vehicle_min": round(min(per_vehicle), 1),
@@ -212,21 +218,53 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
     }
 
 
-def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) -> dict[str, float]:
-    """The stub's per-tick work without the wall clock, sockets or clients: N vehicles armed in
-    OFFBOARD hovering (setpoints kept fresh), every onboard stream sent to its (silent) port, the
-    world stepped ``window_s`` sim seconds as fast as it goes. CPU seconds per sim second, and with
-    ``profile`` a cProfile of the steps (``python -m pstats PATH``)."""
+def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, frame_per_datagram: bool = False,
+                  off: str | None = None) -> dict[str, float]:
+    """The stub's per-tick work without the wall clock or clients: N vehicles armed in OFFBOARD
+    hovering (setpoints kept fresh), every onboard stream sent to its port, where a thread of this
+    process reads and discards it (a port nobody listens on costs the sender an ICMP error per
+    datagram, which a real client does not), the world stepped ``window_s`` sim seconds as fast as
+    it goes. CPU seconds per sim second of the stepping thread (``time.thread_time``: the sender's
+    side of the kernel's loopback delivery included, the reader thread not), and with ``profile`` a
+    cProfile of the steps (``python -m pstats PATH``). ``off``: one part switched off to see what
+    it costs ("sendto": frames built but not sent; "commanders"; "streams": no telemetry at all)."""
     import asyncio
     import cProfile
     import math
+    import select
 
     from sitl_stub.app import Stub, StubConfig
     from sitl_stub.modes import Setpoint
 
+    sinks = []
+    for j in range(min(n, 10)):  # the onboard remotes: 14540 + offset + min(i, 9)
+        sk = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sk.bind(("127.0.0.1", 14540 + offset + j))
+        sk.setblocking(False)
+        sinks.append(sk)
+    stop = threading.Event()
+
+    def drain() -> None:
+        buf = bytearray(65536)
+        while not stop.is_set():
+            for sk in select.select(sinks, [], [], 0.05)[0]:
+                with contextlib.suppress(BlockingIOError):
+                    while True:
+                        sk.recv_into(buf)
+
+    reader = threading.Thread(target=drain, daemon=True)
+    reader.start()
+
     async def go() -> dict[str, float]:
-        stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False))
+        stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False,
+                               coalesce_datagrams=not frame_per_datagram))
         hub = stub.build_vehicles(asyncio.get_running_loop())
+        if off == "sendto":
+            for v in hub.vehicles:
+                for lk in v.links.values():
+                    lk.send_frames = lambda frames: None  # type: ignore[method-assign]
+        elif off == "streams":
+            stub.world.hooks.remove(hub.on_tick)
         await hub.open()
         try:
             nan3 = (math.nan, math.nan, math.nan)
@@ -241,9 +279,11 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) 
             ticks = round(window_s / stub.world.dt_s)
             sent0 = sum(lk.stats.tx_msgs + lk.stats.tx_errors for v in hub.vehicles for lk in v.links.values())
             prof = cProfile.Profile() if profile else None
-            cpu0 = time.process_time()
+            cpu0 = time.thread_time()
             if prof is not None:
                 prof.enable()
+            if off == "commanders":
+                stub.world.hooks.remove(stub._tick_commanders)
             for k in range(ticks):
                 if k % 5 == 0:  # a 50 Hz setpoint stream keeps OFFBOARD alive
                     for c in stub.commanders:
@@ -252,7 +292,7 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) 
             if prof is not None and profile:
                 prof.disable()
                 prof.dump_stats(profile)
-            cpu = time.process_time() - cpu0
+            cpu = time.thread_time() - cpu0
             sent = sum(lk.stats.tx_msgs + lk.stats.tx_errors for v in hub.vehicles for lk in v.links.values()) - sent0
             sim = ticks * stub.world.dt_s
             return {"n": n, "sim_s": round(sim, 2), "cpu_s_per_sim_s": round(cpu / sim, 3),
@@ -261,7 +301,13 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None) 
         finally:
             hub.close()
 
-    return asyncio.run(go())
+    try:
+        return asyncio.run(go())
+    finally:
+        stop.set()
+        reader.join(1.0)
+        for sk in sinks:
+            sk.close()
 
 
 def main() -> None:
@@ -273,14 +319,19 @@ def main() -> None:
     p.add_argument("--port-offset", type=int, default=5000)
     p.add_argument("--workers", type=int, nargs="+", default=[],
                    help="also run each N with the stub's vehicles in K processes (sitl-stub --workers K)")
+    p.add_argument("--frame-per-datagram", action="store_true",
+                   help="run the stub with --frame-per-datagram (PX4's framing: one MAVLink frame per datagram)")
     p.add_argument("--profile", default=None, metavar="PATH",
                    help="run the (single-process) stub under cProfile, writing PATH (first N only)")
+    p.add_argument("--off", choices=("sendto", "commanders", "streams"), default=None,
+                   help="with --inprocess: switch one part off to see what it costs")
     p.add_argument("--inprocess", action="store_true",
                    help="no clients, no wall clock: the stub's per-tick CPU in this process (see run_inprocess)")
     args = p.parse_args()
     if args.inprocess:
         for n in args.n:
-            r = run_inprocess(n, window_s=args.window, offset=args.port_offset, profile=args.profile)
+            r = run_inprocess(n, window_s=args.window, offset=args.port_offset, profile=args.profile,
+                              frame_per_datagram=args.frame_per_datagram, off=args.off)
             print(f"N={n:4d} in-process: {r['cpu_s_per_sim_s']:.3f} CPU s per sim s "
                   f"({r['cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle), "
                   f"{r['msgs_per_sim_s_per_vehicle']:.1f} msg per sim s per vehicle", flush=True)
@@ -295,7 +346,7 @@ def main() -> None:
     for n in args.n:
         for w in worker_counts:
             r = run_one(n, offset=args.port_offset, warmup_s=args.warmup, window_s=args.window, gcs=args.gcs,
-                        workers=w, profile=args.profile)
+                        workers=w, profile=args.profile, frame_per_datagram=args.frame_per_datagram)
             args.profile = None
             results.append(r)
             print(f"N={n:4d} workers {w}: telemetry {r['telemetry_msgs_per_s_per_vehicle_mean']:6.1f} msg/s/vehicle "

@@ -302,6 +302,20 @@ class Link:
             return
         self.send_raw(buf)
 
+    @property
+    def fast(self) -> bool:
+        """Frames can go straight to the socket: open, unsigned, no link faults."""
+        return self.sock is not None and self.vehicle.faults is None and not self.mav.signing.sign_outgoing
+
+    def send_frames(self, frames: list[bytes]) -> None:
+        """One datagram of whole frames (``fast`` links only)."""
+        try:
+            self.sock.sendto(frames[0] if len(frames) == 1 else b"".join(frames),  # type: ignore[union-attr]
+                             self.remote)
+            self.stats.tx_msgs += len(frames)
+        except OSError:
+            self.stats.tx_errors += len(frames)
+
     def send_raw(self, buf: bytes) -> None:
         if self.sock is None:
             return
