@@ -21,7 +21,7 @@ figure is CPU seconds per simulated second per vehicle, in % of one core.
 
     python benchmarks/stub_scale.py                  # N = 10, 50, 100, 200
     python benchmarks/stub_scale.py --n 100 --window 10 --gcs
-    python benchmarks/stub_scale.py --n 100 200 --workers 2
+    python benchmarks/stub_scale.py --n 100 200 --workers 2 [--coalesce-datagrams]   # PX4 framing by default
     python benchmarks/stub_scale.py --n 100 --window 6 --profile /tmp/stub.prof   # cProfile of the stub
     python benchmarks/stub_scale.py --n 1 100 --window 5 --inprocess [--profile /tmp/ticks.prof]
     python benchmarks/stub_scale.py --n 100 --window 4 --inprocess --off sendto   # what one part costs
@@ -78,14 +78,14 @@ def _tree_cpu_s(pids: list[int]) -> float:
 
 
 def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1, profile: str | None = None,
-                frame_per_datagram: bool = False) -> tuple[subprocess.Popen[str], str]:
+                coalesce: bool = False) -> tuple[subprocess.Popen[str], str]:
     prof = ["-m", "cProfile", "-o", profile] if profile else []
     cmd = [sys.executable, *prof, "-m", "sitl_stub.cli", "--vehicles", str(n), "--ready-delay", "0",
            "--port-offset", str(offset), "--workers", str(workers)]
     if not gcs:
         cmd.append("--no-gcs-link")
-    if frame_per_datagram:
-        cmd.append("--frame-per-datagram")
+    if coalesce:
+        cmd.append("--coalesce-datagrams")
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     box: list[str] = []
     t = threading.Thread(target=lambda: box.append(proc.stdout.readline() if proc.stdout else ""), daemon=True)
@@ -98,8 +98,8 @@ def _start_stub(n: int, offset: int, gcs: bool, workers: int = 1, profile: str |
 
 
 def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool, workers: int = 1,
-            profile: str | None = None, frame_per_datagram: bool = False) -> dict[str, float]:
-    proc, _ready = _start_stub(n, offset, gcs, workers, profile, frame_per_datagram)
+            profile: str | None = None, coalesce: bool = False) -> dict[str, float]:
+    proc, _ready = _start_stub(n, offset, gcs, workers, profile, coalesce)
     pids = [proc.pid, *_children(proc.pid)]
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -159,7 +159,7 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
             for i in range(n):
                 sock.sendto(arm[i], addrs[i])
             t_arm = 0.0
-        # drain what has arrived: one frame per datagram (PX4, --frame-per-datagram) or a vehicle's
+        # drain what has arrived: one frame per datagram (PX4, the default) or a vehicle's
         # frames of one tick (the stub's default); frames are walked by their length byte
         while True:
             try:
@@ -197,7 +197,7 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
         "n": n,
         "workers": workers,
         "gcs_link": gcs,
-        "frame_per_datagram": frame_per_datagram,
+        "coalesce_datagrams": coalesce,
         "window_s": round(wall, 2),
         "telemetry_msgs_per_s_per_vehicle_mean": round(sum(per_vehicle) / n, 1),
         "telemetry_msgs_per_s_per_vehicle_min": round(min(per_vehicle), 1),
@@ -218,7 +218,7 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
     }
 
 
-def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, frame_per_datagram: bool = False,
+def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, coalesce: bool = False,
                   off: str | None = None) -> dict[str, float]:
     """The stub's per-tick work without the wall clock or clients: N vehicles armed in OFFBOARD
     hovering (setpoints kept fresh), every onboard stream sent to its port, where a thread of this
@@ -257,7 +257,7 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
 
     async def go() -> dict[str, float]:
         stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False,
-                               coalesce_datagrams=not frame_per_datagram))
+                               coalesce_datagrams=coalesce))
         hub = stub.build_vehicles(asyncio.get_running_loop())
         if off == "sendto":
             for v in hub.vehicles:
@@ -319,8 +319,9 @@ def main() -> None:
     p.add_argument("--port-offset", type=int, default=5000)
     p.add_argument("--workers", type=int, nargs="+", default=[],
                    help="also run each N with the stub's vehicles in K processes (sitl-stub --workers K)")
-    p.add_argument("--frame-per-datagram", action="store_true",
-                   help="run the stub with --frame-per-datagram (PX4's framing: one MAVLink frame per datagram)")
+    p.add_argument("--coalesce-datagrams", action="store_true",
+                   help="run the stub with --coalesce-datagrams (a vehicle's frames of a tick in one datagram; "
+                        "default: PX4's framing, one MAVLink frame per datagram)")
     p.add_argument("--profile", default=None, metavar="PATH",
                    help="run the (single-process) stub under cProfile, writing PATH (first N only)")
     p.add_argument("--off", choices=("sendto", "commanders", "streams"), default=None,
@@ -331,7 +332,7 @@ def main() -> None:
     if args.inprocess:
         for n in args.n:
             r = run_inprocess(n, window_s=args.window, offset=args.port_offset, profile=args.profile,
-                              frame_per_datagram=args.frame_per_datagram, off=args.off)
+                              coalesce=args.coalesce_datagrams, off=args.off)
             print(f"N={n:4d} in-process: {r['cpu_s_per_sim_s']:.3f} CPU s per sim s "
                   f"({r['cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle), "
                   f"{r['msgs_per_sim_s_per_vehicle']:.1f} msg per sim s per vehicle", flush=True)
@@ -346,7 +347,7 @@ def main() -> None:
     for n in args.n:
         for w in worker_counts:
             r = run_one(n, offset=args.port_offset, warmup_s=args.warmup, window_s=args.window, gcs=args.gcs,
-                        workers=w, profile=args.profile, frame_per_datagram=args.frame_per_datagram)
+                        workers=w, profile=args.profile, coalesce=args.coalesce_datagrams)
             args.profile = None
             results.append(r)
             print(f"N={n:4d} workers {w}: telemetry {r['telemetry_msgs_per_s_per_vehicle_mean']:6.1f} msg/s/vehicle "

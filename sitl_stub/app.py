@@ -72,8 +72,9 @@ class StubConfig:
     truth_rate_hz: float = 20.0
     clock_rate_hz: float = 10.0
     gcs_link: bool = True
-    coalesce_datagrams: bool = True
-    """A vehicle's stream frames of one tick in one datagram per link (PX4 sends one frame per datagram)."""
+    coalesce_datagrams: bool = False
+    """A vehicle's stream frames of one tick in one datagram per link, for scale runs; off: one frame
+    per datagram, as PX4 sends."""
     param_overrides: dict[str, float] = field(default_factory=dict)
     seed: int = 0
     sensing: SensorParams | None = None

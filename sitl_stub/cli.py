@@ -148,9 +148,9 @@ def _parser() -> argparse.ArgumentParser:
                         "127.0.0.1:14560 + port offset (needs --mission)")
     p.add_argument("--rate-hz", type=float, default=250.0, help="world/physics rate in sim Hz (default 250)")
     p.add_argument("--no-gcs-link", action="store_true", help="no GCS link (18570+i -> 14550)")
-    p.add_argument("--frame-per-datagram", action="store_true",
-                   help="one MAVLink frame per UDP datagram, as PX4 sends (default: a vehicle's stream frames "
-                        "of one tick share a datagram per link)")
+    p.add_argument("--coalesce-datagrams", action="store_true",
+                   help="a vehicle's stream frames of one tick share a datagram per link, for scale runs "
+                        "(default: one MAVLink frame per UDP datagram, as PX4 sends)")
     p.add_argument("--link-fault", action="append", default=[], metavar="SPEC",
                    help="VEH:loss=PCT,delay_ms=MS,outage=T0-T1[+T2-T3] (VEH index, a-b or *; sim seconds)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE",
@@ -314,7 +314,7 @@ def build_config(argv: Sequence[str] | None = None) -> tuple[object, str]:
         faults=faults, zenoh_listen=tuple(zl), zenoh_connect=tuple(zc), zenoh_mode=zmode, zenoh_prefix=prefix,
         ready_delay_s=ready_delay, ready_delay_by_vehicle_s=by_vehicle,
         target_vehicle_sysid=args.target_vehicle, rate_hz=args.rate_hz, gcs_link=not args.no_gcs_link,
-        coalesce_datagrams=not args.frame_per_datagram,
+        coalesce_datagrams=args.coalesce_datagrams,
         param_overrides=overrides, seed=args.seed, sensing=sensing,
         sensing_seed=(mission.fleet.seed + 303) if mission is not None else 0,
         zenoh_security=mission.zenoh if mission is not None and args.zenoh_auth_from_mission else None,

@@ -340,7 +340,7 @@ class EndpointHub:
                  commanders: list[Commander], params: list[ParamStore], ports: PortPlan, speed: float,
                  signing_key: bytes | Sequence[bytes | None] | None = None,
                  faults: dict[int, LinkFaultSpec] | None = None,
-                 gcs_link: bool = True, seed: int = 0, index_base: int = 0, coalesce: bool = True) -> None:
+                 gcs_link: bool = True, seed: int = 0, index_base: int = 0, coalesce: bool = False) -> None:
         self.loop = loop
         self.coalesce = coalesce
         self.index_base = index_base
