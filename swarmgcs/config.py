@@ -118,6 +118,10 @@ class Capture(_Strict):
     barrier_eps: Annotated[float, Field(gt=0.0, lt=0.5)] = 1e-3
     closing_rate_s: DurNN = 0.5  # s⁻¹; chosen by benchmarks/guard_montecarlo.py (docs/capture.md)
     closing_margin_m: DistNN = 0.3
+    # damped barrier (docs/capture.md): the vehicles' velocity-tracking time constant τ (s; 0: off) and
+    # the gain on the shortfall of their measured closing speed below the guard's floor
+    closing_lag_s: Annotated[float, Field(ge=0.0, le=10.0, allow_inf_nan=False)] = 0.8
+    closing_lag_gain: Annotated[float, Field(ge=0.0, le=10.0, allow_inf_nan=False)] = 1.0
     repulsion: Repulsion = Field(default_factory=Repulsion)
 
     @field_validator("P")

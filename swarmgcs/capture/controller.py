@@ -85,6 +85,8 @@ class ControllerConfig:
     reanchor_gain: float = 0.5
     closing_rate_s: float = 0.5  # the mission default (swarmgcs.config.Capture)
     closing_margin_m: float = 0.3
+    closing_lag_s: float = 0.8  # the damped barrier (closing_speed_guard); 0: off
+    closing_lag_gain: float = 1.0
     b_v: float = 0.0
     b_a: float = 0.0
     errors: str = "none"
@@ -106,6 +108,8 @@ class ControllerConfig:
             reanchor_gain=ctl.reanchor_gain,
             closing_rate_s=cap.closing_rate_s,
             closing_margin_m=cap.closing_margin_m,
+            closing_lag_s=cap.closing_lag_s,
+            closing_lag_gain=cap.closing_lag_gain,
             b_v=cap.b_v,
             b_a=cap.b_a,
             errors=mode,
@@ -271,7 +275,8 @@ class Controller:
             vcmd, acc, limited = feedback_setpoint(
                 v, u, p.mass_kg, c.feedback_tau_s, c.max_speed_m_s, c.max_accel_m_s2
             )
-        w, guard = closing_speed_guard(z, vcmd - vhat, P, c.closing_rate_s, c.closing_margin_m, guard_b_v)
+        w, guard = closing_speed_guard(z, vcmd - vhat, P, c.closing_rate_s, c.closing_margin_m, guard_b_v,
+                                       w_meas=v - vhat, lag_s=c.closing_lag_s, lag_gain=c.closing_lag_gain)
         vcmd, v_lim = limit_norm(vhat + w, c.max_speed_m_s)
         acc = trim_feedforward(acc, z, P, guard)
         good = ok & _finite_rows(vcmd) & _finite_rows(acc)
@@ -402,7 +407,9 @@ def egress_step(
     if target.bound_vel_m_s is not None:
         bound = np.broadcast_to(np.asarray(target.bound_vel_m_s, dtype=float), lead)
         guard_b_v = np.maximum(c.b_v, np.where(np.isfinite(bound), bound, 0.0))
-    w, _ = closing_speed_guard(z, w, P, c.closing_rate_s, c.closing_margin_m, guard_b_v)
+    v = np.clip(np.where(okv, v_in, 0.0), -_VEL_LIMIT_M_S, _VEL_LIMIT_M_S)
+    w, _ = closing_speed_guard(z, w, P, c.closing_rate_s, c.closing_margin_m, guard_b_v, w_meas=v - vT,
+                               lag_s=c.closing_lag_s, lag_gain=c.closing_lag_gain)
     vcmd, _ = limit_norm(vT + w, c.max_speed_m_s)
     acc, _ = limit_norm(trim_feedforward(aT, z, P, np.ones(lead, dtype=bool)), c.max_accel_m_s2)
     vcmd = np.where(okv, vcmd, 0.0)

@@ -183,7 +183,8 @@ def capture_control(
 
 def closing_speed_guard(
     z: np.ndarray, w: np.ndarray, P: np.ndarray, rate_s: float, margin_m: float = 0.0,
-    b_v: float | np.ndarray = 0.0,
+    b_v: float | np.ndarray = 0.0, w_meas: np.ndarray | None = None, lag_s: float = 0.0,
+    lag_gain: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Limit how fast an agent may close on the distancing ellipsoid (a velocity-level barrier).
 
@@ -200,8 +201,22 @@ def closing_speed_guard(
     relative to the *estimated* target velocity; with ``b_v`` (the bound on its error) the limit is
     tightened by b_v so that it holds for the true target velocity too.
 
-    z: (..., d) position relative to the target; w: (..., d) velocity relative to the (estimated)
-    target velocity; ``b_v`` a scalar or one bound per agent (...). Returns (limited w, active mask (...)).
+    The damped barrier (``w_meas``, the agent's *measured* velocity relative to the estimated
+    target velocity, with ``lag_s`` > 0, the time constant τ with which the vehicle follows its
+    velocity setpoint): a vehicle that lags its command keeps closing at its measured speed w_m
+    for about τ after the command turned, so the limit above, met by the command alone, lets it
+    through the surface (the loop τ·d'' + d' + rate·d = 0 rings when rate·τ > 1/4, and a vehicle
+    that does not follow its command at all is not stopped). The floor is therefore also taken
+    at the distance predicted τ ahead, -rate·(d + τ·w_m,n) + b_v: for a first-order lag this
+    closes the loop as τ·d'' + (1 + rate·τ)·d' + rate·d = 0, roots -rate and -1/τ, never
+    oscillating, for any rate. And where the measured normal speed is still below that floor,
+    the command is raised by ``lag_gain`` times the shortfall, so a vehicle that tracks its
+    velocity setpoint with a steady deficit (drag against a slow integrator) is pushed out by
+    the deficit its own velocity shows, not by what was asked of it.
+
+    z: (..., d) position relative to the target; w, w_meas: (..., d) velocities relative to the
+    (estimated) target velocity; ``b_v`` a scalar or one bound per agent (...). Returns (limited w,
+    active mask (...)).
     """
     if rate_s <= 0.0:
         return w, np.zeros(w.shape[:-1], dtype=bool)
@@ -213,6 +228,11 @@ def closing_speed_guard(
     dist = (s - 1.0) / (2.0 * safe) - margin_m  # signed: negative inside the guarded surface
     w_n = np.einsum("...i,...i->...", w, n)
     floor = -rate_s * dist + b_v
+    if w_meas is not None and lag_s > 0.0:
+        wm_n = np.einsum("...i,...i->...", w_meas, n)
+        k = max(lag_gain, 0.0)
+        floor = np.maximum(floor, -rate_s * (dist + lag_s / (1.0 + k) * wm_n) + b_v)
+        floor = floor + k * np.maximum(floor - wm_n, 0.0)
     active = (w_n < floor) & (norm > 1e-12)
     corr = np.where(active, floor - w_n, 0.0)
     return w + corr[..., None] * n, active
