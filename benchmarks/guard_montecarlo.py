@@ -6,8 +6,13 @@ semi-axes ``--axes`` (default 8 x 6 m; c = 1.5 as bundled), flown by ``swarmgcs 
 model (``[sim] model = "quadrotor"``: the stub's F450 airframe and PX4-like cascade, the ground
 station's own controller and judge) for ``--seeds`` seeds (spawn points and error realisation;
 the seeds of one scenario fly side by side in one vectorised fleet, each seed's agents on their
-own) and every guard candidate of ``--guards`` (``closing_rate_s:closing_margin_m``). Prints one JSON
-line per run and a markdown table per guard (min s over every seed, violations, settle time).
+own) and every guard candidate of ``--guards``
+(``closing_rate_s:closing_margin_m[:closing_lag_s[:closing_lag_gain]]``; the lag and gain default
+to 0 and 1: the command-only guard). Scenario ``px4_circle`` is config/missions/px4_sitl.toml
+(4 vehicles, its own 5 m circle kept, a 15 m circle at 1.5 m/s). ``--drag-per-s`` gives the F450
+another linear drag per unit mass (the stub's F450: 0.12 s⁻¹; PX4 SIH's quadrotor, KDV 1 N s/m on
+1 kg: 1.0 s⁻¹, which its slow velocity integrator fights, docs/px4.md). Prints one JSON line per
+run and a markdown table per guard (min s over every seed, violations, settle time).
 
     python benchmarks/guard_montecarlo.py --seeds 20 --jobs 2 \
         --guards 1.0:0.3,2.0:0.0,1.0:0.0,0.5:0.3,0.0:0.0,0.5:0.6,0.3:0.3
@@ -20,6 +25,7 @@ import json
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,7 +38,9 @@ SCENARIOS = {
     "circle6": ("compare_circle6", "circle r 10 m, 1 m/s"),
     "circle6_split": ("compare_circle6_split", "circle r 10 m, 1 m/s, two groups"),
     "flower3": ("compare_flower3", "hypotrochoid"),
+    "px4_circle": ("px4_sitl", "circle r 15 m, 1.5 m/s, 5 m circle"),
 }
+KEEP_P = {"px4_circle"}  # flown with the mission's own distancing ellipsoid
 
 
 @dataclass(frozen=True)
@@ -43,16 +51,37 @@ class Job:
     margin_m: float
     axes_m: tuple[float, float]
     duration_s: float
+    lag_s: float = 0.0
+    lag_gain: float = 1.0
+    airframe: str = "f450"
 
 
 def _mission(job: Job) -> Any:
     path = bundled_mission_dir() / f"{SCENARIOS[job.scenario][0]}.toml"
     data = load_mission(str(path)).model_dump()
     a, b = job.axes_m
-    data["capture"].update(P=[[1.0 / a**2, 0.0], [0.0, 1.0 / b**2]], closing_rate_s=job.rate_s,
-                           closing_margin_m=job.margin_m)  # fmt: skip
-    data["sim"].update(model="quadrotor", airframe="f450", duration_s=job.duration_s)
+    if job.scenario not in KEEP_P:
+        data["capture"]["P"] = [[1.0 / a**2, 0.0], [0.0, 1.0 / b**2]]
+    data["capture"].update(closing_rate_s=job.rate_s, closing_margin_m=job.margin_m, closing_lag_s=job.lag_s,
+                           closing_lag_gain=job.lag_gain)  # fmt: skip
+    data.pop("vehicles", None)  # px4_sitl's real-vehicle URLs: the offline model flies its fleet
+    data["sim"].update(model="quadrotor", airframe=job.airframe, duration_s=job.duration_s)
     return mission_from_dict(data)
+
+
+def _airframe(drag_per_s: float | None, out_dir: Path) -> str:
+    """The F450, or the F450 with ``drag_per_s`` × its mass of linear drag (a file in ``out_dir``)."""
+    if drag_per_s is None:
+        return "f450"
+    from swarmgcs.scenario.airframe import airframe_search_dirs, load_airframe
+
+    af = load_airframe("f450")
+    src = next(d / "f450.toml" for d in airframe_search_dirs() if (d / "f450.toml").is_file()).read_text()
+    drag = drag_per_s * af.mass_kg
+    lines = [f"drag_N_s_m = [{drag}, {drag}, {drag}]" if ln.startswith("drag_N_s_m") else ln for ln in src.splitlines()]
+    path = out_dir / f"f450_drag{drag_per_s:g}.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return str(path)
 
 
 def run(job: Job) -> list[dict[str, Any]]:
@@ -63,6 +92,7 @@ def run(job: Job) -> list[dict[str, Any]]:
     return [
         {
             "scenario": job.scenario, "seed": seed, "closing_rate_s": job.rate_s, "closing_margin_m": job.margin_m,
+            "closing_lag_s": job.lag_s, "closing_lag_gain": job.lag_gain, "airframe": Path(job.airframe).stem,
             "captured": bool(r.captured[k]), "min_s": float(r.min_s[k]),
             "violations": int(r.distancing_violations[k]),
             "settle_s": None if not np.isfinite(r.settle_time_s[k]) else float(r.settle_time_s[k]),
@@ -96,24 +126,34 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=20)
     ap.add_argument("--first-seed", type=int, default=1)
     ap.add_argument("--scenarios", default=",".join(SCENARIOS))
-    ap.add_argument("--guards", default="0.5:0.3", help="closing_rate_s:closing_margin_m,... (default: the chosen one)")
+    ap.add_argument("--guards", default="0.5:0.3:0.8:1",
+                    help="rate_s:margin_m[:lag_s[:lag_gain]],... (default: the chosen one)")
+    ap.add_argument("--drag-per-s", type=float, default=None,
+                    help="linear drag per unit mass of the F450, s⁻¹ (default: the F450's own, 0.12; PX4 SIH: 1.0)")
     ap.add_argument("--axes", default="8,6", help="semi-axes of the distancing ellipse, m")
     ap.add_argument("--duration", type=float, default=30.0, help="capture phase, s")
     ap.add_argument("--jobs", type=int, default=1)
     args = ap.parse_args()
     a, b = (float(x) for x in args.axes.split(","))
-    guards = [tuple(float(x) for x in g.split(":")) for g in args.guards.split(",")]
+    guards = [(*g, 0.0, 1.0)[:4] for g in (tuple(float(x) for x in spec.split(":")) for spec in args.guards.split(","))]
     seeds = tuple(range(args.first_seed, args.first_seed + args.seeds))
-    jobs = [Job(s, seeds, g[0], g[1], (a, b), args.duration) for g in guards for s in args.scenarios.split(",")]
+    import tempfile
+
+    tmp = Path(tempfile.mkdtemp(prefix="guard_mc_"))
+    airframe = _airframe(args.drag_per_s, tmp)
+    jobs = [Job(s, seeds, g[0], g[1], (a, b), args.duration, g[2], g[3], airframe)
+            for g in guards for s in args.scenarios.split(",")]  # fmt: skip
     rows: list[dict[str, Any]] = []
     with ProcessPoolExecutor(max_workers=args.jobs) as ex:
         for batch in ex.map(run, jobs):
             for row in batch:
                 rows.append(row)
                 print(json.dumps(row), flush=True)
-    for rate, margin in guards:
-        sel = [r for r in rows if r["closing_rate_s"] == rate and r["closing_margin_m"] == margin]
-        print(f"\nguard closing_rate_s = {rate}, closing_margin_m = {margin}, ellipse {a} x {b} m, "
+    for rate, margin, lag, gain in guards:
+        sel = [r for r in rows if (r["closing_rate_s"], r["closing_margin_m"], r["closing_lag_s"],
+                                   r["closing_lag_gain"]) == (rate, margin, lag, gain)]  # fmt: skip
+        print(f"\nguard closing_rate_s = {rate}, closing_margin_m = {margin}, closing_lag_s = {lag}, "
+              f"closing_lag_gain = {gain}, ellipse {a} x {b} m, airframe {Path(airframe).stem}, "
               f"capture {args.duration} s\n{_table(sel)}")  # fmt: skip
     sys.stdout.flush()
 

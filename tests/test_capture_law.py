@@ -207,6 +207,65 @@ def test_closing_guard_limits_only_the_inward_normal(z: np.ndarray, w: np.ndarra
         assert np.array_equal(w2[0], w)
 
 
+@given(
+    z=arrays(float, 3, elements=st.floats(-20, 20)),
+    w=arrays(float, 3, elements=st.floats(-20, 20)),
+    w_meas=arrays(float, 3, elements=st.floats(-20, 20)),
+    rate=st.floats(0.1, 10.0),
+    lag=st.floats(0.0, 2.0),
+    gain=st.floats(0.0, 3.0),
+)
+@settings(max_examples=300, deadline=None)
+def test_damped_guard_only_adds_outward_normal_speed_to_the_command_only_guard(
+    z: np.ndarray, w: np.ndarray, w_meas: np.ndarray, rate: float, lag: float, gain: float
+) -> None:
+    """The damped barrier (measured closing speed, lag, gain) never asks for less outward speed
+    than the command-only guard, changes nothing tangentially, and is the command-only guard at
+    lag 0 or without a measurement."""
+    base, base_on = closing_speed_guard(z[None], w[None], P3, rate, 0.2, 0.1)
+    w2, on = closing_speed_guard(z[None], w[None], P3, rate, 0.2, 0.1, w_meas=w_meas[None], lag_s=lag, lag_gain=gain)
+    n = P3 @ z
+    nn = np.linalg.norm(n)
+    if nn < 1e-9:
+        return
+    n = n / nn
+    assert w2[0] @ n >= base[0] @ n - 1e-9
+    assert np.allclose(w2[0] - (w2[0] @ n) * n, w - (w @ n) * n, atol=1e-9)
+    assert not (base_on[0] and not on[0])
+    assert np.isfinite(w2).all()
+    same, _ = closing_speed_guard(z[None], w[None], P3, rate, 0.2, 0.1, w_meas=w_meas[None], lag_s=0.0, lag_gain=gain)
+    assert np.array_equal(same, base)
+
+
+def _lagged_plant(lag_s: float, gain: float, shortfall_m_s2: float, tau_s: float = 0.8) -> np.ndarray:
+    """A vehicle that follows its velocity setpoint with a first-order lag τ = 0.8 s (PX4 SIH: 50 %
+    of a step in 0.55 s) and a steady inward shortfall, under the guard alone (rate 0.5 s⁻¹, so
+    rate·τ = 0.4 > 1/4; margin 0.3 m) while the command keeps closing at 1 m/s. Returns s(t)."""
+    P = np.diag([0.04, 0.04])  # a 5 m circle, as config/missions/px4_sitl.toml
+    x, v = np.array([[0.0, -7.0]]), np.array([[0.0, 1.0]])  # closing at 1 m/s, 2 m out
+    dt, out = 0.005, []
+    for _ in range(int(20.0 / dt)):
+        w, _ = closing_speed_guard(x, np.array([[0.0, 1.0]]), P, 0.5, 0.3, 0.0, w_meas=v, lag_s=lag_s,
+                                   lag_gain=gain)  # fmt: skip
+        v = v + ((w - v) / tau_s + np.array([[0.0, shortfall_m_s2]])) * dt
+        x = x + v * dt
+        out.append(float(ellipsoidal_distance(x, P)[0]))
+    return np.array(out)
+
+
+def test_damped_guard_keeps_a_lagging_vehicle_out_where_the_command_only_guard_lets_it_through() -> None:
+    # a pure lag: the command-only loop τ·d'' + d' + rate·d = 0 rings (dips below where it ends)
+    s_cmd = _lagged_plant(0.0, 0.0, 0.0)
+    assert s_cmd.min() < s_cmd[-1] - 0.005
+    s_damped = _lagged_plant(0.8, 1.0, 0.0)
+    assert s_damped.min() >= s_damped[-1] - 1e-6  # real roots: it never comes back up
+    # a steady shortfall of 0.16 m/s (0.2 m/s² × τ): through s = 1 before, outside after
+    assert _lagged_plant(0.0, 0.0, 0.2).min() < 1.0
+    s_fix = _lagged_plant(0.8, 1.0, 0.2)
+    assert s_fix.min() > 1.0
+    assert s_fix.min() >= s_fix[-1] - 1e-6
+
+
 def test_ellipsoid_metrics() -> None:
     assert np.allclose(sorted(semi_axes_m(P3)), [2.0, 3.0, 4.0])
     assert np.allclose(semi_axes_m(P2, 2.25), [9.0, 9.0])

@@ -32,7 +32,7 @@ STATIC = TargetEstimate(ZERO, ZERO, ZERO)
 
 
 def _ctl(params: CaptureParams = PARAMS, **kw: object) -> Controller:
-    base = ControllerConfig(params=params, closing_rate_s=0.0, closing_margin_m=0.0)
+    base = ControllerConfig(params=params, closing_rate_s=0.0, closing_margin_m=0.0, closing_lag_s=0.0)
     return Controller(replace(base, **kw))  # type: ignore[arg-type]
 
 
@@ -97,6 +97,41 @@ def test_guard_limits_the_closing_speed_and_drops_the_inward_feed_forward() -> N
     assert sp_on.vel_m_s[0, 1] == pytest.approx(sp_off.vel_m_s[0, 1])  # tangential part untouched
     # the feed-forward: no inward (−x) part where the guard acts
     assert sp_off.acc_m_s2[0, 0] < 0.0 <= sp_on.acc_m_s2[0, 0]
+
+
+def _fly_lagged(c: Controller, inward_m_s2: float, tau_s: float = 0.8) -> float:
+    """The smallest s of one agent falling onto a static target's 5 m circle (the paper's MRS
+    gains as config/missions/px4_sitl.toml) on a vehicle that follows its velocity setpoint with a
+    first-order lag τ (PX4 SIH: 50 % of a step in 0.55 s) and ignores the feed-forward, pushed
+    inward by ``inward_m_s2`` (what is left of a drag a slow velocity integrator has not caught
+    up with): a steady shortfall of inward·τ behind its command."""
+    st = c.initial_state((1, 2), np.random.default_rng(0))
+    P5 = c.config.params.P
+    x, v = np.array([[0.0, -6.0]]), np.zeros((1, 2))
+    tgt, h, s_min = TargetEstimate(ZERO, ZERO, ZERO), 0.002, np.inf
+    for _ in range(int(15.0 / 0.02)):
+        sp, _, st = c.step(st, Measured(x, v), tgt, None, 0.02)
+        for _ in range(10):
+            v = v + ((sp.vel_m_s - v) / tau_s + np.array([0.0, inward_m_s2])) * h
+            x = x + v * h
+            s_min = min(s_min, float(ellipsoidal_distance(x, P5)[0]))
+    return s_min
+
+
+def test_damped_guard_keeps_a_lagging_vehicle_outside_where_the_command_only_guard_did_not() -> None:
+    """docs/capture.md "The damped barrier": on real PX4 (SIH) a vehicle that kept closing while
+    its command said outward dipped to s = 0.989. The same on a lagged plant: the command-only
+    guard (closing_lag_s = 0) lets it through s = 1, the damped barrier (the defaults, τ = 0.8 s,
+    gain 1) keeps it out."""
+    params = CaptureParams(P=np.diag([0.04, 0.04]), alpha=11.57, beta=10.0, gamma=1.0, c=1.5, mass_kg=2.0,
+                           sigma=1.0, r_v_m=4.0)  # fmt: skip
+    kw: dict[str, object] = {"closing_rate_s": 0.5, "closing_margin_m": 0.3}
+    command_only = _ctl(params, closing_lag_s=0.0, **kw)
+    damped = Controller(ControllerConfig(params=params, closing_rate_s=0.5, closing_margin_m=0.3))
+    assert damped.config.closing_lag_s == 0.8 and damped.config.closing_lag_gain == 1.0
+    assert _fly_lagged(command_only, 0.5) < 1.0
+    assert _fly_lagged(damped, 0.5) > 1.0
+    assert _fly_lagged(damped, 0.0) > _fly_lagged(command_only, 0.0) > 1.0
 
 
 def test_guard_is_tightened_by_b_v_and_by_the_estimators_bound() -> None:

@@ -202,17 +202,19 @@ def closing_speed_guard(
     tightened by b_v so that it holds for the true target velocity too.
 
     The damped barrier (``w_meas``, the agent's *measured* velocity relative to the estimated
-    target velocity, with ``lag_s`` > 0, the time constant τ with which the vehicle follows its
-    velocity setpoint): a vehicle that lags its command keeps closing at its measured speed w_m
-    for about τ after the command turned, so the limit above, met by the command alone, lets it
-    through the surface (the loop τ·d'' + d' + rate·d = 0 rings when rate·τ > 1/4, and a vehicle
-    that does not follow its command at all is not stopped). The floor is therefore also taken
-    at the distance predicted τ ahead, -rate·(d + τ·w_m,n) + b_v: for a first-order lag this
-    closes the loop as τ·d'' + (1 + rate·τ)·d' + rate·d = 0, roots -rate and -1/τ, never
-    oscillating, for any rate. And where the measured normal speed is still below that floor,
-    the command is raised by ``lag_gain`` times the shortfall, so a vehicle that tracks its
-    velocity setpoint with a steady deficit (drag against a slow integrator) is pushed out by
-    the deficit its own velocity shows, not by what was asked of it.
+    target velocity, with ``lag_s`` = τ > 0, the time constant with which the vehicle follows its
+    velocity setpoint, and ``lag_gain`` = K): a vehicle that lags its command keeps closing at
+    its measured speed for about τ after the command turned, and one that follows its command
+    with a steady shortfall (drag against a slow velocity integrator) does not do what the
+    command says at all, so a limit met by the command alone lets it through the surface (with
+    a pure lag the loop τ·d'' + d' + rate·d = 0 rings once rate·τ > 1/4). Two terms act on the
+    measured normal speed w_m: the floor is also taken at the distance predicted τ/(1 + K)
+    ahead, F = -rate·(d + τ/(1 + K)·w_m) + b_v, and where w_m is below F the command is raised
+    by K times the shortfall, F + K·(F - w_m). For a first-order lag with a steady shortfall β,
+    τ·w' = w_cmd - w - β, the loop becomes (τ/(1 + K)·λ + 1)(λ + rate) = 0: real roots -rate and
+    -(1 + K)/τ whatever rate·τ, no ringing, and the shortfall leaves the agent at most
+    β/((1 + K)·rate) inside the guarded surface (so ``margin_m`` covers β ≤ (1 + K)·rate·margin).
+    ``lag_s = 0`` (or no ``w_meas``) gives the command-only guard.
 
     z: (..., d) position relative to the target; w, w_meas: (..., d) velocities relative to the
     (estimated) target velocity; ``b_v`` a scalar or one bound per agent (...). Returns (limited w,
