@@ -18,8 +18,9 @@ simulator (``swarmgcs sim``, both models) and the benchmarks. One step, for ever
    v + a·τ with a = u/m;
 4. acceleration and speed limits (by norm);
 5. the closing-speed guard (:func:`closing_speed_guard`, docs/capture.md) on the commanded
-   velocity relative to the estimated target velocity, tightened by b_v (or by the estimate's own
-   online bound when larger), then the speed limit again;
+   velocity relative to the estimated target velocity, damped by the *measured* one (the vehicle's
+   lag ``closing_lag_s`` and the gain on its shortfall ``closing_lag_gain``), tightened by b_v (or
+   by the estimate's own online bound when larger), then the speed limit again;
 6. where the guard acts, the inward-normal part of the acceleration feed-forward is dropped, so a
    vehicle is never pushed toward the target by an attraction the guard has cancelled.
 
