@@ -183,7 +183,8 @@ def capture_control(
 
 def closing_speed_guard(
     z: np.ndarray, w: np.ndarray, P: np.ndarray, rate_s: float, margin_m: float = 0.0,
-    b_v: float | np.ndarray = 0.0,
+    b_v: float | np.ndarray = 0.0, w_meas: np.ndarray | None = None, lag_s: float = 0.0,
+    lag_gain: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Limit how fast an agent may close on the distancing ellipsoid (a velocity-level barrier).
 
@@ -200,8 +201,24 @@ def closing_speed_guard(
     relative to the *estimated* target velocity; with ``b_v`` (the bound on its error) the limit is
     tightened by b_v so that it holds for the true target velocity too.
 
-    z: (..., d) position relative to the target; w: (..., d) velocity relative to the (estimated)
-    target velocity; ``b_v`` a scalar or one bound per agent (...). Returns (limited w, active mask (...)).
+    The damped barrier (``w_meas``, the agent's *measured* velocity relative to the estimated
+    target velocity, with ``lag_s`` = τ > 0, the time constant with which the vehicle follows its
+    velocity setpoint, and ``lag_gain`` = K): a vehicle that lags its command keeps closing at
+    its measured speed for about τ after the command turned, and one that follows its command
+    with a steady shortfall (drag against a slow velocity integrator) does not do what the
+    command says at all, so a limit met by the command alone lets it through the surface (with
+    a pure lag the loop τ·d'' + d' + rate·d = 0 rings once rate·τ > 1/4). Two terms act on the
+    measured normal speed w_m: the floor is also taken at the distance predicted τ/(1 + K)
+    ahead, F = -rate·(d + τ/(1 + K)·w_m) + b_v, and where w_m is below F the command is raised
+    by K times the shortfall, F + K·(F - w_m). For a first-order lag with a steady shortfall β,
+    τ·w' = w_cmd - w - β, the loop becomes (τ/(1 + K)·λ + 1)(λ + rate) = 0: real roots -rate and
+    -(1 + K)/τ whatever rate·τ, no ringing, and the shortfall leaves the agent at most
+    β/((1 + K)·rate) inside the guarded surface (so ``margin_m`` covers β ≤ (1 + K)·rate·margin).
+    ``lag_s = 0`` (or no ``w_meas``) gives the command-only guard.
+
+    z: (..., d) position relative to the target; w, w_meas: (..., d) velocities relative to the
+    (estimated) target velocity; ``b_v`` a scalar or one bound per agent (...). Returns (limited w,
+    active mask (...)).
     """
     if rate_s <= 0.0:
         return w, np.zeros(w.shape[:-1], dtype=bool)
@@ -213,6 +230,11 @@ def closing_speed_guard(
     dist = (s - 1.0) / (2.0 * safe) - margin_m  # signed: negative inside the guarded surface
     w_n = np.einsum("...i,...i->...", w, n)
     floor = -rate_s * dist + b_v
+    if w_meas is not None and lag_s > 0.0:
+        wm_n = np.einsum("...i,...i->...", w_meas, n)
+        k = max(lag_gain, 0.0)
+        floor = np.maximum(floor, -rate_s * (dist + lag_s / (1.0 + k) * wm_n) + b_v)
+        floor = floor + k * np.maximum(floor - wm_n, 0.0)
     active = (w_n < floor) & (norm > 1e-12)
     corr = np.where(active, floor - w_n, 0.0)
     return w + corr[..., None] * n, active
