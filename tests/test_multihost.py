@@ -332,33 +332,67 @@ def test_six_agents_on_six_hosts_capture(tmp_path: Path, delay_ms: float, loss_p
     _report(f"6 agents, {delay_ms:g} ms delay, {loss_pct:g} % loss", f)
 
 
-@pytest.mark.soak
-def test_six_agents_router_killed_for_3_s_hold_then_recover(tmp_path: Path) -> None:
-    """The router is killed mid-capture and restarted 3 s later. While it is gone every agent's
-    target goes stale: after ``sensing.coast_s`` (1.5 s) each agent raises ``target_lost`` and its
-    setpoint stream holds the vehicle (zero velocity); each agent's Zenoh session reconnects on its
-    own, the target is regained, and the capture completes with no violation on truth."""
-    n = 6
-    f = _fly(tmp_path, n, router_outage_s=3.0, hold_s=30.0)
+def _router_killed(tmp_path: Path, n: int, speed: float, hold_s: float) -> None:
+    """The router is killed mid-capture (every agent in the ring) and restarted 3 s of wall time
+    later. Within the neighbour term's freshness bound (0.3 s of sim time, at least 0.25 s) every
+    agent has lost its peers' states (``peers_lost``) and holds its vehicle; after
+    ``sensing.coast_s`` its target too (``target_lost``). Each agent's Zenoh session reconnects by
+    itself (``connect/retry`` in swarmgcs/bus.py), the peers and the target are regained, and the
+    capture completes with no violation on truth."""
+    f = _fly(tmp_path, n, router_outage_s=3.0, speed=speed, hold_s=hold_s)
     assert f.outage_s is not None
     t_kill, t_back = f.outage_s
     _captured_on_truth(f, n, 1.5)
-    coast = 1.5
+    ctx = f.context()
+    kinds: dict[str, int] = {}
+    stop_s = 1.5  # sim s from the first hold setpoint to standing still (F450, from capture speeds)
+    delays: dict[str, list[float]] = {"peers_lost": [], "target_lost": [], "peers_back": [], "target_regained": []}
     for i in range(n):
         part = f.parts[i]
         assert part is not None
-        ev = json.loads((Path(part["run_dir"]) / "summary.json").read_text())["events"]  # not in the --json line
-        part["events"] = ev
-        lost = [e for e in ev if e["kind"] == "target_lost" and t_kill <= e["t_s"] <= t_back + 1.0]
-        assert lost, (i, [e for e in ev if e["kind"] != "phase"][:20])
-        back = [e for e in ev if e["kind"] == "target_regained" and e["t_s"] >= lost[0]["t_s"]]
-        assert back, (i, [e for e in ev if e["kind"] != "phase"][:20])
-        # holding: from coast_s after the kill (+0.5 s to stop) until the router was back
-        held = [m for m in f.rec.of(i) if t_kill + coast + 0.5 <= m.t_s <= t_back]
+        s = json.loads((Path(part["run_dir"]) / "summary.json").read_text())  # events: not in the --json line
+        ev = [e for e in s["events"] if e["kind"] != "phase"]
+        # peers_back: the peers heard again (peers_regained), or silent for longer than the bound
+        # after which a peer counts as gone (peers_gone: a fixed obstacle where it was last heard;
+        # at speed 2 that bound, 3 s of wall time, is as long as the outage)
+        back = {"peers_regained", "peers_gone"}
+        first = {k: next((e for e in ev if (e["kind"] in back if k == "peers_back" else e["kind"] == k)
+                          and e["t_s"] >= t_kill), None) for k in delays}
+        assert all(first.values()), (i, ev[:30], ctx)
+        peers_lost, target_lost = first["peers_lost"], first["target_lost"]
+        assert peers_lost is not None and target_lost is not None
+        # the peers go first (0.3 s of sim time), the target after coast_s; both stamped in the
+        # simulator's time base while its clock does not reach the agent (swarmgcs/supervisor/clock.py)
+        assert peers_lost["t_s"] <= target_lost["t_s"] <= t_back + 1.0, (i, ev[:30])
+        assert sorted(peers_lost["peers"]) == [j for j in range(n) if j != i], (i, peers_lost)
+        for k, e in first.items():
+            assert e is not None
+            delays[k].append(e["t_s"] - (t_kill if k.endswith("lost") else t_back))
+        kinds[first["peers_back"]["kind"]] = kinds.get(first["peers_back"]["kind"], 0) + 1  # type: ignore[index]
+        assert s["peer_stale_ticks"] > 0 and s["target_stale_ticks"] > 0, (i, s["peer_stale_ticks"])
+        # holding: from the peers' loss (+ the time to stop) until the router was back
+        t_hold = peers_lost["t_s"] + stop_s
+        held = [m for m in f.rec.of(i) if t_hold <= m.t_s <= t_back]
         assert held and max(math.hypot(m.vel_enu_m_s[0], m.vel_enu_m_s[1]) for m in held) < 0.3, (i, held[-3:])
-    assert f.summary["capture_end_s"] is not None and f.summary["capture_end_s"] > t_back, f.context()
-    regained = [min(e["t_s"] for e in p["events"] if e["kind"] == "target_regained" and e["t_s"] > t_kill) - t_back
-                for p in f.parts.values() if p is not None]
-    print(f"\nrouter killed at t={t_kill:.1f} s for {t_back - t_kill:.1f} s (sim): every agent lost the target "
-          f"within coast_s and held; regained {', '.join(f'{r:+.2f}' for r in regained)} s after the restart")
-    _report("6 agents, router killed 3 s", f)
+        assert all(m.mode == "OFFBOARD" and m.armed for m in held), (i, held[-3:])
+    assert f.summary["capture_end_s"] is not None and f.summary["capture_end_s"] > t_back, ctx
+
+    def span(v: list[float]) -> str:
+        return f"{min(v):+.2f}..{max(v):+.2f} s"
+
+    print(f"\nrouter killed at t={t_kill:.1f} s for {t_back - t_kill:.1f} s (sim, speed {speed:g}): "
+          f"peers_lost {span(delays['peers_lost'])} and target_lost {span(delays['target_lost'])} after the kill, "
+          f"peers back {span(delays['peers_back'])} and target_regained {span(delays['target_regained'])} "
+          f"after the restart ({kinds})")
+    _report(f"{n} agents, router killed 3 s", f)
+
+
+def test_three_agents_router_killed_for_3_s_hold_then_recover(tmp_path: Path) -> None:
+    """Default suite: the router-kill case with 3 agents at speed 2 (``_router_killed``)."""
+    _router_killed(tmp_path, 3, float(os.environ.get("SWARMGCS_MULTIHOST_SHORT_SPEED", "2")), hold_s=5.0)
+
+
+@pytest.mark.soak
+def test_six_agents_router_killed_for_3_s_hold_then_recover(tmp_path: Path) -> None:
+    """Soak: the router-kill case with 6 agents at speed 1 (``_router_killed``)."""
+    _router_killed(tmp_path, 6, AGENT_SPEED, hold_s=30.0)

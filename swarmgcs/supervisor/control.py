@@ -11,6 +11,7 @@ import numpy as np
 
 from swarmgcs.capture.controller import Measured, Neighbours, TargetEstimate, egress_step
 from swarmgcs.frames import FrameStack
+from swarmgcs.inputs import PeerStates
 from swarmgcs.mavlink import LocalNedSetpoint
 from swarmgcs.mission import Phase, VehicleMission
 from swarmgcs.supervisor.core import SupervisorCore
@@ -25,6 +26,7 @@ class ControlLoop(SupervisorCore):
         loop = asyncio.get_running_loop()
         nxt = loop.time()
         target_lost_reported = False
+        peers_lost: set[int] = set()  # the peers of this episode of peers_lost
         last_sim = self.sim_now()
         while True:  # cancelled once every mission has ended (EGRESS outlives the capture phase)
             self._ticked.set()
@@ -50,7 +52,25 @@ class ControlLoop(SupervisorCore):
             if not active or self.ctx.capture_over.is_set():
                 continue
             self.stats.tick_jitter_s.append(max(late, 0.0))  # a tick that controls vehicles
+            unknown = self._peers_unknown()  # peers in capture whose state went stale
+            if unknown:
+                self.stats.peer_stale_ticks += 1
+                if not peers_lost:
+                    self._event("peers_lost", -1, {"peers": unknown})
+                peers_lost.update(unknown)
+            elif peers_lost:  # heard again, or silent for so long that they are taken as gone
+                gone = self._peer_age_limits()[1]
+                assert self.peers is not None
+                dead = sorted(j for j in peers_lost if self.peers.peers[j].age_s() > gone)
+                if dead:
+                    self._event("peers_gone", -1, {"peers": dead})
+                else:
+                    self._event("peers_regained", -1, {})
+                peers_lost = set()
             if self.target_from_sensing:
+                if unknown:
+                    self._hold_all(active)
+                    continue
                 self._tick(active, None, dt_sim)
                 continue
             tgt = self.target_now()
@@ -63,7 +83,42 @@ class ControlLoop(SupervisorCore):
             if target_lost_reported:
                 self._event("target_regained", -1, {})
                 target_lost_reported = False
+            if unknown:
+                self._hold_all(active)
+                continue
             self._tick(active, tgt, dt_sim)
+
+    def _peers_unknown(self) -> list[int]:
+        """Agent: the peers whose vehicle may be close and moving but whose position is not known:
+        last heard in capture, and silent for longer than the neighbour term's freshness bound
+        (:meth:`_peer_age_limits`) but not yet for as long as it takes to declare a peer gone.
+        While there is one, this process holds its vehicles (a router outage: every agent holds
+        within that bound, instead of flying on without its neighbours' repulsion). Empty without
+        peers or with neighbours from relative sensing."""
+        if self.peers is None or self.neighbors_from_sensing:
+            return []
+        fresh, gone = self._peer_age_limits()
+        out = []
+        for j, box in self.peers.peers.items():
+            m = box.value
+            if m is not None and m.phase in _AIRBORNE and fresh < box.age_s() <= gone:
+                out.append(j)
+        return out
+
+    def _peer_age_limits(self) -> tuple[float, float]:
+        """(fresh, gone) in wall seconds: a peer's state enters the neighbour term at its shared
+        position while it is at most ``fresh`` old (0.3 s of sim time, at least 0.25 s); older than
+        ``gone`` (twice the link timeout, at least 2 s: ``PeerStates.stale_after_s``, the bound
+        after which a peer no longer counts for the fleet's start and end of capture) it enters as
+        a fixed obstacle at its last position: its agent is dead or cut off, and its vehicle is in
+        its autopilot's offboard-loss failsafe or held by its own agent, near where it was last
+        heard."""
+        return max(0.3 / self.speed, 0.25), PeerStates.stale_after_s(self.ctx.link_timeout_wall_s())
+
+    def _hold_all(self, vs: list[VehicleMission]) -> None:
+        for v in vs:
+            assert v.stream is not None
+            v.stream.update(v._hold_setpoint())
 
     def _share_states(self, sim_t: float) -> None:
         """Every control tick: own telemetry to the sensing inputs (each measurement is placed from
@@ -176,7 +231,16 @@ class ControlLoop(SupervisorCore):
             return Neighbours(offsets_m=full[..., : self.d], valid=fvalid)
         if self.peers is None:
             return None
-        return Neighbours(others_pos_m=self.peers.positions(max(0.3 / self.speed, 0.25), _AIRBORNE)[:, : self.d])
+        fresh, gone = self._peer_age_limits()
+        rows = []
+        for box in self.peers.peers.values():
+            m = box.value
+            if m is None or m.phase not in _AIRBORNE:
+                continue
+            age = box.age_s()
+            if age <= fresh or age > gone:  # in between: unknown, the capture loop holds (_peers_unknown)
+                rows.append(m.pos_enu_m)
+        return Neighbours(others_pos_m=np.asarray(rows, dtype=float).reshape(-1, 3)[:, : self.d])
 
     def _send_all(
         self, vs: list[VehicleMission], vel_enu: np.ndarray, acc_enu: np.ndarray, alt_enu_m: np.ndarray | None = None

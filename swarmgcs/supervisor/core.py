@@ -48,6 +48,7 @@ class _Stats:
     all_tick_jitter_s: list[float] = field(default_factory=list)  # every tick (start-up and landing too)
     ticks: int = 0
     target_stale_ticks: int = 0
+    peer_stale_ticks: int = 0  # agent: ticks held because a peer in capture went silent
     lost_target_ticks: dict[int, int] = field(default_factory=dict)  # sensing: ticks held without an estimate
     events: list[dict[str, Any]] = field(default_factory=list)
 

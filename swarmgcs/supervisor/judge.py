@@ -51,7 +51,7 @@ class Judge(Recorder):
             frozen = self.ctx.capture_over.is_set()  # the run is judged on the capture phase only
             # one truth sample for both judges (the Zenoh callbacks replace it from their own thread)
             snap = None
-            if self.truth is not None and (tt := self._truth_target()) is not None:
+            if self.truth is not None and (tt := self._truth_target()) is not None and self._truth_fresh():
                 vts = [box.value for box in self.truth.vehicles]
                 if any(vt is not None for vt in vts):  # truth needs the vehicles' too (a tracker alone is not)
                     snap = (tt, vts)
@@ -133,6 +133,17 @@ class Judge(Recorder):
         for ev in self.mon_flight.update(now, ids, np.array(pos), target):
             if ev.kind in ("distancing_violation", "separation"):
                 self._event(f"flight_{ev.kind}", ev.vehicle, {**ev.detail, "phase": str(by_id[ev.vehicle].phase)})
+
+    def _truth_fresh(self) -> bool:
+        """The simulator's truth is current: the mission's own target trajectory, or a
+        ``target/truth`` sample younger than 0.5 s of sim time (at least 0.25 s of wall time; the
+        simulator publishes it at 20 Hz with the vehicles' truth). When its samples stop (an
+        agent's router is gone) nothing is judged on the last ones: a vehicle is not counted as
+        held in the ring, nor its capture ended, on positions that no longer arrive."""
+        src = self.target_src
+        if src is not None and src.truth() is not None:
+            return True
+        return self.truth is not None and self.truth.target.age_s() <= max(0.5 / self.speed, 0.25)
 
     # ---------------------------------------------------------------------------- peers, sensing
     def _peer_silent(self, j: int) -> bool:

@@ -51,6 +51,7 @@ class Verdict(SupervisorCore):
             },
             "telemetry_estimate": self.mon_est.summary(),
             "target_stale_ticks": self.stats.target_stale_ticks,
+            "peer_stale_ticks": self.stats.peer_stale_ticks,
             "target_source": self.target_kind,
             "no_target": self.no_target,
             "target": getattr(self.target_src, "summary", lambda: None)(),
