@@ -89,7 +89,10 @@ class Judge(Recorder):
                 judge = self.mon_truth if self.truth is not None and self.mon_truth.last_s else self.mon_est
                 in_phase = any(v.phase is Phase.CAPTURE or v.resuming for v in self.vehicles)
                 self._own_captured = bool(judge.captured and elapsed >= hold)
-                early = self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
+                # not while the target is stale (an agent cut off from its router): its peers then look
+                # silent, and "captured and held" is not current
+                early = (self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
+                         and (self.target_from_sensing or self.target_now() is not None))
                 if elapsed >= duration or early or not in_phase:
                     self.capture_end_s = self.sim_now()
                     self._event("capture_over", -1, {"elapsed_s": round(elapsed, 2), "captured": judge.captured})
