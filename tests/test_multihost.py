@@ -187,7 +187,12 @@ def _fly(tmp_path: Path, n: int, *, delay_ms: float = 0.0, loss_pct: float = 0.0
             kids[s.index] = Child(net.exec_argv(s.ns, argv))
             stack.callback(kids[s.index].stop)
         if router_outage_s > 0:
-            assert rec.wait_for(_in_ring(n, P, c, dim), FLIGHT_TIMEOUT_S), \
+            in_ring = _in_ring(n, P, c, dim)
+
+            def ended() -> bool:  # an agent that has ended (its vehicle lost, landed) never gets there
+                return any(ch.proc.poll() is not None for ch in kids.values())
+
+            assert rec.wait_for(lambda lt: in_ring(lt) or ended(), FLIGHT_TIMEOUT_S) and not ended(), \
                 f"the fleet never got into the ring\n{kids[0].tail()}"
             t_kill = max(v.t_s for v in rec.latest().values())
             router[-1].kill()
