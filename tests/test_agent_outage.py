@@ -46,18 +46,18 @@ def test_mission_clock_stays_in_the_simulators_time_base_through_an_outage() -> 
     assert clock.now() == pytest.approx(100.1)  # fresh: the sample + its age x speed
     box.age = 0.9
     assert clock.now() == pytest.approx(100.5)  # ... at most 0.5 s beyond it (a stalled simulator)
-    # the clock's samples stop (a router outage): on at the declared speed, in the same time base,
-    # continuous at the switch
+    # the clock's samples stop (a router outage): the simulator runs on, and so does the mission
+    # clock, at the declared speed, in the same time base
     box.age = STALE_AFTER_S
-    assert clock.now() == pytest.approx(100.5)
-    box.age = STALE_AFTER_S + 3.0
-    assert clock.now() == pytest.approx(100.5 + 3.0 * speed)
+    assert clock.now() == pytest.approx(100.0 + STALE_AFTER_S * speed)
+    box.age = 4.0
+    assert clock.now() == pytest.approx(108.0)
     # the clock comes back behind the extrapolation (a simulator slower than its speed factor):
     # the mission clock does not go back, it stands still until the simulator's catches up
-    box.value, box.age = schema.Clock(t_s=104.0, sender="sitl_stub", speed=speed), 0.0
-    assert clock.now() == pytest.approx(106.5)
-    box.value = schema.Clock(t_s=107.0, sender="sitl_stub", speed=speed)
-    assert clock.now() == pytest.approx(107.0)
+    box.value, box.age = schema.Clock(t_s=106.0, sender="sitl_stub", speed=speed), 0.0
+    assert clock.now() == pytest.approx(108.0)
+    box.value = schema.Clock(t_s=108.5, sender="sitl_stub", speed=speed)
+    assert clock.now() == pytest.approx(108.5)
     # a new simulator clock followed (a new run): no floor from the old one
     clock.follow(_Box(schema.Clock(t_s=3.0, sender="sitl_stub", speed=speed), 0.0))
     assert clock.now() == pytest.approx(3.0)

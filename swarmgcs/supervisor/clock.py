@@ -39,10 +39,11 @@ class MissionClock:
           a simulator that cannot keep up with its speed factor, or stalls, must not make the
           ground station's clock run ahead).
         - Once heard, but stale (the clock's samples no longer arrive: a router outage): the
-          last sample's time plus those 0.5 s, then on at the declared speed from
-          :data:`STALE_AFTER_S` on. Never the wall time since the start of the run: that is
-          another time base (the simulator started earlier), and events stamped in it during an
-          outage would lie seconds before it.
+          last sample's time plus the wall time since it arrived × the declared speed (a step
+          forward at :data:`STALE_AFTER_S`, the time the extrapolation stood still), as the
+          simulator runs on while only the link to it is gone. Never the wall time since the
+          start of the run: that is another time base (the simulator started earlier), and
+          events stamped in it during an outage would lie seconds before it.
         - Never before a time it has already given out since the clock was first heard, so
           event stamps, the flight log and the states this process publishes (which peers reject
           when out of order) do not go back when the clock returns from an outage behind the
@@ -55,9 +56,10 @@ class MissionClock:
             msg = clock.box.value
             if msg is not None:
                 age = clock.box.age_s()
-                t = float(msg.t_s) + min(age * msg.speed, clock.max_ahead_s)
-                if age >= STALE_AFTER_S:
-                    t += (age - STALE_AFTER_S) * self.speed
+                if age < STALE_AFTER_S:
+                    t = float(msg.t_s) + min(age * msg.speed, clock.max_ahead_s)
+                else:
+                    t = float(msg.t_s) + age * self.speed
                 t = max(t, self._floor)
                 self._floor = t
                 return t
