@@ -4,7 +4,6 @@ finite measurement gets nothing, a vehicle whose estimate is lost gets the hold 
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
 from typing import Any
 
@@ -110,12 +109,16 @@ def test_mission_clock_on_the_simulators_clock_never_runs_backwards(monkeypatch:
             seen.append(clock.now())
             assert seen[-1] <= 10.1 + 0.1 * k + 0.5 + 1e-9  # never beyond SimClock's look-ahead
     assert seen == sorted(seen)
-    # a stalled simulator (no sample for seconds): "now" holds where it stopped, not wall time x speed
-    held = clock.now()
+    # no sample for seconds (a stalled simulator, or only the link to it gone: the receiver cannot
+    # tell): the clock runs on from the last sample at the declared speed, never the wall time
+    # since the run started (another time base); when samples return behind it, it stands still
+    last_t = 10.1 + 0.1 * 29
     age[0] = 5.0
-    assert clock.now() == pytest.approx(held)
-    age[0] = 11.0  # gone for longer than STALE_S: wall time x speed runs on
-    assert clock.now() == pytest.approx((time.monotonic() - clock.t0) * 3.0, abs=0.1)
+    assert clock.now() == pytest.approx(last_t + 5.0 * 3.0)
+    ahead = clock.now()
+    box.on_sample(_Sample(last_t + 1.0))  # the simulator back, 1 sim s on: behind the extrapolation
+    age[0] = 0.0
+    assert clock.now() == pytest.approx(ahead)
     # a new timebase (a simulator restarted from t = 0) is followed, not held
     box2: Latest[schema.Clock] = Latest("k", schema.Clock)
     monkeypatch.setattr(box2, "age_s", lambda: 0.0)

@@ -51,7 +51,7 @@ class Judge(Recorder):
             frozen = self.ctx.capture_over.is_set()  # the run is judged on the capture phase only
             # one truth sample for both judges (the Zenoh callbacks replace it from their own thread)
             snap = None
-            if self.truth is not None and (tt := self._truth_target()) is not None:
+            if self.truth is not None and (tt := self._truth_target()) is not None and self._truth_fresh():
                 vts = [box.value for box in self.truth.vehicles]
                 if any(vt is not None for vt in vts):  # truth needs the vehicles' too (a tracker alone is not)
                     snap = (tt, vts)
@@ -89,7 +89,10 @@ class Judge(Recorder):
                 judge = self.mon_truth if self.truth is not None and self.mon_truth.last_s else self.mon_est
                 in_phase = any(v.phase is Phase.CAPTURE or v.resuming for v in self.vehicles)
                 self._own_captured = bool(judge.captured and elapsed >= hold)
-                early = self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
+                # not while the target is stale (an agent cut off from its router): its peers then look
+                # silent, and "captured and held" is not current
+                early = (self.mission.control.end_on_capture and self._own_captured and self._peers_captured()
+                         and (self.target_from_sensing or self.target_now() is not None))
                 if elapsed >= duration or early or not in_phase:
                     self.capture_end_s = self.sim_now()
                     self._event("capture_over", -1, {"elapsed_s": round(elapsed, 2), "captured": judge.captured})
@@ -133,6 +136,17 @@ class Judge(Recorder):
         for ev in self.mon_flight.update(now, ids, np.array(pos), target):
             if ev.kind in ("distancing_violation", "separation"):
                 self._event(f"flight_{ev.kind}", ev.vehicle, {**ev.detail, "phase": str(by_id[ev.vehicle].phase)})
+
+    def _truth_fresh(self) -> bool:
+        """The simulator's truth is current: the mission's own target trajectory, or a
+        ``target/truth`` sample younger than 0.5 s of sim time (at least 0.25 s of wall time; the
+        simulator publishes it at 20 Hz with the vehicles' truth). When its samples stop (an
+        agent's router is gone) nothing is judged on the last ones: a vehicle is not counted as
+        held in the ring, nor its capture ended, on positions that no longer arrive."""
+        src = self.target_src
+        if src is not None and src.truth() is not None:
+            return True
+        return self.truth is not None and self.truth.target.age_s() <= max(0.5 / self.speed, 0.25)
 
     # ---------------------------------------------------------------------------- peers, sensing
     def _peer_silent(self, j: int) -> bool:
