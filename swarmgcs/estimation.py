@@ -40,66 +40,35 @@ not raised while LOST (the estimate is not in use).
 absurd values, σ ≤ 0), from the future (> ``future_s`` ahead of now), stale (> ``stale_s`` old),
 out of order (not newer than the last accepted sample), no own position at the sample's time,
 outlier (innovation outside the χ² gate; after ``max_gated`` in a row the filter re-initialises).
+
+**Size.** About 620 lines: the filter and :func:`update_many`, its vectorised twin for the
+sensing hub's batches, which repeats the filter's private steps in numpy and is kept beside them
+so that the two cannot drift apart (tests/test_estimation.py compares them branch by branch).
+The own-state history and the error audit are in ``swarmgcs.estimate_support``, the χ² figures
+in ``swarmgcs.chi2``.
 """
 
 from __future__ import annotations
 
 import enum
 import math
-from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from swarmgcs import schema
+from swarmgcs.chi2 import chi2_ppf
 
 if TYPE_CHECKING:
     from swarmgcs.config import Mission
 
 
-def chi2_sf(x: float, dof: int) -> float:
-    """P(X > x) for X ~ χ² with ``dof`` = 2 or 3 degrees of freedom (closed forms)."""
-    if x <= 0.0:
-        return 1.0
-    if dof == 2:
-        return math.exp(-x / 2.0)
-    if dof == 3:
-        return math.erfc(math.sqrt(x / 2.0)) + math.sqrt(2.0 * x / math.pi) * math.exp(-x / 2.0)
-    raise ValueError(f"dof must be 2 or 3, got {dof}")
-
-
-def chi2_ppf(p: float, dof: int) -> float:
-    """The χ² quantile: x with P(X <= x) = p, ``dof`` = 2 or 3, p in (0, 1).
-
-    The same figure as ``scipy.stats.chi2.ppf`` (to 1e-12 relative for p >= 0.5) without importing
-    scipy.stats, which costs the ground station's start about a second (docs/results.md,
-    "Suite time"). Bisection on the survival function, so p close to 1 keeps its precision."""
-    if not 0.0 < p < 1.0:
-        raise ValueError(f"p must be in (0, 1), got {p}")
-    if dof == 2:
-        return -2.0 * math.log1p(-p)
-    q = 1.0 - p
-    lo, hi = 0.0, 1.0
-    while chi2_sf(hi, dof) > q:  # bracket: sf falls below q somewhere (sf(x) -> 0)
-        hi *= 2.0
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if chi2_sf(mid, dof) > q:
-            lo = mid
-        else:
-            hi = mid
-        if hi - lo <= 1e-13 * hi:
-            break
-    return 0.5 * (lo + hi)
-
 __all__ = [
     "BoundCheck",
-    "ErrorAudit",
     "EstimatorEvent",
     "EstimatorParams",
-    "OwnStateBuffer",
     "Reject",
     "TargetEstimate",
     "TargetEstimator",
@@ -107,6 +76,7 @@ __all__ = [
     "UpdateResult",
     "ca_matrices",
     "update_many",
+    "vec3",
 ]
 
 _MAX_ABS_M = 1.0e4  # m: a relative position or own position beyond this is malformed
@@ -259,7 +229,7 @@ _KRON_BASIS = np.stack([np.kron(np.eye(9)[k].reshape(3, 3), np.eye(3)).ravel() f
 _KRON_BASIS.flags.writeable = False
 
 
-def _vec3(v: Any) -> tuple[float, float, float] | None:
+def vec3(v: Any) -> tuple[float, float, float] | None:
     """Three finite, not absurd floats from a tuple/array, else None (cheap: no numpy calls)."""
     try:
         if len(v) != 3:
@@ -347,7 +317,7 @@ class TargetEstimator:
         ``valid = False``, accepted with no Kalman step), else the measurement to apply."""
         t = sample.t_s
         sig_r, sig_b = sample.range_sigma_m, sample.bearing_sigma_rad
-        rel = _vec3(sample.rel_pos_enu_m)
+        rel = vec3(sample.rel_pos_enu_m)
         if not math.isfinite(t) or rel is None or not (math.isfinite(sig_r) and sig_r > 0) or not (
             math.isfinite(sig_b) and sig_b >= 0
         ):
@@ -363,7 +333,7 @@ class TargetEstimator:
             self.accepted += 1
             self.no_detection += 1
             return _ACCEPTED
-        own = _vec3(own_pos_enu_m) if own_pos_enu_m is not None else None
+        own = vec3(own_pos_enu_m) if own_pos_enu_m is not None else None
         if own is None:
             return self._reject(Reject.NO_OWN_STATE, "no own position at the sample time")
         return _Measurement(t, rel, own, sig_r, sig_b)
@@ -651,132 +621,3 @@ def _inv3_sym_many(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     D, E, F = a * f - c * c, b * c - a * e, a * d - b * b
     inv = np.stack((A, B, C, B, D, E, C, E, F), axis=1).reshape(-1, 3, 3) * k[:, None, None]
     return inv, good
-
-
-class OwnStateBuffer:
-    """Recent own (pos, vel) samples, to place a measurement at its own timestamp.
-
-    ``at(t)`` interpolates linearly between the two samples around ``t``, or extrapolates the
-    nearest one with its velocity up to ``max_extrapolation_s``; otherwise None. ``at_xyz`` is
-    the same as three floats (no numpy: one lookup per target sample on the sensing path).
-    """
-
-    def __init__(self, maxlen: int = 32, max_extrapolation_s: float = 0.5) -> None:
-        self._buf: deque[tuple[float, tuple[float, float, float], tuple[float, float, float]]] = deque(maxlen=maxlen)
-        self.max_extrapolation_s = max_extrapolation_s
-
-    def push(self, t_s: float, pos_enu_m: np.ndarray, vel_enu_m_s: np.ndarray) -> bool:
-        p, v = _vec3(pos_enu_m), _vec3(vel_enu_m_s)
-        if p is None or v is None or not math.isfinite(t_s):
-            return False
-        if self._buf and t_s <= self._buf[-1][0]:
-            if t_s == self._buf[-1][0]:
-                self._buf[-1] = (t_s, p, v)
-                return True
-            return False
-        self._buf.append((t_s, p, v))
-        return True
-
-    def at(self, t_s: float) -> np.ndarray | None:
-        xyz = self.at_xyz(t_s)
-        return None if xyz is None else np.array(xyz)
-
-    def at_xyz(self, t_s: float) -> tuple[float, float, float] | None:
-        if not self._buf:
-            return None
-        buf = self._buf
-        end = buf[-1] if t_s >= buf[-1][0] else buf[0] if t_s <= buf[0][0] else None
-        if end is not None:
-            t0, p0, v0 = end
-            dt = t_s - t0
-            if abs(dt) > self.max_extrapolation_s:
-                return None
-            return p0[0] + v0[0] * dt, p0[1] + v0[1] * dt, p0[2] + v0[2] * dt
-        for k in range(len(buf) - 1, 0, -1):
-            ta, pa, _ = buf[k - 1]
-            tb, pb, _ = buf[k]
-            if ta <= t_s <= tb:
-                w = (t_s - ta) / (tb - ta)
-                return pa[0] + w * (pb[0] - pa[0]), pa[1] + w * (pb[1] - pa[1]), pa[2] + w * (pb[2] - pa[2])
-        return None  # pragma: no cover - the bracketing loop always finds an interval
-
-
-@dataclass
-class ErrorAudit:
-    """Estimate errors against ground truth (when a simulator provides it), per vehicle.
-
-    Counts samples where ‖v_T − v̂_T‖ > b_v or ‖a_T − â_T‖ > b_a, once the estimate has left
-    CONVERGING and is in use; the start of an excess episode is an ``estimate_error_exceeded``
-    event (an episode ends after ``clear_s`` within both bounds). Also counts where the truth
-    error exceeds the filter's *own* bound (its consistency). Keeps at most ``max_kept`` errors
-    for the percentiles.
-    """
-
-    b_v_m_s: float
-    b_a_m_s2: float
-    dim: int = 3
-    clear_s: float = 2.0
-    max_kept: int = 200_000
-    episodes: int = 0
-    samples: int = 0
-    over_b_v: int = 0
-    over_b_a: int = 0
-    over_own_bound: int = 0
-    max_vel_err_m_s: float = 0.0
-    max_acc_err_m_s2: float = 0.0
-    _exceeding: bool = False
-    _within_since: float = -math.inf
-    _vel_errs: list[float] = field(default_factory=list)
-    _acc_errs: list[float] = field(default_factory=list)
-
-    def observe(self, est: TargetEstimate, vel_true: np.ndarray, acc_true: np.ndarray) -> EstimatorEvent | None:
-        if est.bound is BoundCheck.CONVERGING or not est.usable:
-            return None
-        d = self.dim
-        ev = float(np.linalg.norm(np.asarray(vel_true, dtype=float)[:d] - est.vel_enu_m_s[:d]))
-        ea = float(np.linalg.norm(np.asarray(acc_true, dtype=float)[:d] - est.acc_enu_m_s2[:d]))
-        self.samples += 1
-        if len(self._vel_errs) < self.max_kept:
-            self._vel_errs.append(ev)
-            self._acc_errs.append(ea)
-        self.max_vel_err_m_s = max(self.max_vel_err_m_s, ev)
-        self.max_acc_err_m_s2 = max(self.max_acc_err_m_s2, ea)
-        over = False
-        if ev > self.b_v_m_s:
-            self.over_b_v += 1
-            over = True
-        if ea > self.b_a_m_s2:
-            self.over_b_a += 1
-            over = True
-        if ev > est.bound_vel_m_s or ea > est.bound_acc_m_s2:
-            self.over_own_bound += 1
-        event = None
-        if over:
-            if not self._exceeding:
-                self.episodes += 1
-                event = EstimatorEvent(est.t_s, "estimate_error_exceeded", {
-                    "vel_err_m_s": round(ev, 4), "b_v": self.b_v_m_s, "acc_err_m_s2": round(ea, 4),
-                    "b_a": self.b_a_m_s2})
-            self._exceeding = True
-            self._within_since = math.inf
-        else:
-            self._within_since = min(self._within_since, est.t_s)
-            if self._exceeding and est.t_s - self._within_since >= self.clear_s:
-                self._exceeding = False
-        return event
-
-    def summary(self) -> dict[str, float | int]:
-        def p99(xs: list[float]) -> float:
-            return float(np.percentile(xs, 99)) if xs else 0.0
-
-        return {
-            "samples": self.samples,
-            "episodes": self.episodes,
-            "over_b_v": self.over_b_v,
-            "over_b_a": self.over_b_a,
-            "over_own_bound": self.over_own_bound,
-            "max_vel_err_m_s": round(self.max_vel_err_m_s, 4),
-            "max_acc_err_m_s2": round(self.max_acc_err_m_s2, 4),
-            "p99_vel_err_m_s": round(p99(self._vel_errs), 4),
-            "p99_acc_err_m_s2": round(p99(self._acc_errs), 4),
-        }

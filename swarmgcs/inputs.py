@@ -25,7 +25,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from swarmgcs import schema
-from swarmgcs.estimation import ErrorAudit, EstimatorEvent, TargetEstimate
+from swarmgcs.estimate_support import ErrorAudit
+from swarmgcs.estimation import EstimatorEvent, TargetEstimate
 from swarmgcs.sensing import SensingInput, sensing_prefix, stack_neighbor_offsets
 from swarmgcs.sensing_hub import SensingHub
 

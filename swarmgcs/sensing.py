@@ -56,10 +56,10 @@ import msgspec
 import numpy as np
 
 from swarmgcs import schema
+from swarmgcs.estimate_support import OwnStateBuffer
 from swarmgcs.estimation import (
     EstimatorEvent,
     EstimatorParams,
-    OwnStateBuffer,
     Reject,
     TargetEstimate,
     TargetEstimator,

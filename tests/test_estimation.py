@@ -15,19 +15,17 @@ import pytest
 
 from sitl_stub.sensing import SensorParams, sense
 from swarmgcs import schema
+from swarmgcs.chi2 import chi2_ppf, chi2_sf
 from swarmgcs.config import Target, load_mission
+from swarmgcs.estimate_support import ErrorAudit, OwnStateBuffer
 from swarmgcs.estimation import (
     BoundCheck,
-    ErrorAudit,
     EstimatorEvent,
     EstimatorParams,
-    OwnStateBuffer,
     Reject,
     TargetEstimator,
     Track,
     ca_matrices,
-    chi2_ppf,
-    chi2_sf,
     update_many,
 )
 from swarmgcs.scenario.targets import target_state
