@@ -356,7 +356,7 @@ def _flight_mission(name: str, offset: int, key_file: Path, **extra: Any) -> dic
     q = bundled("quickstart_signed")
     return {**q, "name": name,
             "fleet": {**q["fleet"], "count": N_FLIGHT, "positions_enu_m": q["fleet"]["positions_enu_m"][:N_FLIGHT]},
-            "control": {**q["control"], "settle_hold_s": 4.0, "duration_s": 40.0},
+            "control": {**q["control"], "settle_hold_s": 4.0, "duration_s": 40.0, "altitude_m": 3.0},
             "sitl": {"airframe": "f450", "speed": E2E_SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S},
             "security": {"mavlink_key_file": str(key_file)}, **extra}
 
@@ -487,13 +487,28 @@ def test_keys_new_command(tmp_path: Path, capsys: pytest.CaptureFixture[str]) ->
     assert before.hex() not in out.out + out.err
 
 
-def _provision(mission: Path, cwd: Path, *extra: str, timeout_s: float = 5.0) -> Any:
+def _provision(mission: Path, cwd: Path, *extra: str, timeout_s: float = 5.0, child: bool = False) -> Any:
+    """``swarmgcs keys provision MISSION --timeout T EXTRA``: (returncode, stdout, stderr).
+
+    In this process (``swarmgcs.cli.main`` with the same argv, its output captured): the same
+    parser, command and exit status as the console script, without an interpreter start-up
+    (seconds per call on a loaded 2-core machine) between the vehicle checks; ``child=True`` runs
+    it as a child process, as a user types it."""
+    import contextlib
+    import io
     import subprocess
 
     from gcs_e2e_util import SWARMGCS
 
-    return subprocess.run([*SWARMGCS, "keys", "provision", str(mission), "--timeout", str(timeout_s), *extra],
-                          check=False, capture_output=True, text=True, timeout=120, cwd=cwd)
+    argv = ["keys", "provision", str(mission), "--timeout", str(timeout_s), *extra]
+    if child:
+        return subprocess.run([*SWARMGCS, *argv], check=False, capture_output=True, text=True, timeout=120, cwd=cwd)
+    from swarmgcs.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), pytest.raises(SystemExit) as ex:
+        main(argv)
+    return subprocess.CompletedProcess(argv, int(ex.value.code or 0), out.getvalue(), err.getvalue())
 
 
 def _quickstart_n(name: str, offset: int, **control: Any) -> dict[str, Any]:
@@ -528,8 +543,9 @@ def test_keys_provision_then_a_signed_flight_then_refused_while_armed(tmp_path: 
 
     offset = 3850
     keys = [new_key_file(tmp_path / f"uav{i}.key") for i in range(N_FLIGHT)]
-    # a capture phase long enough for the mid-flight provisioning (a child process, 2 s timeout) at speed 1
-    base = _quickstart_n("provision_flight", offset, settle_hold_s=15.0, duration_s=60.0)
+    # a capture phase long enough for the mid-flight provisioning at speed 1 (in this process, 2 s
+    # timeout: ~8 s for the two vehicles' checks), flown low (3 m: a shorter climb and landing)
+    base = _quickstart_n("provision_flight", offset, settle_hold_s=10.0, duration_s=60.0, altitude_m=3.0)
     stub_mission = write_mission(tmp_path / "stub.toml", base)
     assert wait_ports_free(stub_ports(offset, N_FLIGHT), 120.0)
 
@@ -539,7 +555,7 @@ def test_keys_provision_then_a_signed_flight_then_refused_while_armed(tmp_path: 
     with external_stub(stub_mission, offset, "--ready-delay", "1") as stub, \
             TruthRecorder(prefix=stub.prefix, connect=stub.zenoh_endpoint) as rec:
         gcs = gcs_mission_for(stub, tmp_path / "gcs.toml", base, N_FLIGHT, urls=vehicles)
-        first = _provision(gcs, tmp_path)
+        first = _provision(gcs, tmp_path, timeout_s=3.0, child=True)  # the console script, as a user runs it
         out = first.stdout.splitlines()
         assert first.returncode == 0, first.stdout + first.stderr
         for i in range(N_FLIGHT):  # each vehicle its own key, named by path
@@ -613,7 +629,7 @@ def test_key_rotation_against_the_stub(tmp_path: Path) -> None:
     with external_stub(stub_mission, offset) as stub:
         m_old = gcs_mission_for(stub, tmp_path / "old.toml", base, N_FLIGHT, security={"mavlink_key_file": str(old)})
         m_new = gcs_mission_for(stub, tmp_path / "new.toml", base, N_FLIGHT, security={"mavlink_key_file": str(new)})
-        assert _provision(m_old, tmp_path).returncode == 0
+        assert _provision(m_old, tmp_path, timeout_s=3.0).returncode == 0
         blocked = _provision(m_new, tmp_path, timeout_s=2.0)  # no --current-key: the vehicles keep the old key
         assert blocked.returncode == 1 and blocked.stdout.count("--current-key") == N_FLIGHT, blocked.stdout
         rotated = _provision(m_new, tmp_path, "--current-key", str(old), timeout_s=3.0)
