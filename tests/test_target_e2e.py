@@ -1,7 +1,8 @@
 """Target sources and the preflight, flown end to end against a separately started sitl-stub.
 
 1. ``swarmgcs start`` of config/missions/px4_sitl.toml (no [sitl]: PX4's ports, target source
-   "mission") against ``sitl-stub`` started on its own, as PX4 SITL instances would be: captured,
+   "mission"; only its settle hold shortened) against ``sitl-stub`` started on its own, as PX4 SITL
+   instances would be: captured,
    0 violations on truth (the stub's vehicle truth on Zenoh); the target the ground station runs is
    heard on Zenoh by an outside subscriber (what a dashboard or an agent sees).
 2. Target source "mavlink": the stub flies the mission's target as MAVLink system 200
@@ -34,8 +35,6 @@ from gcs_e2e_util import (
     write_mission,
 )
 
-from swarmgcs.config import bundled_mission_dir
-
 pytestmark = pytest.mark.e2e
 
 N = 4
@@ -43,6 +42,9 @@ HOMES = [[3.0 * i, 0.0, 0.0] for i in range(N)]
 # The separately started stubs fly in real time: their vehicles get GPS 1 s after boot, not PX4
 # SITL's 11 s (what is judged starts once they are ready)
 READY = ("--ready-delay", "1")
+# ... and the capture ends once held 4 s, not the bundled missions' 10 s (tests/README.md "Short
+# flights"): these flights fly in real time, every sim second is a wall second
+SETTLE_HOLD_S = 4.0
 
 
 def _tcp_free(port: int) -> bool:
@@ -70,7 +72,10 @@ def test_px4_sitl_mission_target_flies_a_separate_stub(tmp_path: Path) -> None:
     with started(argv) as stub:
         assert stub.wait_line(r"^sitl-stub ready", 30.0, stream="out") is not None, stub.tail()
         with TruthRecorder(prefix="swarm/px4_sitl", connect="tcp/127.0.0.1:7447") as rec:
-            res = run_gcs(bundled_mission_dir() / "px4_sitl.toml", tmp_path, 400.0)
+            # the bundled file as it ships, but for the length of the hold that ends the capture
+            mission = write_mission(tmp_path / "px4_sitl.toml", bundled("px4_sitl"),
+                                    control={"settle_hold_s": SETTLE_HOLD_S})
+            res = run_gcs(mission, tmp_path, 400.0)
             heard = list(rec.target)
     err = "\n".join(res.stderr)
     assert res.code == 0, err[-3000:]
@@ -96,7 +101,8 @@ def test_mavlink_target_vehicle_end_to_end(tmp_path: Path) -> None:
     with external_stub(stub_mission, off, "--target-vehicle", "200", *READY) as stub:
         mission = gcs_mission_for(stub, tmp_path / "gcs.toml", base, N, fleet={"positions_enu_m": HOMES},
                                   target={"source": "mavlink", "url": f"udpin://127.0.0.1:{14560 + off}",
-                                          "sysid": 200, "clock": "capture"})
+                                          "sysid": 200, "clock": "capture"},
+                                  control={"settle_hold_s": SETTLE_HOLD_S, "altitude_m": 3.0})
         res = run_gcs(mission, tmp_path, 400.0)
     err = "\n".join(res.stderr)
     assert res.code == 0, err[-3000:]
