@@ -65,7 +65,8 @@ def test_flight_over_mutual_tls_and_passwords_captures_and_rejects_forgers(
 def _fly(pki: Pki, rogue_pki: Pki, tmp_path: Path, zt: dict[str, object], broker: Broker, topic_prefix: str) -> None:
     mqtt = broker.config(topic_prefix=topic_prefix)
     mission = e2e_mission(tmp_path / "mission.toml", zenoh=zt, mqtt=mqtt,
-                          control={**COMPLETE_TABLES["control"], "duration_s": 40.0})
+                          control={**COMPLETE_TABLES["control"], "duration_s": 40.0,
+                                   "altitude_m": 3.0})  # flown low: a shorter climb and landing
     prefix = "swarm/quickstart"
     cmd, ack = f"{topic_prefix}/quickstart/cmd", f"{topic_prefix}/quickstart/cmd/ack"
     with flying(mission, tmp_path / "runs") as fl, \
