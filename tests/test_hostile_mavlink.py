@@ -15,7 +15,8 @@ ground truth (Zenoh) and on the run's summary.json and flight log:
   setpoint is computed from them (the flight log holds only plausible telemetry and finite
   setpoints); when every position of a vehicle stays implausible for longer than
   ``control.link_timeout_s``, that vehicle looks lost: it is declared LOST and PX4's offboard-loss
-  failsafe takes it, while the others go on capturing.
+  failsafe takes it, while the others go on capturing; heard plausibly again once landed, it is
+  re-attached (landed, disarmed), never while its telemetry stays implausible.
 """
 
 from __future__ import annotations
@@ -61,7 +62,8 @@ def _mission(name: str, offset: int, vehicles: list[dict[str, Any]] | None = Non
     q = bundled("quickstart")
     m = {**q, "name": name,
          "fleet": {**q["fleet"], "count": N, "positions_enu_m": q["fleet"]["positions_enu_m"][:N]},
-         "control": {**q["control"], "settle_hold_s": 6.0, "duration_s": 60.0},
+         # flown low (3 m): shorter climbs and landings, the failsafe's landing too
+         "control": {**q["control"], "settle_hold_s": 6.0, "duration_s": 60.0, "altitude_m": 3.0},
          "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S}}
     if vehicles is not None:
         m["vehicles"] = vehicles
@@ -324,6 +326,15 @@ def test_corrupt_telemetry_from_the_vehicles_own_address_is_gated(tmp_path: Path
             with relay.lock:
                 relay.corrupt = True
             t_corrupt = max(v.t_s for v in rec.latest().values())
+            # 3. LOST on the ground station's progress line, landed and disarmed by its failsafe:
+            # the corruption ends; heard plausibly again, it is re-attached (not waited for through
+            # the whole re-attach window, swarmgcs/mission.py REATTACH_WINDOW_S)
+            assert ch.wait_line(rf"^\[\s*[\d.]+ s\] .*\buav{victim}:LOST\b", 60.0), ch.tail()
+            assert rec.wait_for(lambda lt: lt[victim].t_s > t_corrupt and lt[victim].on_ground
+                                and not lt[victim].armed, 60.0), rec.latest()
+            with relay.lock:
+                relay.corrupt = False
+            t_lift = max(v.t_s for v in rec.latest().values())
             r = finish_run(ch, tmp_path, 240.0)
             track = rec.of(victim)
             others = {i: rec.of(i) for i in range(N) if i != victim}
@@ -346,9 +357,15 @@ def test_corrupt_telemetry_from_the_vehicles_own_address_is_gated(tmp_path: Path
     assert lost and lost[0]["from"] == "CAPTURE", ctx
     link_timeout_s = bundled("quickstart")["control"].get("link_timeout_s", 3.0)
     assert lost[0]["heartbeat_age_s"] < link_timeout_s, f"lost by silence, not by implausible telemetry: {ctx}"
-    assert s["vehicles"][f"uav{victim}"]["final_phase"] == "LOST", ctx
+    # implausible telemetry is never "heard again": re-attached only once the corruption ended (the
+    # run clock follows the stub's 10 Hz clock topic: a sample may stand up to 0.1 s behind t_lift),
+    # then seen landed and disarmed (the heartbeat it is re-attached on, 1 Hz, may still say armed)
+    back = [e for e in s["events"] if e["kind"] == "reattached" and e["vehicle"] == victim]
+    assert len(back) == 1 and back[0]["t_s"] > t_lift - 0.25, (t_lift, ctx)
+    assert s["vehicles"][f"uav{victim}"]["final_phase"] == "DONE" and s["vehicles"][f"uav{victim}"]["reattached"], ctx
+    assert track[-1].on_ground and not track[-1].armed, track[-1]
     assert all(s["vehicles"][f"uav{i}"]["final_phase"] == "DONE" for i in others), ctx
-    assert r.code == 1, ctx  # a lost vehicle is not a success
+    assert r.code == 1, ctx  # a vehicle lost for a while is not a success
     # truth: PX4's offboard-loss failsafe took the victim (the stream stopped when it was declared lost)
     after = [m for m in track if m.t_s >= t_corrupt]
     first = next((m for m in after if m.mode != "OFFBOARD"), None)
