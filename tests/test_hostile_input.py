@@ -1,8 +1,9 @@
 """Hostile inputs on the ground station's other doors, during real stub flights (issue 14).
 
-Each case is a short ``swarmgcs start`` flight (2 vehicles, the e2e speed, ``end_on_capture``),
-the bundled simulator a child of the ground station, judged on what the ground station writes
-(summary.json, its console, its MQTT acks) and on the simulator's own truth (Zenoh
+Both cases are judged on one short ``swarmgcs start`` flight (module-scoped ``hostile_flight``: 2
+vehicles, the e2e speed, ``end_on_capture``, the bundled simulator a child of the ground station)
+that gets both attacks mid-capture, one after the other; each test judges its attack on what the
+ground station writes (summary.json, its console, its MQTT acks) and on the simulator's own truth (Zenoh
 ``<prefix>/uav/<id>/truth``):
 
 - **a future-stamped target sample**: one well-formed ``target/truth`` with ``t_s = 1e6``, from a
@@ -29,12 +30,13 @@ import re
 import socket
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import Broker, MqttRecorder, free_port_offset, needs_mosquitto, unique_prefix
+from conftest import HAVE_MOSQUITTO, Broker, MqttRecorder, free_port_offset, needs_mosquitto, unique_prefix
 from gcs_e2e_util import (
     SWARMGCS,
     Child,
@@ -116,82 +118,108 @@ def _common(r: RunResult) -> str:
 
 
 # --------------------------------------------------------------------- (a) future-stamped target
-def test_a_future_stamped_target_sample_is_rejected_and_the_swarm_keeps_the_real_target(tmp_path: Path) -> None:
+@dataclass
+class HostileInputFlight:
+    """One flight with both attacks mid-capture (tests/README.md "One flight, many tests"): the
+    future-stamped target sample, then (Mosquitto installed) the MQTT flood; what each test judges."""
+
+    r: RunResult
+    run_dir: Path  # the conftest hook reads the simulator's account of its speed here
+    landed: bool  # truth: every vehicle on the ground, disarmed, after the run
+    t_attack_s: float  # the genuine target sample's t_s when the forged one was put
+    topic: str  # the MQTT topic root of the flight
+    ids: list[str]  # the flood's command ids, in order (empty without Mosquitto)
+    acks: dict[str, Any]  # id -> (message, body): the first ack of each command
+    msgs: list[Any]  # everything the MQTT recorder saw
+
+
+@pytest.fixture(scope="module")
+def hostile_flight(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> HostileInputFlight:
+    import zenoh
+
+    tmp_path = tmp_path_factory.mktemp("hostile_input")
+    broker: Broker | None = request.getfixturevalue("broker") if HAVE_MOSQUITTO else None
+    name = "hostile_input"
+    prefix = unique_prefix()
+    topic = f"{prefix}/{name}"
+    ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
+    tables: dict[str, Any] = {"zenoh": {"listen": [ep]}}
+    if broker is not None:
+        tables["mqtt"] = broker.config(topic_prefix=prefix).model_dump(exclude_none=True)
+    path = _mission(tmp_path, name, **tables)
+    ids = [f"flood-{k}" for k in range(FLOOD)] if broker is not None else []
+    acks: dict[str, Any] = {}
+    with ExitStack() as stack:
+        mq = stack.enter_context(MqttRecorder(broker.port, f"{topic}/#")) if broker is not None else None
+        ch, rec, zprefix = stack.enter_context(_flight(path, tmp_path))
+        assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
+        # 1. one target sample stamped t = 1e6 s, straight into the ground station's Zenoh listener
+        attacker = zenoh.open(zenoh_config([], [ep]))  # a peer linked straight to the ground station
+        stack.callback(attacker.close)
+        pub = attacker.declare_publisher(schema.key_target_truth(zprefix))
+        deadline = time.monotonic() + 10.0
+        while not _matching(pub):  # the ground station's subscriber is reached
+            assert time.monotonic() < deadline, "the ground station's target subscriber never matched"
+            time.sleep(0.02)
+        genuine = rec.target[-1]
+        pub.put(schema.encode(schema.TargetTruth(
+            t_s=1e6, sender="sitl_stub", pos_enu_m=genuine.pos_enu_m, vel_enu_m_s=genuine.vel_enu_m_s,
+            acc_enu_m_s2=genuine.acc_enu_m_s2)))
+        t_attack_s = genuine.t_s
+        # 2. the flood: alternating hold/resume of vehicle 1 from the operator account
+        if mq is not None:
+            for k, cmd_id in enumerate(ids):
+                action = "hold" if k % 2 == 0 else "resume"  # the last one is a resume
+                mq.publish(f"{topic}/cmd", json.dumps({"id": cmd_id, "action": action, "vehicles": [1]}))
+
+            def every_ack(m: Any) -> bool:
+                if m.topic == f"{topic}/cmd/ack":
+                    body = m.json()
+                    acks.setdefault(body["id"], (m, body))
+                return len(acks) == FLOOD
+
+            assert mq.wait_for(every_ack, 30.0), f"{len(acks)} of {FLOOD} acks\n{ch.tail()}"
+        r = finish_run(ch, tmp_path, 120.0)
+        landed = rec.wait_for(_landed_disarmed, 5.0)
+        if not landed:
+            print(f"not landed and disarmed: {rec.latest()}")
+        msgs = mq.snapshot() if mq is not None else []
+    return HostileInputFlight(r, r.run_dir, landed, t_attack_s, topic, ids, acks, msgs)
+
+
+def test_a_future_stamped_target_sample_is_rejected_and_the_swarm_keeps_the_real_target(
+    hostile_flight: HostileInputFlight,
+) -> None:
     """One ``target/truth`` stamped t = 1e6 s, sender "sitl_stub", into the ground station's own
     Zenoh listener mid-capture: rejected as ``future``; the genuine samples that follow are used
     (no target_lost), the capture succeeds, every vehicle lands, exit 0."""
-    import zenoh
-
-    ep = f"tcp/127.0.0.1:{_free_tcp_port()}"
-    path = _mission(tmp_path, "future_target", zenoh={"listen": [ep]})
-    with _flight(path, tmp_path) as (ch, rec, prefix):
-        assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
-        attacker = zenoh.open(zenoh_config([], [ep]))  # a peer linked straight to the ground station
-        try:
-            pub = attacker.declare_publisher(schema.key_target_truth(prefix))
-            deadline = time.monotonic() + 10.0
-            while not _matching(pub):  # the ground station's subscriber is reached
-                assert time.monotonic() < deadline, "the ground station's target subscriber never matched"
-                time.sleep(0.02)
-            genuine = rec.target[-1]
-            pub.put(schema.encode(schema.TargetTruth(
-                t_s=1e6, sender="sitl_stub", pos_enu_m=genuine.pos_enu_m, vel_enu_m_s=genuine.vel_enu_m_s,
-                acc_enu_m_s2=genuine.acc_enu_m_s2)))
-            t_attack_s = genuine.t_s
-            r = finish_run(ch, tmp_path, 120.0)
-        finally:
-            attacker.close()
-        assert rec.wait_for(_landed_disarmed, 5.0), rec.latest()
+    fl = hostile_flight
+    r = fl.r
     ctx = _common(r)
+    assert fl.landed, ctx
     s = r.summary
     assert s["zenoh_rejected_by_reason"]["truth"]["future"] >= 1, (s["zenoh_rejected_by_reason"], ctx)
     assert not any(e["kind"] == "target_lost" for e in s["events"]), ctx
-    # the capture was judged after the bad sample arrived, on the genuine target
-    assert s["capture_end_s"] is not None and s["capture_end_s"] > t_attack_s, ctx
+    assert s["capture_end_s"] is not None and s["capture_end_s"] > fl.t_attack_s, ctx
     assert s["captured"] is True and s["distancing_violations"] == 0, ctx
     assert r.code == 0, ctx
 
 
-# ---------------------------------------------------------------------------- (b) MQTT flood
 @needs_mosquitto
-def test_an_mqtt_hold_resume_flood_leaves_no_backlog_and_the_fleet_lands(broker: Broker, tmp_path: Path) -> None:
+def test_an_mqtt_hold_resume_flood_leaves_no_backlog_and_the_fleet_lands(hostile_flight: HostileInputFlight) -> None:
     """1000 alternating hold/resume for every vehicle, from the operator account, mid-capture:
     every command is acknowledged once; the waiting ones are dropped ``superseded``/``expired``;
     after the flood at most the command then running and the newest (a resume) execute, and then
     nothing; the fleet lands; summary.json counts the drops; exit 0 when captured, else 1."""
-    prefix = unique_prefix()
-    name = "mqtt_flood"
-    topic = f"{prefix}/{name}"
-    mqtt = broker.config(topic_prefix=prefix).model_dump(exclude_none=True)
-    path = _mission(tmp_path, name, mqtt=mqtt)
-    ids = [f"flood-{k}" for k in range(FLOOD)]
-    with MqttRecorder(broker.port, f"{topic}/#") as mq, _flight(path, tmp_path) as (ch, rec, _prefix):
-        assert ch.wait_line(_all_capture(N), 90.0), ch.tail()
-        for k, cmd_id in enumerate(ids):
-            action = "hold" if k % 2 == 0 else "resume"  # the last one is a resume
-            mq.publish(f"{topic}/cmd", json.dumps({"id": cmd_id, "action": action, "vehicles": [1]}))
-        acks: dict[str, Any] = {}
-
-        def every_ack(m: Any) -> bool:
-            if m.topic == f"{topic}/cmd/ack":
-                body = m.json()
-                acks.setdefault(body["id"], (m, body))
-            return len(acks) == FLOOD
-
-        assert mq.wait_for(every_ack, 30.0), f"{len(acks)} of {FLOOD} acks\n{ch.tail()}"
-        r = finish_run(ch, tmp_path, 120.0)
-        assert rec.wait_for(_landed_disarmed, 5.0), rec.latest()
-        msgs = mq.snapshot()
-    all_acks = [m for m in msgs if m.topic == f"{topic}/cmd/ack"]
-    # "after the flood" is when the ground station had the newest command: the first ack that
-    # names it (a waiting command superseded by it, or its own ack). The broker may hand the last
-    # commands to the ground station later than to this recorder (a loaded machine), so the end of
-    # the test's publishing is not that moment.
+    fl = hostile_flight
+    r, ids, acks, topic = fl.r, fl.ids, fl.acks, fl.topic
+    all_acks = [m for m in fl.msgs if m.topic == f"{topic}/cmd/ack"]
     newest = f"'{ids[-1]}'"
     mark = next(k for k, m in enumerate(all_acks)
                 if m.json()["id"] == ids[-1] or newest in str(m.json().get("reason", "")))
     acked_after_flood = {m.json()["id"] for m in all_acks[mark:]}
     ctx = _common(r)
+    assert fl.landed, ctx
     s = r.summary
     assert len(all_acks) == FLOOD and set(acks) == set(ids), ctx  # exactly one ack each
     dropped = {i for i, (_, b) in acks.items() if re.match(r"(superseded|expired)", str(b.get("reason", "")))}
