@@ -274,7 +274,8 @@ def test_vehicle_nobody_answers_for_fails_alone(tmp_path: Path) -> None:
         return [{"url": f"udpin://127.0.0.1:{14540 + offset}", "sysid": 1},
                 {"url": f"udpin://127.0.0.1:{dead_port}", "sysid": 2}]
 
-    r, truth = _run_against("fault_nolink", [], urls, tmp_path, offset, n_stub=1, n=2, ready_timeout_s=6.0)
+    # ready_timeout_s bounds uav1's wait (and, at half of it, the take-off gate's wait for uav1's position)
+    r, truth = _run_against("fault_nolink", [], urls, tmp_path, offset, n_stub=1, n=2, ready_timeout_s=4.0)
     s = r.summary
     ctx = f"exit {r.code}; {s['vehicles']}; stdout {r.stdout}; stderr {r.stderr[-6:]}"
     v1 = s["vehicles"]["uav1"]
