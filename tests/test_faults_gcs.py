@@ -1,7 +1,7 @@
 """Ground-station faults end to end (issue 5, acceptance 3), judged on the simulator's ground truth.
 
 - **link cut** mid-capture (``[sitl] faults``: vehicle 1's link goes silent in both directions for
-  20 s): the ground station marks it LOST and the others stay captured; the stub's truth shows the
+  16 s): the ground station marks it LOST and the others stay captured; the stub's truth shows the
   cut vehicle failing safe through PX4's offboard-loss failsafe (leaves OFFBOARD within
   COM_OF_LOSS_T, descends in place, lands, disarms) while the others stay in OFFBOARD; when its
   link comes back the ground station re-attaches it (seen landed and disarmed: DONE);
@@ -62,8 +62,8 @@ COM_OF_LOSS_T_S = 1.0  # the stub's (and PX4's) default offboard-loss timeout
 FAILSAFE_MARGIN_S = 1.0  # detection granularity (50 Hz commander, 20 Hz truth) and the last setpoint's age
 ALTITUDE_M = 3.0  # low flights keep the fault tests short
 BRAKING_M = 2.5  # horizontal travel allowed after a failsafe: braking from ring speed (≤ 2 m/s) in place
-# GPS fix 2 s after boot ([sitl] ready_delay_s) instead of PX4 SITL's 11 s, in the flights whose fault
-# comes once every vehicle is in the capture (not the link cut: its outage is timed on the sim clock)
+# GPS fix 2 s after boot ([sitl] ready_delay_s) instead of PX4 SITL's 11 s: every fault here comes once
+# the vehicles are in the capture (the link cut's outage, timed on the sim clock, is set for this delay)
 READY_DELAY_S = 2.0
 
 
@@ -127,16 +127,17 @@ def _assert_failed_safe(track: list[schema.VehicleTruth], t_loss: float, what: s
 
 # ----------------------------------------------------------------------------------- link cut
 def test_link_cut_mid_capture_others_stay_captured(tmp_path: Path) -> None:
-    """Vehicle 1's link is cut mid-capture: it is LOST and fails safe; the other three stay captured;
+    """Vehicle 1's link is cut mid-capture: it is LOST and fails safe; the other two stay captured;
     heard again after the cut, it is re-attached (landed, disarmed)."""
-    offset, n, cut = 1550, 4, 1  # fixed offsets are distinct across the test files (pytest -n 2)
-    # Sim timeline: ready at 11 s, CAPTURE from ~19 s; the link of vehicle 1 dies at 40 s for 20 s
-    # (LOST at ~43 s, landed by its failsafe by ~55 s, heard again at 60 s: inside the re-attach
-    # window of swarmgcs/mission.py, 30 s after LOST). settle_hold_s keeps the capture phase
-    # running well past the cut.
-    t0, t1 = 40.0, 60.0
-    mission = _base("fault_linkcut", n, settle_hold_s=20.0, duration_s=120.0, altitude_m=5.0)
-    mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset,
+    offset, n, cut = 1550, 3, 1  # fixed offsets are distinct across the test files (pytest -n 2)
+    # Sim timeline: ready at 2 s ([sitl] ready_delay_s), CAPTURE from ~10 s, contained from ~21 s;
+    # the link of vehicle 1 dies at 31 s for 16 s (LOST at ~34 s, landed from 3 m and disarmed by
+    # its failsafe by ~43 s, heard again at 47 s: inside the re-attach window of
+    # swarmgcs/mission.py, 30 s after LOST). settle_hold_s keeps the capture phase running well
+    # past the cut. The outage is timed on the sim clock: it moves with the ready delay.
+    t0, t1 = 31.0, 47.0
+    mission = _base("fault_linkcut", n, settle_hold_s=20.0, duration_s=120.0)
+    mission["sitl"] = {"airframe": "f450", "speed": SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S,
                        "faults": [{"vehicle": cut, "outages_s": [[t0, t1]]}]}
     path = write_mission(tmp_path / "linkcut.toml", mission)
     assert wait_ports_free(stub_ports(offset, n), 120.0)
