@@ -348,6 +348,15 @@ class Sitl(_Strict):
         return v
 
 
+class Mavlink(_Strict):
+    """What the ground station asks of (and reads from) the vehicles' MAVLink (docs/px4.md)."""
+
+    # "used": after a vehicle's first heartbeat, SET_MESSAGE_INTERVAL for the streams it reads at the
+    # rates it needs, the others stopped, and frames it does not read skipped undecoded
+    # (swarmgcs/mavlink/rates.py); "all": PX4's streams left as they are, every frame decoded
+    streams: Literal["used", "all"] = "used"
+
+
 _URL_RE = re.compile(r"^(udpin|udpout|tcpout)://[^:/\s]+:\d{1,5}$|^serial://[^:\s]+(:\d+)?$")
 
 
@@ -389,6 +398,7 @@ class Mission(_Strict):
     sim: Sim = Field(default_factory=Sim)
     control: Control = Field(default_factory=Control)
     vehicles: Annotated[list[Vehicle], Field(max_length=MAX_VEHICLES)] = Field(default_factory=list)
+    mavlink: Mavlink = Field(default_factory=Mavlink)
     sitl: Sitl | None = None
     zenoh: Zenoh = Field(default_factory=Zenoh)
     mqtt: Mqtt | None = None

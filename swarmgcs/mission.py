@@ -45,7 +45,6 @@ from swarmgcs.mavlink import (
     VehicleNotReady,
     VehicleState,
     WaitTimeout,
-    mavlink2,
 )
 
 __all__ = ["MissionContext", "Phase", "StopRequested", "VehicleMission"]
@@ -102,15 +101,6 @@ class MissionContext:
     stop: asyncio.Event = field(default_factory=asyncio.Event)
     capture_over: asyncio.Event = field(default_factory=asyncio.Event)
     land_all: bool = False  # set with stop when the stop means "land" whatever end_action says
-    stream_rates_hz: tuple[tuple[int, float], ...] = (
-        (mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 50.0),
-        # nothing on the ground station reads ATTITUDE; at 100 vehicles 10 Hz of it was ~14 % of
-        # the datagrams on PX4's shared port 14549 (benchmarks/gcs_scale.py)
-        (mavlink2.MAVLINK_MSG_ID_ATTITUDE, 0.0),
-        (mavlink2.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, 0.0),  # 0 = stop
-        (mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU, 0.0),
-        (mavlink2.MAVLINK_MSG_ID_ODOMETRY, 0.0),
-    )
     on_event: Callable[[str, int, dict[str, Any]], None] = lambda kind, vid, detail: None
     links_gone: str | None = None
     """Set (with ``stop``) when no vehicle can be reached any more (the simulator child died): the
@@ -342,16 +332,8 @@ class VehicleMission:
         org = st.gps_origin if st.gps_origin is not None else st.home
         assert org is not None
         self.frame = LocalFrame.from_origins(Geodetic(org.lat_deg, org.lon_deg, org.alt_amsl_m), ctx.mission_origin)
-        # Ask for the streams the capture loop needs and trim the heavy ones it does not read
-        # (PX4's onboard link sends ~400 msg/s per vehicle; this is what lets one process carry
-        # many vehicles). Best effort: a refusal is logged, not fatal. Rates are in sim Hz.
-        for msg_id, hz in ctx.stream_rates_hz:
-            try:
-                await self._race(
-                    link.set_message_interval(msg_id, hz * ctx.speed if hz > 0 else 0.0, policy=self._policy())
-                )
-            except CommandError as err:
-                log.warning("%s: SET_MESSAGE_INTERVAL(%d) refused: %s", self.name, msg_id, err)
+        # the stream rates were asked for at the first heartbeat (MavlinkConnection(stream_plan=...),
+        # swarmgcs/mavlink/rates.py), in the background
         if st.armed and st.in_air:
             self.reattached = True
             ctx.on_event("reattached", self.index, {"mode": st.heartbeat.mode_name if st.heartbeat else "?"})

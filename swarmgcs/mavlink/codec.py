@@ -8,6 +8,12 @@ timestamp. ``mavutil`` is never imported.
 - Messages the dialect does not know (PX4 v1.16 sends ids 8, 380, 410 EVENT, 411) come back as
   pymavlink ``MAVLink_unknown`` objects whose header is filled in from the frame, so
   ``get_srcSystem()`` works for them; they are counted per id.
+- ``decode(..., wanted=ids)`` skips, uncounted by pymavlink, every whole frame of a datagram whose
+  message id (read from its header) is not in ``ids``: no message object is built, no CRC or
+  signature is checked for it (nothing reads it); skipped frames are counted per id
+  (``CodecStats.skipped_by_id``). From the first byte that does not start a whole frame on,
+  the rest of the datagram goes to pymavlink as before (bad data counted, garbage never skipped
+  as a frame it cannot be).
 - Outgoing MAVLink 2 signing with an optional 32-byte key.
 - PX4 bytewise parameter encoding helpers (INT32 values travel as the float with the same bytes).
 """
@@ -20,7 +26,7 @@ import logging
 import math
 import struct
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Container, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -48,6 +54,8 @@ _V1_MARKER = 0xFE
 _V2_MARKER = 0xFD
 _V2_HEADER_LEN = 10
 _V1_HEADER_LEN = 6
+_IFLAG_SIGNED = 0x01  # MAVLINK_IFLAG_SIGNED: a 13-byte signature follows the checksum
+_SIGNATURE_LEN = 13
 
 
 @dataclass(frozen=True, slots=True)
@@ -62,6 +70,9 @@ class CodecStats:
     tx_bytes: int
     unknown_by_id: Mapping[int, int] = field(default_factory=dict)
     last_bad_reason: str | None = None
+    rx_skipped: int = 0
+    """Whole frames skipped undecoded (their id not wanted: ``decode(..., wanted=...)``)."""
+    skipped_by_id: Mapping[int, int] = field(default_factory=dict)
 
 
 class _SigningMAVLink(mavlink2.MAVLink):
@@ -131,6 +142,7 @@ class MavlinkCodec:
         self._tx_messages = 0
         self._tx_bytes = 0
         self._unknown: collections.Counter[int] = collections.Counter()
+        self._skipped: collections.Counter[int] = collections.Counter()
         self._last_bad_reason: str | None = None
         if signing_key is not None:
             self.enable_signing(signing_key, link_id=signing_link_id, accept_unsigned=accept_unsigned)
@@ -164,6 +176,8 @@ class MavlinkCodec:
             tx_bytes=self._tx_bytes,
             unknown_by_id=dict(self._unknown),
             last_bad_reason=self._last_bad_reason,
+            rx_skipped=sum(self._skipped.values()),
+            skipped_by_id=dict(self._skipped),
         )
 
     # -- signing ----------------------------------------------------------------------------
@@ -259,9 +273,19 @@ class MavlinkCodec:
         self._tx_bytes += n
 
     # -- decode -----------------------------------------------------------------------------
-    def decode(self, data: bytes, *, datagram: bool = True) -> list[MavMessage]:
-        """Every complete, valid message in ``data``. Never raises on malformed input."""
+    def decode(
+        self, data: bytes, *, datagram: bool = True, wanted: Container[int] | None = None
+    ) -> list[MavMessage]:
+        """Every complete, valid message in ``data``. Never raises on malformed input.
+
+        With ``wanted`` (datagrams only, and only while no partial frame is buffered), whole
+        frames whose message id is not in it are skipped without being parsed (the module
+        docstring)."""
         self._rx_bytes += len(data)
+        if wanted is not None and datagram and self._mav.buf_len() == 0:
+            data = self._skip_unwanted(data, wanted)
+            if not data:
+                return []
         out: list[MavMessage] = []
         try:
             msgs = self._mav.parse_buffer(data)
@@ -285,6 +309,47 @@ class MavlinkCodec:
             self._bad(f"truncated frame: {self._mav.buf_len()} bytes left at end of datagram")
             self._reset_parser()
         return out
+
+    def _skip_unwanted(self, data: bytes, wanted: Container[int]) -> bytes:
+        """``data`` without its whole frames of unwanted ids (counted); from the first byte that
+        does not start a whole MAVLink 1/2 frame, the rest is kept as it is, for pymavlink."""
+        n = len(data)
+        i = 0
+        keep: list[bytes] | None = None  # built only once a frame is skipped
+        start = 0  # first byte not yet copied to keep
+        skipped = self._skipped
+        while i < n:
+            marker = data[i]
+            if marker == _V2_MARKER:
+                if i + _V2_HEADER_LEN > n:
+                    break
+                incompat = data[i + 2]
+                if incompat & ~_IFLAG_SIGNED & 0xFF:
+                    break  # an incompatibility flag this dialect does not know: pymavlink decides
+                end = i + _V2_HEADER_LEN + data[i + 1] + 2 + (_SIGNATURE_LEN if incompat & _IFLAG_SIGNED else 0)
+                msg_id = data[i + 7] | (data[i + 8] << 8) | (data[i + 9] << 16)
+            elif marker == _V1_MARKER:
+                if i + _V1_HEADER_LEN > n:
+                    break
+                end = i + _V1_HEADER_LEN + data[i + 1] + 2
+                msg_id = data[i + 5]
+            else:
+                break
+            if end > n:
+                break  # truncated: pymavlink counts it
+            if msg_id not in wanted:
+                skipped[msg_id] += 1
+                if keep is None:
+                    keep = []
+                if start < i:
+                    keep.append(data[start:i])
+                start = end
+            i = end
+        if keep is None:
+            return data
+        if start < n:
+            keep.append(data[start:])
+        return b"".join(keep)
 
     def _bad(self, reason: str) -> None:
         self._rx_bad += 1

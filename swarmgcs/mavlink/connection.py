@@ -7,13 +7,14 @@ import collections
 import contextlib
 import logging
 import math
-from collections.abc import Callable, Collection, Mapping
+from collections.abc import Callable, Collection, Mapping, Sequence
 from types import TracebackType
 from typing import Any, Final, Self
 
 from swarmgcs.mavlink.codec import MavlinkCodec, mavlink2
 from swarmgcs.mavlink.commands import CommandPolicy, CommandSender, LinkClosed
 from swarmgcs.mavlink.plausibility import PlausibilityLimits
+from swarmgcs.mavlink.rates import USED_MESSAGE_IDS, request_streams
 from swarmgcs.mavlink.transport import Address, Endpoint, Transport, TransportClosed, open_transport, parse_url
 from swarmgcs.mavlink.types import (
     MAV_AUTOPILOT_INVALID,
@@ -90,6 +91,12 @@ class MavlinkConnection:
     HEARTBEAT goes to the pinned vehicles' addresses only. ``on_event(kind, sysid, detail)`` is
     called once per drop episode / foreign source (``telemetry_rejected``, ``address_rejected``,
     ``phantom_sysid``), never per frame.
+
+    Less of the vehicles' wire (``swarmgcs/mavlink/rates.py``): with ``stream_plan`` each vehicle is
+    sent those SET_MESSAGE_INTERVALs after its first heartbeat (a background task; results in
+    :attr:`VehicleLink.stream_rates`); with ``skip_unused`` the frames of ids nothing reads
+    (:data:`~swarmgcs.mavlink.rates.USED_MESSAGE_IDS` plus what subscriptions and requests ask
+    for) are skipped undecoded, counted in ``codec.stats.skipped_by_id``.
     """
 
     def __init__(
@@ -111,7 +118,14 @@ class MavlinkConnection:
         sysids: Collection[int] | None = None,
         plausibility: PlausibilityLimits | None = None,
         on_event: Callable[[str, int, dict[str, Any]], None] | None = None,
+        stream_plan: Sequence[tuple[int, float]] | None = None,
+        skip_unused: bool = False,
     ) -> None:
+        self.stream_plan = None if stream_plan is None else tuple(stream_plan)
+        self._skip_unused = skip_unused
+        self._extra_ids: collections.Counter[int] = collections.Counter()
+        self._want_all = 0
+        self._wanted: frozenset[int] | None = USED_MESSAGE_IDS if skip_unused else None
         self.endpoint = parse_url(url) if isinstance(url, str) else url
         self.sysids: frozenset[int] | None = None if sysids is None else frozenset(int(s) for s in sysids)
         self.plausibility = plausibility or PlausibilityLimits()
@@ -387,7 +401,7 @@ class MavlinkConnection:
             while not self._closed:
                 batch = await transport.recv_batch(_RX_BATCH, timeout_s=1.0)
                 for data, addr in batch:
-                    for msg in codec.decode(data, datagram=datagram):
+                    for msg in codec.decode(data, datagram=datagram, wanted=self._wanted):
                         try:
                             self._dispatch(msg, addr)
                         except Exception:
@@ -441,6 +455,38 @@ class MavlinkConnection:
         if not getattr(msg, "_signed", False) and self.codec.signing_enabled:
             self._unsigned_used += 1
         link._handle(msg, addr)
+        if mtype == "HEARTBEAT" and self.stream_plan is not None and link.stream_rates is None and link._hb is not None:
+            self._start_stream_setup(link)
+
+    # -- what is asked for and decoded --------------------------------------------------------
+    def _start_stream_setup(self, link: VehicleLink) -> None:
+        plan = self.stream_plan
+        link.stream_rates = {}
+        if plan is None or self._tg is None or self._closed:
+            link.streams_done.set()
+            return
+
+        async def setup() -> None:
+            try:
+                link.stream_rates = await request_streams(link, plan)
+            finally:
+                link.streams_done.set()
+
+        self._tasks.append(self._tg.create_task(setup(), name=f"{self.name}.streams.{link.sysid}"))
+
+    def _want(self, ids: frozenset[int] | None, delta: int) -> None:
+        """A subscription of ``ids`` (None: every id) starts (+1) or ends (-1): what is decoded follows."""
+        if ids is None:
+            self._want_all += delta
+        else:
+            for i in ids:
+                self._extra_ids[i] += delta
+                if self._extra_ids[i] <= 0:
+                    del self._extra_ids[i]
+        if not self._skip_unused or self._want_all > 0:
+            self._wanted = None
+        else:
+            self._wanted = USED_MESSAGE_IDS | frozenset(self._extra_ids) if self._extra_ids else USED_MESSAGE_IDS
 
     def _phantom(self, sysid: int, addr: Address | None) -> None:
         self.rejected["phantom_sysid"] += 1

@@ -27,6 +27,7 @@ from swarmgcs.mavlink.commands import CommandAck, CommandPolicy, LinkClosed
 from swarmgcs.mavlink.mailbox import Mailbox, Matcher, MessageSubscription
 from swarmgcs.mavlink.plausibility import TelemetryGate
 from swarmgcs.mavlink.px4 import Px4Mode
+from swarmgcs.mavlink.rates import message_ids
 from swarmgcs.mavlink.stream import SetpointStream
 from swarmgcs.mavlink.transport import Address
 from swarmgcs.mavlink.types import (
@@ -84,7 +85,13 @@ class VehicleLink(VehicleTelemetry):
         self._matchers: list[Matcher] = []
         self._param_locks: dict[str, asyncio.Lock] = {}
         self.message_counts: collections.Counter[str] = collections.Counter()
-        """Messages received from this sysid, by type name (all components)."""
+        """Messages received from this sysid, by type name (all components; frames skipped
+        undecoded, ``MavlinkConnection(skip_unused=True)``, are counted by the codec instead)."""
+        self.stream_rates: dict[int, str] | None = None
+        """The connection's stream plan as sent after the first heartbeat: each message id's
+        SET_MESSAGE_INTERVAL result (``"ACCEPTED"``, ``"FAILED"``, ``"no ACK"``); None before."""
+        self.streams_done = asyncio.Event()
+        """Set once the stream plan has been sent (or given up)."""
         super().__init__()  # the telemetry records (swarmgcs/mavlink/vehicle_telemetry.py)
 
     def __repr__(self) -> str:
@@ -177,7 +184,7 @@ class VehicleLink(VehicleTelemetry):
         def pred(msg: MavMessage) -> bool:
             return wanted is None or msg.get_type() in wanted
 
-        with self._expect(pred, maxsize=maxsize) as box:
+        with self._expect(pred, maxsize=maxsize, ids=None if wanted is None else message_ids(wanted)) as box:
             yield MessageSubscription(box)
 
     # -- commands -----------------------------------------------------------------------------
@@ -291,7 +298,7 @@ class VehicleLink(VehicleTelemetry):
         def pred(msg: MavMessage) -> bool:
             return bool(message_id(msg) == msg_id and msg.get_srcComponent() == self.compid)
 
-        with self._expect(pred, maxsize=4) as box:
+        with self._expect(pred, maxsize=4, ids=frozenset({int(msg_id)})) as box:
             await self.command_long(mavlink2.MAV_CMD_REQUEST_MESSAGE, (float(msg_id), *params), policy=policy)
             if wait_s is None:
                 return None
@@ -305,7 +312,7 @@ class VehicleLink(VehicleTelemetry):
         """PARAM_REQUEST_READ by name; PX4 bytewise encoding decoded (INT32 → int)."""
         pid = param_id_bytes(name)
         async with self._param_lock(name):
-            with self._expect(self._param_pred(name), maxsize=8) as box:
+            with self._expect(self._param_pred(name), maxsize=8, ids=frozenset()) as box:
                 for _attempt in range(retries + 1):
                     self._send(mavlink2.MAVLink_param_request_read_message(self.sysid, self.compid, pid, -1))
                     msg = await box.get_until(self._loop.time() + timeout_s)
@@ -336,7 +343,7 @@ class VehicleLink(VehicleTelemetry):
         codec = self._conn.codec
         other: ParamValue | None = None
         async with self._param_lock(name):
-            with self._expect(self._param_pred(name), maxsize=8) as box:
+            with self._expect(self._param_pred(name), maxsize=8, ids=frozenset()) as box:
                 for _attempt in range(retries + 1):
                     # Re-encoded per try: a signed frame must not be replayed with an old timestamp.
                     data = codec.encode_param_set(self.sysid, self.compid, name, value, param_type)
@@ -424,15 +431,21 @@ class VehicleLink(VehicleTelemetry):
         self._conn._send_message(msg, self._addr)
 
     @contextlib.contextmanager
-    def _expect(self, predicate: Callable[[MavMessage], bool], *, maxsize: int) -> Iterator[Mailbox[MavMessage]]:
+    def _expect(
+        self, predicate: Callable[[MavMessage], bool], *, maxsize: int, ids: frozenset[int] | None = None
+    ) -> Iterator[Mailbox[MavMessage]]:
+        """A mailbox of the messages ``predicate`` takes; ``ids``: the message ids it can take
+        beyond USED_MESSAGE_IDS (None: any), decoded while it lasts."""
         box: Mailbox[MavMessage] = Mailbox(maxsize)
         if self._conn.closed:
             box.close(self._conn.close_reason)
         matcher = Matcher(predicate, box)
         self._matchers.append(matcher)
+        self._conn._want(ids, +1)
         try:
             yield box
         finally:
+            self._conn._want(ids, -1)
             self._matchers.remove(matcher)
 
     def _notify(self) -> None:

@@ -22,6 +22,7 @@ from swarmgcs.inputs import PeerStates, SensedFleet
 from swarmgcs.mavlink import MavlinkConnection
 from swarmgcs.mavlink.keys import KeyFileError, SigningTimestamp, read_key_file
 from swarmgcs.mavlink.plausibility import PlausibilityLimits
+from swarmgcs.mavlink.rates import stream_plan
 from swarmgcs.mission import VehicleMission
 from swarmgcs.preflight import readiness_loop
 from swarmgcs.rundir import open_run_dir
@@ -92,6 +93,9 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
             # MAVLink 2 signing (docs/mavlink_boundary.md, docs/security.md): one key per link, a
             # vehicle's own key or the fleet's; each key file's timestamp is stored when the run ends
             key_files = vehicle_key_files(mission)
+            # what is asked of and read from each vehicle ([mavlink] streams, swarmgcs/mavlink/rates.py)
+            used = mission.mavlink.streams == "used"
+            plan = stream_plan(mission.control.rate_hz) if used else None
             keys: dict[str, tuple[bytes | None, int | None]] = {}
             for i in sup.owned:
                 kf = key_files[i]
@@ -106,7 +110,8 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
                     key, ts0 = keys.get(key_files[i] or "", (None, None))
                     conns[urls[i]] = await stack.enter_async_context(MavlinkConnection(
                         urls[i], name=urls[i], sysids=index, plausibility=limits, on_event=mav_event(index),
-                        signing_key=key, signing_link_id=i % 256, signing_timestamp=ts0))
+                        signing_key=key, signing_link_id=i % 256, signing_timestamp=ts0,
+                        stream_plan=plan, skip_unused=used))
                     sup.key_files[urls[i]] = key_files[i]
             sup.vehicles = [
                 VehicleMission(index=i, sysid=sysids[i], conn=conns[urls[i]], ctx=sup.ctx) for i in sup.owned
