@@ -176,6 +176,11 @@ def fly_once(mission_name: str, speed: float, offset: int, work: Path, profile: 
         "  of which ground station (sampled)": sampler.gcs_s,
         "  of which simulator (sampled)": sampler.sim_s,
     }
+    sim_t = re.search(r"stopped at t=(\S+) s", sitl_rtf(run_dir))
+    sim_s = float(sim_t.group(1)) if sim_t else float("nan")
+    phases["simulated s (the simulator's clock)"] = sim_s
+    phases["ground station CPU s per sim s"] = sampler.gcs_s / sim_s
+    phases["simulator CPU s per sim s"] = sampler.sim_s / sim_s
     print(f"  exit {code}; {sitl_rtf(run_dir)}", file=sys.stderr)
     return phases
 

@@ -46,6 +46,9 @@ needs (``--no-trim`` keeps PX4's defaults: ~400 messages/s per vehicle, which ne
 stub can carry for 50+ vehicles on one core): LOCAL_POSITION_NED 50 Hz, GLOBAL_POSITION_INT 5 Hz,
 SYS_STATUS / EXTENDED_SYS_STATE 2 Hz, GPS_RAW_INT 1 Hz, HOME_POSITION / BATTERY_STATUS 0.5 Hz,
 HEARTBEAT 1 Hz, the rest off; the same for every side. MAVSDK may raise rates it wants itself.
+The ``start*`` sides run with ``[mavlink] streams = "all"``: the ground station leaves that trimmed
+set as it is and decodes every frame of it, as MAVSDK does (its default, ``"used"``, would also
+ask for ATTITUDE at 5 Hz and GPS_RAW_INT at 2 Hz and skip unread frames undecoded: docs/px4.md).
 
 Reproduce:  /work/venv/bin/python benchmarks/gcs_scale.py [--n 10 50 100] [--duration 20]
             [--sides start,start-mqtt,start-nolog,start-nolog-mqtt,direct,direct-log,mavsdk,mavsdk-sync]
@@ -121,6 +124,8 @@ def mission_dict(n: int, offset: int, duration_s: float, zenoh: str | None, with
         "control": {"rate_hz": RATE_HZ, "setpoint_mode": "reference", "altitude_m": ALT_M,
                     "duration_s": duration_s + 1001.0, "settle_hold_s": duration_s + 1000.0, "end_action": "land",
                     "ready_timeout_s": 120.0, "geofence_radius_m": max(1000.0, 2.0 * ring_radius_m(n))},
+        # like for like with MAVSDK: the trimmed streams (trim_streams) as they are, every frame decoded
+        "mavlink": {"streams": "all"},
     }
     if with_sitl:
         m["sitl"] = {"airframe": "f450", "speed": 1.0, "port_offset": offset}

@@ -35,7 +35,8 @@ def rejected_summary(
     by reason (``"<TYPE>:<reason>"``, ``"address"``), setpoints refused, re-anchors and the pinned
     address; per connection, phantom sysids, undecodable frames (``bad_frames``: bad CRC, truncated,
     garbage), messages of no vehicle (``foreign_messages``: includes the phantoms, other GCSs) and
-    ``handler_errors`` (0 unless a bug); ``total`` over all drops."""
+    ``handler_errors`` (0 unless a bug), ``skipped_unread`` (frames of ids nothing reads, skipped
+    undecoded: not drops); ``total`` over all drops."""
     vehicles: dict[str, Any] = {}
     total = 0
     for name, link in links.items():
@@ -54,7 +55,8 @@ def rejected_summary(
     for conn in dict.fromkeys(conns):
         bad = conn.codec.stats.rx_bad
         connections[conn.name] = {**dict(conn.rejected), "bad_frames": bad, "foreign_messages": conn._foreign,
-                                  "handler_errors": conn._handler_errors, "signing": conn.signing_summary()}
+                                  "handler_errors": conn._handler_errors, "signing": conn.signing_summary(),
+                                 "skipped_unread": conn.codec.stats.rx_skipped}
         total += sum(conn.rejected.values()) + bad
     return {"total": total, "vehicles": vehicles, "connections": connections}
 
