@@ -471,6 +471,8 @@ class MavlinkConnection:
         async def setup() -> None:
             try:
                 link.stream_rates = await request_streams(link, plan)
+            except Exception:  # a bug here must not end the connection's task group: only dearer
+                _log.exception("%s: stream rates not set", link.name)
             finally:
                 link.streams_done.set()
 
