@@ -71,6 +71,7 @@ class Transport(abc.ABC):
         self._rx_queue_size = rx_queue_size
         self._tx_buffer_limit = tx_buffer_limit
         self._readable = asyncio.Event()
+        self._wake: asyncio.TimerHandle | None = None
         self._closed = False
         self._close_reason = "closed"
         self._rx_packets = self._rx_bytes = self._rx_dropped = 0
@@ -119,7 +120,7 @@ class Transport(abc.ABC):
         self._readable.set()
 
     async def recv_batch(self, max_items: int = 256, timeout_s: float = 1.0) -> list[tuple[bytes, Address | None]]:
-        """Up to ``max_items`` received chunks; ``[]`` if nothing came within ``timeout_s``.
+        """Up to ``max_items`` received chunks; ``[]`` if nothing came (after at most ``timeout_s``).
 
         Raises :class:`TransportClosed` once the transport is closed and the queue is drained.
         """
@@ -127,17 +128,26 @@ class Transport(abc.ABC):
             if self._closed:
                 raise TransportClosed(self._close_reason)
             self._readable.clear()
-            try:
-                async with asyncio.timeout(timeout_s):
-                    await self._readable.wait()
-            except TimeoutError:
-                return []
+            # Bounded by one wake-up timer shared by successive waits (one per timeout_s, not one per
+            # datagram: asyncio.timeout per wait was ~40 % of this wait's cost): it wakes this wait
+            # at or before its own deadline, so [] may come early, never late.
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + timeout_s
+            if self._wake is None or self._wake.when() > deadline:
+                if self._wake is not None:
+                    self._wake.cancel()
+                self._wake = loop.call_at(deadline, self._wake_up)
+            await self._readable.wait()
             if not self._rxq:
                 if self._closed:
                     raise TransportClosed(self._close_reason)
                 return []
         n = min(max_items, len(self._rxq))
         return [self._rxq.popleft() for _ in range(n)]
+
+    def _wake_up(self) -> None:
+        self._wake = None
+        self._readable.set()
 
     # -- send side ----------------------------------------------------------------------------
     @abc.abstractmethod
@@ -162,6 +172,9 @@ class Transport(abc.ABC):
             self._closed = True
             self._close_reason = reason
             _log.debug("%s closed: %s", self.endpoint, reason)
+        if self._wake is not None:
+            self._wake.cancel()
+            self._wake = None
         self._readable.set()
 
     @abc.abstractmethod
