@@ -77,7 +77,6 @@ STOPPED_STREAMS: Final[tuple[int, ...]] = (
     m.MAVLINK_MSG_ID_TIMESYNC,
     m.MAVLINK_MSG_ID_VFR_HUD,
     m.MAVLINK_MSG_ID_ESTIMATOR_STATUS,  # 1 Hz
-    m.MAVLINK_MSG_ID_MISSION_CURRENT,
     m.MAVLINK_MSG_ID_OPEN_DRONE_ID_LOCATION,
     m.MAVLINK_MSG_ID_OPEN_DRONE_ID_SYSTEM,
     m.MAVLINK_MSG_ID_PING,
@@ -85,9 +84,10 @@ STOPPED_STREAMS: Final[tuple[int, ...]] = (
     m.MAVLINK_MSG_ID_SYSTEM_TIME,
     m.MAVLINK_MSG_ID_VIBRATION,  # 0.5 Hz
 )
-"""PX4 v1.16's onboard-link streams nothing on the ground station reads (docs/px4.md). PX4's
-CURRENT_MODE, LINK_NODE_STATUS, TIME_ESTIMATE_TO_TARGET and EVENT are not in pymavlink's dialect:
-they are left running and skipped undecoded."""
+"""PX4 v1.16's onboard-link streams nothing on the ground station reads (docs/px4.md), each of which
+PX4 v1.16 SITL stops when asked (measured). MISSION_CURRENT (1 Hz) is not among them: PX4 answers
+FAILED for it. It, PX4's CURRENT_MODE, LINK_NODE_STATUS, TIME_ESTIMATE_TO_TARGET and EVENT (not in
+pymavlink's dialect) are left running and skipped undecoded."""
 
 ATTITUDE_HZ: Final = 5.0
 """The live view's heading: it redraws at 10 Hz; a heading 0.2 s old is drawn a few degrees off."""
