@@ -256,3 +256,37 @@ def test_connection_rejects_nothing_new() -> None:
     # the constructor's defaults keep the library's behaviour (the ground station opts in)
     conn = MavlinkConnection("udpin://127.0.0.1:0")
     assert conn.stream_plan is None and conn._wanted is None
+
+
+# --------------------------------------------------------------------------------------------
+# The receive wait (Transport.recv_batch): one shared wake-up timer, still bounded
+# --------------------------------------------------------------------------------------------
+def test_recv_batch_waits_are_bounded_and_woken_by_data_and_close() -> None:
+    from swarmgcs.mavlink.transport import Transport, TransportClosed
+    from swarmgcs.mavlink.urls import parse_url
+
+    class QueueOnly(Transport):
+        def send(self, data: bytes, addr: Any = None) -> bool:
+            return True
+
+        async def aclose(self) -> None:
+            self._mark_closed("closed")
+
+    async def scenario() -> None:
+        loop = asyncio.get_running_loop()
+        t = QueueOnly(parse_url("udpin://127.0.0.1:1"))
+        # nothing came: [] (the test's own deadline, run(), catches a wait that would not end)
+        assert await t.recv_batch(8, timeout_s=0.05) == []
+        # a long wait after a short one is still woken by data at once
+        loop.call_soon(t._feed, b"a", None)
+        assert await t.recv_batch(8, timeout_s=30.0) == [(b"a", None)]
+        # a shorter wait than the pending timer's gets its own, earlier one
+        assert await t.recv_batch(8, timeout_s=0.01) == []
+        waiter = asyncio.create_task(t.recv_batch(8, timeout_s=30.0))
+        await asyncio.sleep(0)
+        await t.aclose()  # close wakes a waiter: it raises, never hangs
+        with pytest.raises(TransportClosed):
+            await waiter
+        assert t._wake is None
+
+    run(scenario())
