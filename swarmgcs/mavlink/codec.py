@@ -8,12 +8,13 @@ timestamp. ``mavutil`` is never imported.
 - Messages the dialect does not know (PX4 v1.16 sends ids 8, 380, 410 EVENT, 411) come back as
   pymavlink ``MAVLink_unknown`` objects whose header is filled in from the frame, so
   ``get_srcSystem()`` works for them; they are counted per id.
-- ``decode(..., wanted=ids)`` skips, uncounted by pymavlink, every whole frame of a datagram whose
-  message id (read from its header) is not in ``ids``: no message object is built, no CRC or
-  signature is checked for it (nothing reads it); skipped frames are counted per id
-  (``CodecStats.skipped_by_id``). From the first byte that does not start a whole frame on,
-  the rest of the datagram goes to pymavlink as before (bad data counted, garbage never skipped
-  as a frame it cannot be).
+- ``decode(..., wanted=ids)`` skips, before pymavlink sees it, every whole frame of a datagram
+  whose message id (read from its header) is not in ``ids``: no message object is built, no CRC
+  or signature is checked for it (nothing reads it, so a corrupt one is skipped, not counted bad);
+  skipped frames are counted per id (``CodecStats.skipped_by_id``). It skips the bytes pymavlink
+  would consume for that frame, so what is decoded is what a full decode keeps of those ids. From
+  the first byte that does not start a whole frame on, the rest of the datagram goes to pymavlink
+  as before (bad data counted).
 - Outgoing MAVLink 2 signing with an optional 32-byte key.
 - PX4 bytewise parameter encoding helpers (INT32 values travel as the float with the same bytes).
 """
