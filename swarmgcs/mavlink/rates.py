@@ -133,8 +133,11 @@ def message_ids(types: Sequence[str] | frozenset[str]) -> frozenset[int] | None:
     return frozenset(ids)
 
 
-STREAM_POLICY: Final = CommandPolicy(timeout_s=0.5, retries=2)
-"""Per SET_MESSAGE_INTERVAL: three tries of 0.5 s (wall time: link latency does not scale)."""
+STREAM_POLICY: Final = CommandPolicy(timeout_s=0.5, retries=2, duplicate_ack_window_s=0.0)
+"""Per SET_MESSAGE_INTERVAL: three tries of 0.5 s (wall time: link latency does not scale), the next
+one sent as soon as this one is answered: PX4 ACKs SET_MESSAGE_INTERVAL once (only DO_SET_MODE
+twice), so the quiet time kept for DO_SET_MODE's second ACK (50 ms, 21 × 50 ms of a plan) is not
+waited; a late ACK of a retried try could at worst label the next command's result."""
 GIVE_UP_AFTER_TIMEOUTS: Final = 2
 """Consecutive commands with no ACK at all after which a vehicle's stream setup stops."""
 
