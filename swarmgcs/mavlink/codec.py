@@ -282,11 +282,11 @@ class MavlinkCodec:
         With ``wanted`` (datagrams only, and only while no partial frame is buffered), whole
         frames whose message id is not in it are skipped without being parsed (the module
         docstring)."""
-        self._rx_bytes += len(data)
-        if wanted is not None and datagram and self._mav.buf_len() == 0:
-            data = self._skip_unwanted(data, wanted)
+        if wanted is not None and datagram:
+            data = self.skip_unread(data, wanted)
             if not data:
                 return []
+        self._rx_bytes += len(data)
         out: list[MavMessage] = []
         try:
             msgs = self._mav.parse_buffer(data)
@@ -311,9 +311,18 @@ class MavlinkCodec:
             self._reset_parser()
         return out
 
+    def skip_unread(self, data: bytes, wanted: Container[int]) -> bytes:
+        """One datagram without its whole frames of ids not in ``wanted`` (counted, with their
+        bytes in ``rx_bytes``); from the first byte that does not start a whole MAVLink 1/2 frame,
+        the rest is kept as it is, for :meth:`decode`. ``data`` as it is while pymavlink holds a
+        partial frame (never on datagrams: :meth:`decode` resets it at the end of each)."""
+        if self._mav.buf_len() != 0:
+            return data
+        kept = self._skip_unwanted(data, wanted)
+        self._rx_bytes += len(data) - len(kept)
+        return kept
+
     def _skip_unwanted(self, data: bytes, wanted: Container[int]) -> bytes:
-        """``data`` without its whole frames of unwanted ids (counted); from the first byte that
-        does not start a whole MAVLink 1/2 frame, the rest is kept as it is, for pymavlink."""
         n = len(data)
         i = 0
         keep: list[bytes] | None = None  # built only once a frame is skipped

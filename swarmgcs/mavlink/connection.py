@@ -402,8 +402,13 @@ class MavlinkConnection:
         try:
             while not self._closed:
                 batch = await transport.recv_batch(_RX_BATCH, timeout_s=1.0)
+                wanted = self._wanted if datagram else None
                 for data, addr in batch:
-                    for msg in codec.decode(data, datagram=datagram, wanted=self._wanted):
+                    if wanted is not None:
+                        data = codec.skip_unread(data, wanted)  # frames nothing reads: unparsed
+                        if not data:
+                            continue
+                    for msg in codec.decode(data, datagram=datagram):
                         try:
                             self._dispatch(msg, addr)
                         except Exception:
