@@ -422,3 +422,72 @@ def test_fleet_api_validation() -> None:
     assert fleet.t_s == pytest.approx(0.002)
     fleet.step(0.0009)
     assert fleet.t_s == pytest.approx(0.004)
+
+
+# --- the substep against its frozen reference ---------------------------------------------------
+
+_REF = Path(__file__).parent / "data" / "physics_reference.npz"
+
+
+def _load_ref_maker():  # type: ignore[no-untyped-def]
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_physics_reference", _REF.with_name("make_physics_reference.py"))
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _assert_same(name: str, got: np.ndarray, want: np.ndarray, rel: float = 1e-12) -> None:
+    got = np.asarray(got, dtype=float)
+    want = np.asarray(want, dtype=float)
+    assert got.shape == want.shape, name
+    scale = np.maximum(1.0, np.abs(want))
+    err = np.abs(got - want) / scale
+    assert np.all(err <= rel), f"{name}: max scaled difference {err.max():.3g} > {rel:g}"
+
+
+def test_substep_matches_the_frozen_reference_on_random_states() -> None:
+    """One substep from 48 random states (flying, resting, touching down, lifting off, disarmed,
+    random NaN setpoint patterns and per-vehicle limits, both airframes and rates, with and without
+    eq. 20's PD) gives what the physics code gave when the reference was frozen
+    (tests/data/make_physics_reference.py), within 1e-12 of each quantity's scale; events identical."""
+    maker = _load_ref_maker()
+    ref = np.load(_REF)
+    for seed in range(maker.CASES):
+        inp = {k: ref[f"case{seed}_in_{k}"] for k in maker.case_inputs(seed)}
+        inp["airframe"] = str(inp["airframe"])
+        inp["rate"] = float(inp["rate"])
+        inp["pd"] = bool(inp["pd"])
+        fleet = maker.fleet_from(inp)
+        events: list = []
+        fleet._substep(events)
+        out = maker.fleet_outputs(fleet, events)
+        for k, v in out.items():
+            want = ref[f"case{seed}_out_{k}"]
+            if k in ("on_ground", "events"):
+                assert np.array_equal(v, want) if k == "on_ground" else (
+                    v.shape == want.shape and np.array_equal(v[:, :2], want[:, :2])), f"case {seed} {k}"
+                if k == "events":
+                    _assert_same(f"case {seed} {k}", v, want)
+            else:
+                _assert_same(f"case {seed} {k}", v, want)
+
+
+def test_flights_match_the_frozen_reference() -> None:
+    """Two six-vehicle flights from the ground (arm, climb, mixed setpoints, landing, disarm; F450 at
+    250 Hz, Crazyflie at 500 Hz) pass the frozen checkpoints every 0.5 s within 1e-9 and with the
+    same events at the same times."""
+    maker = _load_ref_maker()
+    ref = np.load(_REF)
+    for j, (airframe, rate) in enumerate((("f450", 250.0), ("crazyflie2", 500.0))):
+        times, outs = maker.flight(airframe, rate)
+        np.testing.assert_array_equal(times, ref[f"flight{j}_times"])
+        for c, out in enumerate(outs):
+            for k, v in out.items():
+                want = ref[f"flight{j}_cp{c}_{k}"]
+                if k == "on_ground":
+                    assert np.array_equal(v, want), f"flight {j} checkpoint {c} {k}"
+                else:
+                    _assert_same(f"flight {j} checkpoint {c} {k}", v, want, rel=1e-9)
