@@ -10,7 +10,14 @@ arrays) in a Python loop. The speed-up is the ratio of vehicle-steps per second.
 Real-time factor = simulated seconds per wall-clock second (> 1: faster than real time), one
 process on one core.
 
-Reproduce:  /work/venv/bin/python benchmarks/stub_physics.py [--airframe f450] [--rate 500]
+Second table (``--cpu-sizes``, default 6 and 100): CPU seconds per simulated second of
+``Fleet.step`` as the simulator runs it (F450 at the stub's 250 Hz world rate, one substep per
+tick), flying (the load above) and landed (every vehicle resting on the ground, disarmed: the wait
+before take-off). ``--compare REV`` prints the same table for the physics code of git revision
+REV (its ``swarmgcs`` package exported to a temporary folder and run in a subprocess), back to
+back with today's on the same machine.
+
+Reproduce:  python benchmarks/stub_physics.py [--airframe f450] [--rate 500] [--compare REV]
 The last line printed is one JSON object with all figures.
 """
 
@@ -18,8 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -69,11 +81,65 @@ def bench_loop(airframe_name: str, n: int, rate_hz: float, substeps: int) -> flo
     return time.perf_counter() - t0
 
 
+def bench_cpu(n: int, *, flying: bool, sim_s: float, airframe_name: str = "f450", rate_hz: float = 250.0) -> float:
+    """CPU seconds per simulated second of ``Fleet.step`` in one-tick calls, as ``World.step_once`` makes them."""
+    spawn = _spawn(n)
+    if not flying:
+        spawn[:, 2] = 0.0  # on the ground: resting, disarmed
+    fleet = Fleet(load_airframe(airframe_name), spawn, physics_rate_hz=rate_hz)
+    if flying:
+        _command(fleet)
+    h = 1.0 / rate_hz
+    for _ in range(10):
+        fleet.step(h)  # warm-up
+    ticks = round(sim_s * rate_hz)
+    t0 = time.process_time()
+    for _ in range(ticks):
+        fleet.step(h)
+    return (time.process_time() - t0) / (ticks * h)
+
+
+def cpu_table(sizes: list[int]) -> list[dict[str, float]]:
+    rows = []
+    for n in sizes:
+        for flying in (True, False):
+            sim_s = 4.0 if n <= 10 else 2.0
+            rows.append({"n": n, "state": "flying" if flying else "landed",
+                         "cpu_s_per_sim_s": round(bench_cpu(n, flying=flying, sim_s=sim_s), 4)})
+    return rows
+
+
+def cpu_table_of_revision(rev: str, sizes: list[int]) -> list[dict[str, float]]:
+    """``cpu_table`` run on revision ``rev``'s swarmgcs package (exported with git archive)."""
+    root = Path(__file__).resolve().parent.parent
+    with tempfile.TemporaryDirectory(prefix="stub_physics_") as tmp:
+        archive = subprocess.run(["git", "-C", str(root), "archive", rev, "swarmgcs", "config"], check=True,
+                                 capture_output=True, timeout=60).stdout
+        subprocess.run(["tar", "-x", "-C", tmp], input=archive, check=True, timeout=60)
+        env = {**os.environ, "PYTHONPATH": tmp}
+        code = (f"import sys, json; sys.path.insert(0, {tmp!r}); import swarmgcs; "
+                f"assert swarmgcs.__file__.startswith({tmp!r}), swarmgcs.__file__; "
+                f"sys.path.insert(1, {str(Path(__file__).resolve().parent)!r}); import stub_physics; "
+                f"print(json.dumps(stub_physics.cpu_table({sizes!r})))")
+        out = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True, env=env,
+                             timeout=600, cwd=tmp).stdout
+    return list(json.loads(out.strip().splitlines()[-1]))
+
+
+def _print_cpu(title: str, rows: list[dict[str, float]]) -> None:
+    print(title)
+    print(f"{'N':>6} {'state':>8} {'CPU-s per sim-s':>16} {'per vehicle':>12}")
+    for r in rows:
+        print(f"{r['n']:>6} {r['state']:>8} {r['cpu_s_per_sim_s']:>16.4f} {r['cpu_s_per_sim_s'] / r['n']:>12.5f}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--airframe", default="crazyflie2")
     ap.add_argument("--rate", type=float, default=DEFAULT_PHYSICS_RATE_HZ, help="physics rate [Hz]")
     ap.add_argument("--sizes", default="1,10,100,1000")
+    ap.add_argument("--cpu-sizes", default="6,100", help="fleet sizes of the CPU table ('' to skip it)")
+    ap.add_argument("--compare", metavar="REV", help="also run the CPU table on git revision REV's physics")
     args = ap.parse_args()
     rate = args.rate
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -103,6 +169,15 @@ def main() -> None:
             f"{row['loop_vehicle_steps_per_s']:>17,} {row['loop_real_time_factor']:>9.3f} "
             f"{row['speedup_vs_loop']:>8.1f}x"
         )
+    cpu_sizes = [int(s) for s in args.cpu_sizes.split(",") if s]
+    cpu_rows = cpu_table(cpu_sizes) if cpu_sizes else []
+    if cpu_rows:
+        _print_cpu("Fleet.step CPU, F450, 250 Hz, one tick per call (this tree):", cpu_rows)
+    base_rows = cpu_table_of_revision(args.compare, cpu_sizes) if args.compare and cpu_sizes else []
+    if base_rows:
+        _print_cpu(f"same, physics of revision {args.compare}:", base_rows)
+        for new, old in zip(cpu_rows, base_rows, strict=True):
+            print(f"  N={new['n']} {new['state']}: {old['cpu_s_per_sim_s'] / new['cpu_s_per_sim_s']:.2f}x less CPU")
     n100 = next((r for r in rows if r["n"] == 100), None)
     print(
         json.dumps(
@@ -111,6 +186,8 @@ def main() -> None:
                 "airframe": args.airframe,
                 "physics_rate_hz": rate,
                 "results": rows,
+                "cpu": cpu_rows,
+                "cpu_baseline": {"revision": args.compare, "rows": base_rows} if base_rows else None,
                 "n100_faster_than_real_time": None if n100 is None else n100["real_time_factor"] > 1.0,
             }
         )
