@@ -32,6 +32,7 @@ import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -99,7 +100,7 @@ def bench_cpu(n: int, *, flying: bool, sim_s: float, airframe_name: str = "f450"
     return (time.process_time() - t0) / (ticks * h)
 
 
-def cpu_table(sizes: list[int]) -> list[dict[str, float]]:
+def cpu_table(sizes: list[int]) -> list[dict[str, Any]]:
     rows = []
     for n in sizes:
         for flying in (True, False):
@@ -109,7 +110,7 @@ def cpu_table(sizes: list[int]) -> list[dict[str, float]]:
     return rows
 
 
-def cpu_table_of_revision(rev: str, sizes: list[int]) -> list[dict[str, float]]:
+def cpu_table_of_revision(rev: str, sizes: list[int]) -> list[dict[str, Any]]:
     """``cpu_table`` run on revision ``rev``'s swarmgcs package (exported with git archive)."""
     root = Path(__file__).resolve().parent.parent
     with tempfile.TemporaryDirectory(prefix="stub_physics_") as tmp:
@@ -126,7 +127,7 @@ def cpu_table_of_revision(rev: str, sizes: list[int]) -> list[dict[str, float]]:
     return list(json.loads(out.strip().splitlines()[-1]))
 
 
-def _print_cpu(title: str, rows: list[dict[str, float]]) -> None:
+def _print_cpu(title: str, rows: list[dict[str, Any]]) -> None:
     print(title)
     print(f"{'N':>6} {'state':>8} {'CPU-s per sim-s':>16} {'per vehicle':>12}")
     for r in rows:

@@ -448,11 +448,13 @@ def _assert_same(name: str, got: np.ndarray, want: np.ndarray, rel: float = 1e-1
     assert np.all(err <= rel), f"{name}: max scaled difference {err.max():.3g} > {rel:g}"
 
 
-def test_substep_matches_the_frozen_reference_on_random_states() -> None:
+@pytest.mark.parametrize("scalar", [True, False], ids=["python-floats", "numpy"])
+def test_substep_matches_the_frozen_reference_on_random_states(scalar: bool) -> None:
     """One substep from 48 random states (flying, resting, touching down, lifting off, disarmed,
     random NaN setpoint patterns and per-vehicle limits, both airframes and rates, with and without
     eq. 20's PD) gives what the physics code gave when the reference was frozen
-    (tests/data/make_physics_reference.py), within 1e-12 of each quantity's scale; events identical."""
+    (tests/data/make_physics_reference.py), within 1e-12 of each quantity's scale; events identical.
+    Both forms of the substep: vehicle by vehicle in Python floats (small fleets) and numpy."""
     maker = _load_ref_maker()
     ref = np.load(_REF)
     for seed in range(maker.CASES):
@@ -461,6 +463,7 @@ def test_substep_matches_the_frozen_reference_on_random_states() -> None:
         inp["rate"] = float(inp["rate"])
         inp["pd"] = bool(inp["pd"])
         fleet = maker.fleet_from(inp)
+        fleet.scalar = scalar
         events: list = []
         fleet._substep(events)
         out = maker.fleet_outputs(fleet, events)
@@ -475,14 +478,15 @@ def test_substep_matches_the_frozen_reference_on_random_states() -> None:
                 _assert_same(f"case {seed} {k}", v, want)
 
 
-def test_flights_match_the_frozen_reference() -> None:
+@pytest.mark.parametrize("scalar", [True, False], ids=["python-floats", "numpy"])
+def test_flights_match_the_frozen_reference(scalar: bool) -> None:
     """Two six-vehicle flights from the ground (arm, climb, mixed setpoints, landing, disarm; F450 at
     250 Hz, Crazyflie at 500 Hz) pass the frozen checkpoints every 0.5 s within 1e-9 and with the
     same events at the same times."""
     maker = _load_ref_maker()
     ref = np.load(_REF)
     for j, (airframe, rate) in enumerate((("f450", 250.0), ("crazyflie2", 500.0))):
-        times, outs = maker.flight(airframe, rate)
+        times, outs = maker.flight(airframe, rate, scalar=scalar)
         np.testing.assert_array_equal(times, ref[f"flight{j}_times"])
         for c, out in enumerate(outs):
             for k, v in out.items():

@@ -4,7 +4,11 @@
 controller memory, and advances them in fixed physics substeps: each substep runs the control
 cascade once (``swarmgcs.scenario.control.cascade``, zero-order hold) and one RK4 step of eq. 8-13, then
 the ground contact. Everything is vectorised over the N vehicles; there is no Python loop over
-vehicles in :meth:`Fleet.step`.
+vehicles in :meth:`Fleet.step` — except for small fleets (up to
+``swarmgcs.scenario.scalar.SCALAR_MAX_VEHICLES``), where numpy's per-call overhead outweighs the
+arithmetic and the same substep is computed vehicle by vehicle in Python floats
+(``swarmgcs.scenario.scalar``; both forms agree to rounding and are tested against one frozen
+reference). ``scalar=False`` forces the numpy form.
 
 World frame: NED metres with the origin at the mission origin; the ground is the plane
 z_ned = 0. Vehicles spawn at ``spawn_ned_m``: resting on the ground, disarmed, when z ≥ 0 there
@@ -44,6 +48,8 @@ from swarmgcs.scenario.dynamics import (
     ground_contact,
     rk4_step,
 )
+from swarmgcs.scenario.scalar import SCALAR_MAX_VEHICLES, ScalarModel, limit_rows
+from swarmgcs.scenario.scalar import substep as scalar_substep
 
 __all__ = ["Fleet", "FleetEvent", "FleetEventKind", "TrackingLimits"]
 
@@ -104,6 +110,7 @@ class Fleet:
         physics_rate_hz: float | None = None,
         use_pd_eq20: bool = True,
         spawn_yaw_rad: np.ndarray | None = None,
+        scalar: bool | None = None,
     ) -> None:
         spawn = np.atleast_2d(np.asarray(spawn_ned_m, dtype=float))
         if spawn.ndim != 2 or spawn.shape[1] != 3 or spawn.shape[0] < 1:
@@ -142,6 +149,14 @@ class Fleet:
         self._thrust_cmd = np.zeros(n)
         # spawned in the air: hold the spawn position until told otherwise
         self._sp.pos_ned_m[~on_ground] = spawn[~on_ground]
+        self.scalar: bool = n <= SCALAR_MAX_VEHICLES if scalar is None else bool(scalar)
+        """Step vehicle by vehicle in Python floats (swarmgcs.scenario.scalar) instead of numpy."""
+        self._scalar_model = ScalarModel.build(self.params, self.gains)
+        self._sp_version = 0
+        self._sp_lists: tuple[object, int, tuple[list[Any], ...]] | None = None
+        # the last scalar substep's results as lists, with the arrays made from them (valid while
+        # those arrays are the state: the setters below that write into them drop it)
+        self._lists: tuple[tuple[Any, ...], tuple[Any, ...]] | None = None
 
     # ---- read-only state (world NED) -----------------------------------------------------
     @property
@@ -215,6 +230,7 @@ class Fleet:
         self._armed[i] = bool(armed)
         if not armed:
             self._vel_int[i] = 0.0
+        self._lists = None
 
     def set_setpoint(
         self,
@@ -245,6 +261,7 @@ class Fleet:
         self._sp.acc_ned_m_s2[i] = acc
         self._sp.yaw_rad[i] = yaw_rad
         self._sp.yaw_rate_rad_s[i] = yaw_rate_rad_s
+        self._sp_version += 1
 
     def set_setpoints(
         self,
@@ -292,6 +309,7 @@ class Fleet:
         """Zero vehicle i's velocity-loop integrators."""
         i = self._check_index(i)
         self._vel_int[i] = 0.0
+        self._lists = None
 
     # ---- time --------------------------------------------------------------------------------
     def step(self, dt_s: float) -> list[FleetEvent]:
@@ -307,6 +325,55 @@ class Fleet:
         return events
 
     def _substep(self, events: list[FleetEvent]) -> None:
+        if self.scalar:
+            self._substep_scalar(events)
+        else:
+            self._substep_numpy(events)
+
+    def _setpoint_lists(self) -> tuple[list[Any], ...]:
+        sp = self._sp
+        cached = self._sp_lists
+        if cached is None or cached[0] is not sp or cached[1] != self._sp_version:
+            lists = (sp.pos_ned_m.tolist(), sp.vel_ned_m_s.tolist(), sp.acc_ned_m_s2.tolist(), sp.yaw_rad.tolist(),
+                     sp.yaw_rate_rad_s.tolist())
+            self._sp_lists = cached = (sp, self._sp_version, lists)
+        return cached[2]
+
+    def _substep_scalar(self, events: list[FleetEvent]) -> None:
+        h = self._h
+        pos, vel, acc, yaw, yaw_rate = self._setpoint_lists()
+        arrays = (self._x, self._acc, self._vel_int, self._yaw_des, self._on_ground)
+        cached = self._lists
+        if cached is not None and all(a is b for a, b in zip(cached[0], arrays, strict=True)):
+            state = cached[1]
+        else:
+            state = tuple(a.tolist() for a in arrays)
+        res = scalar_substep(
+            self._scalar_model, state[0], state[1], pos, vel, acc, yaw, yaw_rate, state[2], state[3],
+            self._armed.tolist(), state[4], limit_rows(self.limits, self.n), h, self.use_pd_eq20,
+        )
+        self._x = np.array(res.x)
+        self._acc = np.array(res.acc)
+        self._vel_int = np.array(res.vel_int)
+        self._yaw_des = np.array(res.yaw_des)
+        self._thrust_cmd = np.array(res.thrust_cmd)
+        self._on_ground = np.array(res.on_ground)
+        self._lists = ((self._x, self._acc, self._vel_int, self._yaw_des, self._on_ground),
+                       (res.x, res.acc, res.vel_int, res.yaw_des, res.on_ground))
+        self._substeps_done += 1
+        self.t_s = self._substeps_done * h
+        if res.touchdown or res.liftoff:
+            thr = self.params.hard_landing_speed_m_s
+            for i, v in res.touchdown:
+                events.append(FleetEvent(i, self.t_s, FleetEventKind.TOUCHDOWN, f"vz={v:.2f} m/s", v))
+                if v > thr:
+                    events.append(
+                        FleetEvent(i, self.t_s, FleetEventKind.HARD_LANDING, f"vz={v:.2f} m/s > {thr:.2f} m/s", v)
+                    )
+            for i in res.liftoff:
+                events.append(FleetEvent(i, self.t_s, FleetEventKind.LIFTOFF, "thrust > weight"))
+
+    def _substep_numpy(self, events: list[FleetEvent]) -> None:
         h = self._h
         x = self._x
         out = cascade(

@@ -94,20 +94,21 @@ def fleet_outputs(f: Fleet, events: list[FleetEvent]) -> dict[str, np.ndarray]:
             "on_ground": np.array(f.on_ground), "events": ev}
 
 
-def flight(airframe: str, rate: float) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
+def flight(airframe: str, rate: float, scalar: bool | None = None) -> tuple[np.ndarray, list[dict[str, np.ndarray]]]:
     """Six vehicles from the ground: arm, climb, fly a mixed setpoint, descend, land, disarm.
 
     Returns the checkpoint times and the outputs at each checkpoint (after the step that ends there).
     """
     spawn = np.column_stack([np.arange(6) * 3.0, np.zeros(6), np.zeros(6)])
-    f = Fleet(load_airframe(airframe), spawn, physics_rate_hz=rate, spawn_yaw_rad=np.linspace(-1, 1, 6))
+    f = Fleet(load_airframe(airframe), spawn, physics_rate_hz=rate, spawn_yaw_rad=np.linspace(-1, 1, 6),
+              scalar=scalar)
     nan = math.nan
     out: list[dict[str, np.ndarray]] = []
     times: list[float] = []
     events: list[FleetEvent] = []
 
     def run(seconds: float) -> None:
-        for _ in range(int(round(seconds / 0.5))):
+        for _ in range(round(seconds / 0.5)):
             events.extend(f.step(0.5))
             times.append(f.t_s)
             out.append(fleet_outputs(f, events))
