@@ -35,7 +35,7 @@ import numpy as np
 import numpy.typing as npt
 
 from swarmgcs.scenario.airframe import Airframe
-from swarmgcs.scenario.control import ControlGains, Setpoints, TrackingLimits, cascade
+from swarmgcs.scenario.control import ControlGains, Setpoints, TrackingLimits, cascade, wrap_pi
 from swarmgcs.scenario.dynamics import (
     DEFAULT_PHYSICS_RATE_HZ,
     EUL,
@@ -375,6 +375,9 @@ class Fleet:
 
     def _substep_numpy(self, events: list[FleetEvent]) -> None:
         h = self._h
+        if not self._armed.any() and self._on_ground.all() and not self._x[:, ROT].any():
+            self._substep_all_resting()
+            return
         x = self._x
         out = cascade(
             x,
@@ -406,6 +409,26 @@ class Fleet:
         self._on_ground = contact.on_ground
         if np.any(contact.touchdown) or np.any(contact.liftoff):
             self._record(events, contact.touchdown, contact.liftoff, contact.impact_speed_m_s)
+
+    def _substep_all_resting(self) -> None:
+        """Every vehicle resting, disarmed, rotors stopped: the substep is the identity on the state
+        (what the full substep computes for such a vehicle; see swarmgcs.scenario.scalar), only the
+        yaw reference follows a yaw-rate setpoint."""
+        h = self._h
+        sp = self._sp
+        x = self._x.copy()
+        x[:, 2] = 0.0
+        x[:, 3:8] = 0.0
+        x[:, 9:12] = 0.0
+        x[:, 8] = (x[:, 8] + np.pi) % (2.0 * np.pi) - np.pi
+        rate = np.where(np.isfinite(sp.yaw_rate_rad_s), sp.yaw_rate_rad_s, 0.0)
+        self._yaw_des = np.where(np.isfinite(sp.yaw_rad), sp.yaw_rad, wrap_pi(self._yaw_des + rate * h))
+        self._x = x
+        self._acc = np.zeros((self.n, 3))
+        self._vel_int = np.zeros((self.n, 3))
+        self._thrust_cmd = np.zeros(self.n)
+        self._substeps_done += 1
+        self.t_s = self._substeps_done * h
 
     def _record(self, events: list[FleetEvent], touchdown: BoolArray, liftoff: BoolArray, impact: Array) -> None:
         thr = self.params.hard_landing_speed_m_s
