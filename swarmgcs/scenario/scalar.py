@@ -29,9 +29,10 @@ from swarmgcs.scenario.dynamics import _MIN_COS_PITCH, QuadParams
 
 __all__ = ["SCALAR_MAX_VEHICLES", "ScalarModel", "SubstepResult", "substep"]
 
-SCALAR_MAX_VEHICLES = 24
-"""Largest fleet stepped by :func:`substep` (measured crossover with the numpy form: about 30
-vehicles; see benchmarks/stub_physics.py)."""
+SCALAR_MAX_VEHICLES = 16
+"""Largest fleet stepped by :func:`substep`: the two forms cost about the same at 16-24 F450s
+(per substep, 250 Hz, on this 2-core machine: 8 vehicles 0.25 ms here vs 0.63 ms numpy, 16 about
+0.65 ms both, 32 1.2 ms vs 0.77 ms)."""
 
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
