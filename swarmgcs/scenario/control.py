@@ -140,7 +140,7 @@ def _limit_velocity(vel_cmd: Array, limits: TrackingLimits) -> Array:
     out = vel_cmd.copy()
     out[:, 0] *= scale
     out[:, 1] *= scale
-    out[:, 2] = np.clip(out[:, 2], -limits.z_vel_max_up_m_s, limits.z_vel_max_dn_m_s)
+    out[:, 2] = np.minimum(np.maximum(out[:, 2], -limits.z_vel_max_up_m_s), limits.z_vel_max_dn_m_s)
     return out
 
 
@@ -202,13 +202,16 @@ def limit_thrust_vector(
     t_min = gains.thrust_min_N / m
     t_max = gains.thrust_max_N / m
     tz_raw = params.gravity_m_s2 - acc_des_ned_m_s2[:, 2]
-    tz = np.clip(tz_raw, t_min, t_max)
+    tz = np.minimum(np.maximum(tz_raw, t_min), t_max)
     tx = -acc_des_ned_m_s2[:, 0]
     ty = -acc_des_ned_m_s2[:, 1]
     th = np.hypot(tx, ty)
     th_max = np.minimum(tz * np.tan(limits.tilt_max_rad), np.sqrt(np.maximum(t_max * t_max - tz * tz, 0.0)))
     scale = np.minimum(1.0, th_max / np.maximum(th, 1e-12))
-    t = np.stack([tx * scale, ty * scale, tz], axis=1)
+    t = np.empty((tz.shape[0], 3))
+    np.multiply(tx, scale, out=t[:, 0])
+    np.multiply(ty, scale, out=t[:, 1])
+    t[:, 2] = tz
     return t, scale < 1.0, tz != tz_raw
 
 
@@ -246,7 +249,7 @@ def eq15_thrust(tz_m_s2: Array, euler_rad: Array, params: QuadParams, gains: Con
     ``tz_m_s2`` is g - a_z (the vertical specific thrust wanted, already limited).
     """
     cc = np.maximum(np.cos(euler_rad[:, 0]) * np.cos(euler_rad[:, 1]), _MIN_TILT_COS)
-    return np.clip(params.mass_kg * tz_m_s2 / cc, gains.thrust_min_N, gains.thrust_max_N)
+    return np.minimum(np.maximum(params.mass_kg * tz_m_s2 / cc, gains.thrust_min_N), gains.thrust_max_N)
 
 
 # --------------------------------------------------------------------------------------------
@@ -303,20 +306,21 @@ def mix(thrust_N: Array, torque_N_m: Array, params: QuadParams) -> Array:
     """
     wrench = np.concatenate([np.asarray(thrust_N, dtype=float)[:, None], torque_N_m], axis=1)
     # NaN -> 0, ±inf and absurd values -> ±1e9 (far beyond any rotor): w2 stays finite
-    wrench = np.clip(np.nan_to_num(wrench, nan=0.0), -_WRENCH_LIMIT, _WRENCH_LIMIT)
+    wrench = np.minimum(np.maximum(wrench, -_WRENCH_LIMIT), _WRENCH_LIMIT)
+    wrench[np.isnan(wrench)] = 0.0
     lo = params.rotor_speed_min_rad_s**2
     hi = params.rotor_speed_max_rad_s**2
     base = wrench[:, :3] @ params.mixer[:, :3].T  # thrust, roll, pitch
     yaw = wrench[:, 3:4] * params.mixer[:, 3]  # yaw column
     s_lo = lo - base.min(axis=1)  # shift needed to lift the lowest rotor to the minimum
     s_hi = hi - base.max(axis=1)  # shift allowed before the highest rotor passes the maximum
-    shift = np.where(s_lo <= s_hi, np.clip(0.0, s_lo, s_hi), 0.5 * (s_lo + s_hi))
+    shift = np.where(s_lo <= s_hi, np.minimum(np.maximum(0.0, s_lo), s_hi), 0.5 * (s_lo + s_hi))
     base += shift[:, None]
     room = np.maximum(np.where(yaw > 0.0, hi - base, base - lo), 0.0)
     mag = np.abs(yaw)
     k = np.min(np.where(mag > 1e-9, room / np.maximum(mag, 1e-9), np.inf), axis=1)
-    k = np.clip(k, 0.0, 1.0)
-    w2 = np.clip(base + k[:, None] * yaw, lo, hi)
+    k = np.minimum(np.maximum(k, 0.0), 1.0)
+    w2 = np.minimum(np.maximum(base + k[:, None] * yaw, lo), hi)
     return np.sqrt(w2)
 
 
@@ -346,10 +350,13 @@ def _integrate(
 ) -> Array:
     """Velocity integrator with conditional integration (frozen on saturated axes) and a clamp."""
     upd = vel_int + gains.vel_i_per_s2 * vel_err * dt_s
-    frozen = np.stack([sat_xy, sat_xy, sat_z], axis=1)
+    frozen = np.empty(vel_int.shape, dtype=bool)
+    frozen[:, 0] = sat_xy
+    frozen[:, 1] = sat_xy
+    frozen[:, 2] = sat_z
     out = np.where(frozen, vel_int, upd)
     out = np.where(active, out, 0.0)
-    return np.clip(out, -gains.vel_i_max_m_s2, gains.vel_i_max_m_s2)
+    return np.minimum(np.maximum(out, -gains.vel_i_max_m_s2), gains.vel_i_max_m_s2)
 
 
 def cascade(
@@ -391,7 +398,10 @@ def cascade(
     resting = on_ground | ~armed
     vel_int = _integrate(vel_int_m_s2, vel_err, active & ~resting[:, None], sat_xy, sat_z, gains, dt_s)
     roll_d, pitch_d = desired_attitude(t_vec, yaw_des)
-    euler_des = np.stack([roll_d, pitch_d, yaw_des], axis=1)
+    euler_des = np.empty_like(eul)
+    euler_des[:, 0] = roll_d
+    euler_des[:, 1] = pitch_d
+    euler_des[:, 2] = yaw_des
     thrust = eq15_thrust(t_vec[:, 2], eul, params, gains)
     rate_des = np.zeros_like(eul)
     rate_des[:, 2] = rate
