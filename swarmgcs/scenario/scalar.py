@@ -75,6 +75,7 @@ class ScalarModel:
     i_max: float
     thrust_min_N: float
     thrust_max_N: float
+    dyn: tuple[float, ...] = ()  # the constants of _derivative, in its order (set by build)
 
     @classmethod
     def build(cls, p: QuadParams, gains: ControlGains) -> ScalarModel:
@@ -87,6 +88,11 @@ class ScalarModel:
 
         I = t3(p.inertia_kg_m2)
         drag = t3(p.drag_N_s_m)
+        alloc = t4x4(p.allocation)
+        spin = (float(p.spin[0]), float(p.spin[1]), float(p.spin[2]), float(p.spin[3]))
+        dm = (drag[0] / p.mass_kg, drag[1] / p.mass_kg, drag[2] / p.mass_kg)
+        dyn = (*alloc[0], *alloc[1], *alloc[2], *alloc[3], float(p.mass_kg), float(p.gravity_m_s2), *dm, *I,
+               float(p.rotor_inertia_kg_m2), *spin, float(p.tau_motor_s))
         return cls(
             m=float(p.mass_kg), g=float(p.gravity_m_s2), ix=I[0], iy=I[1], iz=I[2], jr=float(p.rotor_inertia_kg_m2),
             tau_m=float(p.tau_motor_s), dm=(drag[0] / p.mass_kg, drag[1] / p.mass_kg, drag[2] / p.mass_kg),
@@ -97,7 +103,7 @@ class ScalarModel:
             kp_att=t3(gains.att_kp_per_s2), kd_att=t3(gains.att_kd_per_s), kp_pos=t3(gains.pos_p_per_s),
             kp_vel=t3(gains.vel_p_per_s), ki_vel=t3(gains.vel_i_per_s2), kd_vel=t3(gains.vel_d),
             i_max=float(gains.vel_i_max_m_s2), thrust_min_N=float(gains.thrust_min_N),
-            thrust_max_N=float(gains.thrust_max_N),
+            thrust_max_N=float(gains.thrust_max_N), dyn=dyn,
         )
 
 
@@ -115,63 +121,68 @@ def limit_rows(limits: TrackingLimits, n: int) -> list[tuple[float, ...]]:
     return list(zip(*cols, strict=True))
 
 
-def _derivative(x: list[float], cmd: list[float], md: ScalarModel) -> list[float]:
-    """Eq. 8-13 for one vehicle, term by term as ``dynamics.derivative_packed``."""
-    e0, e1, e2 = x[6], x[7], x[8]
-    sf = math.sin(e0)
-    st = math.sin(e1)
-    sp = math.sin(e2)
-    cf = math.cos(e0)
-    ct = math.cos(e1)
-    cp = math.cos(e2)
-    v0, v1, v2 = x[3], x[4], x[5]
-    p, q, r = x[9], x[10], x[11]
-    o1, o2, o3, o4 = x[12], x[13], x[14], x[15]
+def _derivative(x: list[float], c: float, k: list[float] | None, cmd: list[float], K: tuple[float, ...]) -> list[float]:
+    """Eq. 8-13 for one vehicle at the state x + c k (x itself when k is None), term by term as
+    ``dynamics.derivative_packed`` (positions do not enter it). K: :attr:`ScalarModel.dyn`."""
+    _, _, _, v0, v1, v2, e0, e1, e2, p, q, r, o1, o2, o3, o4 = x
+    if k is not None:
+        _, _, _, k3, k4, k5, k6, k7, k8, k9, k10, k11, k12, k13, k14, k15 = k
+        v0 = v0 + c * k3
+        v1 = v1 + c * k4
+        v2 = v2 + c * k5
+        e0 = e0 + c * k6
+        e1 = e1 + c * k7
+        e2 = e2 + c * k8
+        p = p + c * k9
+        q = q + c * k10
+        r = r + c * k11
+        o1 = o1 + c * k12
+        o2 = o2 + c * k13
+        o3 = o3 + c * k14
+        o4 = o4 + c * k15
+    (a00, a01, a02, a03, a10, a11, a12, a13, a20, a21, a22, a23, a30, a31, a32, a33,
+     m, g, dm0, dm1, dm2, ix, iy, iz, jr, s0, s1, s2, s3, tau) = K
+    sin = math.sin
+    cos = math.cos
+    sf = sin(e0)
+    st = sin(e1)
+    sp = sin(e2)
+    cf = cos(e0)
+    ct = cos(e1)
+    cp = cos(e2)
     w1 = o1 * o1
     w2 = o2 * o2
     w3 = o3 * o3
     w4 = o4 * o4
-    a = md.alloc
-    F = a[0][0] * w1 + a[0][1] * w2 + a[0][2] * w3 + a[0][3] * w4
-    tx = a[1][0] * w1 + a[1][1] * w2 + a[1][2] * w3 + a[1][3] * w4
-    ty = a[2][0] * w1 + a[2][1] * w2 + a[2][2] * w3 + a[2][3] * w4
-    tz = a[3][0] * w1 + a[3][1] * w2 + a[3][2] * w3 + a[3][3] * w4
-    f_m = F / md.m
-    dm = md.dm
-    acc0 = -f_m * (cf * st * cp + sf * sp) - v0 * dm[0]
-    acc1 = -f_m * (cf * st * sp - sf * cp) - v1 * dm[1]
-    acc2 = (md.g - f_m * (cf * ct)) - v2 * dm[2]
+    f_m = (a00 * w1 + a01 * w2 + a02 * w3 + a03 * w4) / m
+    tx = a10 * w1 + a11 * w2 + a12 * w3 + a13 * w4
+    ty = a20 * w1 + a21 * w2 + a22 * w3 + a23 * w4
+    tz = a30 * w1 + a31 * w2 + a32 * w3 + a33 * w4
+    acc0 = -f_m * (cf * st * cp + sf * sp) - v0 * dm0
+    acc1 = -f_m * (cf * st * sp - sf * cp) - v1 * dm1
+    acc2 = (g - f_m * (cf * ct)) - v2 * dm2
     if abs(ct) < _MIN_COS_PITCH:
         ct = math.copysign(_MIN_COS_PITCH, ct)
     aa = q * sf + r * cf
-    s = md.spin
-    Lx = md.ix * p
-    Ly = md.iy * q
-    Lz = md.iz * r + md.jr * (o1 * s[0] + o2 * s[1] + o3 * s[2] + o4 * s[3])
-    tau = md.tau_m
+    Lx = ix * p
+    Ly = iy * q
+    Lz = iz * r + jr * (o1 * s0 + o2 * s1 + o3 * s2 + o4 * s3)
+    c0, c1, c2, c3 = cmd
     return [
         v0, v1, v2, acc0, acc1, acc2,
         p + aa * (st / ct), q * cf - r * sf, aa / ct,
-        (tx - (q * Lz - r * Ly)) / md.ix, (ty - (r * Lx - p * Lz)) / md.iy, (tz - (p * Ly - q * Lx)) / md.iz,
-        (cmd[0] - o1) / tau, (cmd[1] - o2) / tau, (cmd[2] - o3) / tau, (cmd[3] - o4) / tau,
-    ]
-
-
-def _stage(x: list[float], c: float, k: list[float]) -> list[float]:
-    """x + c k (unrolled: a comprehension costs twice as much for 16 numbers)."""
-    return [
-        x[0] + c * k[0], x[1] + c * k[1], x[2] + c * k[2], x[3] + c * k[3], x[4] + c * k[4], x[5] + c * k[5],
-        x[6] + c * k[6], x[7] + c * k[7], x[8] + c * k[8], x[9] + c * k[9], x[10] + c * k[10],
-        x[11] + c * k[11], x[12] + c * k[12], x[13] + c * k[13], x[14] + c * k[14], x[15] + c * k[15],
+        (tx - (q * Lz - r * Ly)) / ix, (ty - (r * Lx - p * Lz)) / iy, (tz - (p * Ly - q * Lx)) / iz,
+        (c0 - o1) / tau, (c1 - o2) / tau, (c2 - o3) / tau, (c3 - o4) / tau,
     ]
 
 
 def _rk4(x: list[float], cmd: list[float], md: ScalarModel, h: float) -> list[float]:
     h2 = 0.5 * h
-    a = _derivative(x, cmd, md)
-    b = _derivative(_stage(x, h2, a), cmd, md)
-    c = _derivative(_stage(x, h2, b), cmd, md)
-    d = _derivative(_stage(x, h, c), cmd, md)
+    K = md.dyn
+    a = _derivative(x, 0.0, None, cmd, K)
+    b = _derivative(x, h2, a, cmd, K)
+    c = _derivative(x, h2, b, cmd, K)
+    d = _derivative(x, h, c, cmd, K)
     h6 = h / 6.0
     return [
         x[0] + h6 * (a[0] + 2.0 * (b[0] + c[0]) + d[0]), x[1] + h6 * (a[1] + 2.0 * (b[1] + c[1]) + d[1]),
