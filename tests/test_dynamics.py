@@ -496,3 +496,21 @@ def test_flights_match_the_frozen_reference(scalar: bool) -> None:
                     assert np.array_equal(v, want), f"flight {j} checkpoint {c} {k}"
                 else:
                     _assert_same(f"flight {j} checkpoint {c} {k}", v, want, rel=1e-9)
+
+
+def test_both_substep_forms_agree_on_a_state_that_is_not_finite() -> None:
+    """An infinite angle (unreachable from finite inputs) does not raise in the Python-float form
+    (math.sin raises where numpy gives NaN): that substep falls back to the numpy form, and the
+    other vehicle flies on unharmed in both forms."""
+    results = []
+    for scalar in (True, False):
+        fleet = Fleet(load_airframe("f450"), np.array([[0.0, 0.0, -5.0], [3.0, 0.0, -5.0]]), scalar=scalar)
+        x = np.array(fleet._x)
+        x[0, 6] = np.inf
+        fleet._x = x
+        with np.errstate(invalid="ignore"):
+            fleet.step(0.02)
+        assert np.all(np.isfinite(fleet.pos_ned_m[1]))
+        results.append(np.array(fleet._x))
+    np.testing.assert_array_equal(np.isnan(results[0]), np.isnan(results[1]))
+    np.testing.assert_allclose(results[0][1], results[1][1], rtol=1e-12, atol=1e-12)

@@ -348,10 +348,16 @@ class Fleet:
             state = cached[1]
         else:
             state = tuple(a.tolist() for a in arrays)
-        res = scalar_substep(
-            self._scalar_model, state[0], state[1], pos, vel, acc, yaw, yaw_rate, state[2], state[3],
-            self._armed.tolist(), state[4], limit_rows(self.limits, self.n), h, self.use_pd_eq20,
-        )
+        try:
+            res = scalar_substep(
+                self._scalar_model, state[0], state[1], pos, vel, acc, yaw, yaw_rate, state[2], state[3],
+                self._armed.tolist(), state[4], limit_rows(self.limits, self.n), h, self.use_pd_eq20,
+            )
+        except (ValueError, OverflowError):
+            # math raises on an infinite angle where numpy gives NaN (a state that finite inputs never
+            # reach): this substep in the numpy form, so that both forms behave alike
+            self._substep_numpy(events)
+            return
         self._x = np.array(res.x)
         self._acc = np.array(res.acc)
         self._vel_int = np.array(res.vel_int)
