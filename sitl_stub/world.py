@@ -80,6 +80,14 @@ class Frames:
         ]) if self.n else np.zeros((0, 3, 3))
         self._r: list[list[float]] = self.world_from_local.reshape(self.n, 9).tolist()
         self._t: list[list[float]] = spawn.tolist()
+        # world_to_geodetic: pymap3d's ned2geodetic with what depends only on the origin computed once
+        ell = pymap3d.Ellipsoid.from_name("wgs84")
+        lat0 = np.radians(origin.lat_deg)
+        lon0 = np.radians(origin.lon_deg)
+        self._geo_ecef0 = pymap3d.geodetic2ecef(origin.lat_deg, origin.lon_deg, origin.alt_m, ell, deg=True)
+        self._geo_rot = (np.cos(lat0), np.sin(lat0), np.cos(lon0), np.sin(lon0))
+        self._geo_ab = (ell.semimajor_axis, ell.semiminor_axis)
+        self._geo_e = np.sqrt(ell.semimajor_axis**2 - ell.semiminor_axis**2)
 
     # -- arrays over all vehicles
     def world_to_local(self, pos_world: np.ndarray) -> np.ndarray:
@@ -89,10 +97,52 @@ class Frames:
         return np.einsum("nji,nj->ni", self.world_from_local, v_world)
 
     def world_to_geodetic(self, pos_world: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        o = self.origin
-        lat, lon, alt = pymap3d.ned2geodetic(pos_world[:, 0], pos_world[:, 1], pos_world[:, 2],
-                                             o.lat_deg, o.lon_deg, o.alt_m)
-        return np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(alt)
+        """(lat_deg, lon_deg, alt_m) of world-NED points (N, 3): ``pymap3d.ned2geodetic`` (WGS-84, You
+        2000) operation for operation, bit-identical to it (tests/test_stub_world.py), without what
+        depends only on the origin (its ECEF point, the ENU rotation, the ellipsoid) recomputed on
+        every call and without its wrappers: a third of the numpy calls. Points where that algorithm
+        needs its special cases (the poles, the Earth's centre) go through pymap3d itself."""
+        pos_world = np.asarray(pos_world, dtype=float).reshape(-1, 3)
+        north = pos_world[:, 0]
+        east = pos_world[:, 1]
+        up = -pos_world[:, 2]
+        clat, slat, clon, slon = self._geo_rot
+        # enu2uvw + enu2ecef
+        t = clat * up - slat * north
+        x0, y0, z0 = self._geo_ecef0
+        x = x0 + (clon * t - slon * east)
+        y = y0 + (slon * t + clon * east)
+        z = z0 + (slat * up + clat * north)
+        # ecef2geodetic
+        a, b = self._geo_ab
+        E = self._geo_e
+        r = np.sqrt(x**2 + y**2 + z**2)
+        u = np.sqrt(0.5 * (r**2 - E**2) + 0.5 * np.hypot(r**2 - E**2, 2 * E * z))
+        hxy = np.hypot(x, y)
+        if (np.abs(u) <= 1e-8).any() or (np.abs(hxy) <= 1e-8).any():  # pymap3d's isclose(., 0) cases
+            o = self.origin
+            lat, lon, alt = pymap3d.ned2geodetic(pos_world[:, 0], pos_world[:, 1], pos_world[:, 2],
+                                                 o.lat_deg, o.lon_deg, o.alt_m)
+            return np.atleast_1d(lat), np.atleast_1d(lon), np.atleast_1d(alt)
+        huE = np.hypot(u, E)
+        beta = np.arctan(huE / u * z / hxy)
+        sb = np.sin(beta)
+        cb = np.cos(beta)
+        beta += ((b * u - a * huE + E**2) * sb) / (a * huE * 1 / cb - E**2 * cb)
+        lat = np.arctan(a / b * np.tan(beta))
+        cos_beta = np.cos(beta)
+        lim_pi2 = np.pi / 2 - np.finfo(beta.dtype).eps
+        if (np.abs(beta) >= lim_pi2).any():  # at a pole (pymap3d's float32 patch; a no-op elsewhere)
+            lat = np.where(beta >= lim_pi2, np.pi / 2, lat)
+            lat = np.where(beta <= -lim_pi2, -np.pi / 2, lat)
+            cos_beta = np.where(beta >= lim_pi2, 0, cos_beta)
+            cos_beta = np.where(beta <= -lim_pi2, 0, cos_beta)
+        lon = np.arctan2(y, x)
+        alt = np.hypot(z - b * np.sin(beta), hxy - a * cos_beta)
+        inside = x**2 / a**2 + y**2 / a**2 + z**2 / b**2 < 1
+        if inside.any():
+            alt[inside] = -alt[inside]
+        return np.degrees(lat), np.degrees(lon), alt
 
     # -- one vehicle (pure Python: a 3x3 product is cheaper than a numpy call at this size)
     def local_to_world_point(self, i: int, p: tuple[float, float, float]) -> tuple[float, float, float]:
