@@ -2,7 +2,7 @@
 
 For a fleet of a few vehicles, :meth:`swarmgcs.scenario.fleet.Fleet._substep`'s numpy form costs
 mostly numpy's per-call overhead (several thousand instructions per call on arrays of six
-numbers, some 800 calls per substep), not arithmetic. :func:`substep` computes the same substep
+numbers, some 500 calls per substep), not arithmetic. :func:`substep` computes the same substep
 vehicle by vehicle on Python floats with the ``math`` module: the control cascade of
 ``swarmgcs.scenario.control.cascade`` (eq. 15-21 with PX4 offboard tracking), one RK4 step of
 ``swarmgcs.scenario.dynamics.derivative_packed`` (eq. 8-13) and ``ground_contact``, term by term in
