@@ -422,3 +422,95 @@ def test_fleet_api_validation() -> None:
     assert fleet.t_s == pytest.approx(0.002)
     fleet.step(0.0009)
     assert fleet.t_s == pytest.approx(0.004)
+
+
+# --- the substep against its frozen reference ---------------------------------------------------
+
+_REF = Path(__file__).parent / "data" / "physics_reference.npz"
+
+
+def _load_ref_maker():  # type: ignore[no-untyped-def]
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_physics_reference", _REF.with_name("make_physics_reference.py"))
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def _assert_same(name: str, got: np.ndarray, want: np.ndarray, rel: float = 1e-12) -> None:
+    got = np.asarray(got, dtype=float)
+    want = np.asarray(want, dtype=float)
+    assert got.shape == want.shape, name
+    scale = np.maximum(1.0, np.abs(want))
+    err = np.abs(got - want) / scale
+    assert np.all(err <= rel), f"{name}: max scaled difference {err.max():.3g} > {rel:g}"
+
+
+@pytest.mark.parametrize("scalar", [True, False], ids=["python-floats", "numpy"])
+def test_substep_matches_the_frozen_reference_on_random_states(scalar: bool) -> None:
+    """One substep from 48 random states (flying, resting, touching down, lifting off, disarmed,
+    random NaN setpoint patterns and per-vehicle limits, both airframes and rates, with and without
+    eq. 20's PD) gives what the physics code gave when the reference was frozen
+    (tests/data/make_physics_reference.py), within 1e-12 of each quantity's scale; events identical.
+    Both forms of the substep: vehicle by vehicle in Python floats (small fleets) and numpy."""
+    maker = _load_ref_maker()
+    ref = np.load(_REF)
+    for seed in range(maker.CASES):
+        inp = {k: ref[f"case{seed}_in_{k}"] for k in maker.case_inputs(seed)}
+        inp["airframe"] = str(inp["airframe"])
+        inp["rate"] = float(inp["rate"])
+        inp["pd"] = bool(inp["pd"])
+        fleet = maker.fleet_from(inp)
+        fleet.scalar = scalar
+        events: list = []
+        fleet._substep(events)
+        out = maker.fleet_outputs(fleet, events)
+        for k, v in out.items():
+            want = ref[f"case{seed}_out_{k}"]
+            if k in ("on_ground", "events"):
+                assert np.array_equal(v, want) if k == "on_ground" else (
+                    v.shape == want.shape and np.array_equal(v[:, :2], want[:, :2])), f"case {seed} {k}"
+                if k == "events":
+                    _assert_same(f"case {seed} {k}", v, want)
+            else:
+                _assert_same(f"case {seed} {k}", v, want)
+
+
+@pytest.mark.parametrize("scalar", [True, False], ids=["python-floats", "numpy"])
+def test_flights_match_the_frozen_reference(scalar: bool) -> None:
+    """Two six-vehicle flights from the ground (arm, climb, mixed setpoints, landing, disarm; F450 at
+    250 Hz, Crazyflie at 500 Hz) pass the frozen checkpoints every 0.5 s within 1e-9 and with the
+    same events at the same times (the numpy form, used above 16 vehicles, flies the F450 one)."""
+    maker = _load_ref_maker()
+    ref = np.load(_REF)
+    flights = (("f450", 250.0), ("crazyflie2", 500.0)) if scalar else (("f450", 250.0),)  # numpy: the stub's case
+    for j, (airframe, rate) in enumerate(flights):
+        times, outs = maker.flight(airframe, rate, scalar=scalar)
+        np.testing.assert_array_equal(times, ref[f"flight{j}_times"])
+        for c, out in enumerate(outs):
+            for k, v in out.items():
+                want = ref[f"flight{j}_cp{c}_{k}"]
+                if k == "on_ground":
+                    assert np.array_equal(v, want), f"flight {j} checkpoint {c} {k}"
+                else:
+                    _assert_same(f"flight {j} checkpoint {c} {k}", v, want, rel=1e-9)
+
+
+def test_both_substep_forms_agree_on_a_state_that_is_not_finite() -> None:
+    """An infinite angle (unreachable from finite inputs) does not raise in the Python-float form
+    (math.sin raises where numpy gives NaN): that substep falls back to the numpy form, and the
+    other vehicle flies on unharmed in both forms."""
+    results = []
+    for scalar in (True, False):
+        fleet = Fleet(load_airframe("f450"), np.array([[0.0, 0.0, -5.0], [3.0, 0.0, -5.0]]), scalar=scalar)
+        x = np.array(fleet._x)
+        x[0, 6] = np.inf
+        fleet._x = x
+        with np.errstate(invalid="ignore"):
+            fleet.step(0.02)
+        assert np.all(np.isfinite(fleet.pos_ned_m[1]))
+        results.append(np.array(fleet._x))
+    np.testing.assert_array_equal(np.isnan(results[0]), np.isnan(results[1]))
+    np.testing.assert_allclose(results[0][1], results[1][1], rtol=1e-12, atol=1e-12)
