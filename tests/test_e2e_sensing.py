@@ -127,11 +127,32 @@ def _junk_publisher(connect: str, prefix: str, vid: int, clock: Any) -> Iterator
         th.join(10.0)
 
 
+# The default-suite flights get their GPS fix READY_DELAY_S after boot ([sitl] ready_delay_s), not
+# PX4 SITL's 11 s (nothing here is about readiness), and fly at 5 m instead of 10 m: their capture
+# starts at ~9 s of sim time instead of ~22 s, and every sim-timed event of the mission (the target's
+# start, the outage windows) moves EARLIER_S earlier with it: the same flight relative to the capture.
+READY_DELAY_S = 2.0
+EARLIER_S = 13.0
+
+
+def _earlier(base: dict[str, Any], hold_s: float, window_s: tuple[float, float] | None = None) -> dict[str, Any]:
+    """``base`` with its boot-to-fix delay cut and its sim-timed events moved with it; the capture
+    held ``hold_s`` (sim s) once settled and the random outages drawn in ``window_s`` (before the shift)."""
+    tgt, sen = base["target"], base["sensing"]
+    lo, hi = window_s if window_s is not None else sen["random_outage_window_s"]
+    return {**base,
+            "target": {**tgt, "start_time_s": max(float(tgt.get("start_time_s", 0.0)) - EARLIER_S, 0.0)},
+            "sensing": {**sen, "random_outage_window_s": [lo - EARLIER_S, hi - EARLIER_S],
+                        "outages_s": [[a - EARLIER_S, b - EARLIER_S] for a, b in sen.get("outages_s", [])]},
+            "control": {**base["control"], "settle_hold_s": hold_s},
+            "sitl": {"ready_delay_s": READY_DELAY_S}}
+
+
 def _fly(name: str, offset: int, tmp_path: Path, *extra: str, junk_vehicle: int | None = None,
-         control: dict[str, Any] | None = None, speed: float = SPEED) -> tuple[RunResult, TruthCapture,
-                                                                                 dict[str, Any]]:
-    base = bundled(name)
-    mission = {**base, "sitl": {"airframe": "f450", "speed": speed, "port_offset": offset},
+         control: dict[str, Any] | None = None, speed: float = SPEED,
+         base: dict[str, Any] | None = None) -> tuple[RunResult, TruthCapture, dict[str, Any]]:
+    base = bundled(name) if base is None else base
+    mission = {**base, "sitl": {**base.get("sitl", {}), "airframe": "f450", "speed": speed, "port_offset": offset},
                "control": {**base["control"], **(control or {})}}
     path = write_mission(tmp_path / f"{name}.toml", mission)
     n = int(mission["fleet"]["count"])
@@ -153,7 +174,8 @@ def _fly(name: str, offset: int, tmp_path: Path, *extra: str, junk_vehicle: int 
     return r, truth, mission
 
 
-def _check(r: RunResult, truth: TruthCapture, mission: dict[str, Any], min_capture_s: float = 60.0) -> None:
+def _check(r: RunResult, truth: TruthCapture, mission: dict[str, Any], min_capture_s: float = 60.0,
+           covers_s: tuple[float, float] | None = None) -> None:
     c = float(mission["capture"]["c"])
     s = r.summary
     ctx = _context(r)
@@ -170,6 +192,8 @@ def _check(r: RunResult, truth: TruthCapture, mission: dict[str, Any], min_captu
     assert all(1.0 < v <= c**2 for v in truth.final_s.values()), tctx
     # the capture phase outlasted the target's start and its ramp (60 s: and the outage window)
     assert truth.t_end_s - truth.t_start_s >= min_capture_s, tctx
+    if covers_s is not None:  # ... or, named: it began before and ended after these sim times
+        assert truth.t_start_s < covers_s[0] and truth.t_end_s > covers_s[1], (covers_s, tctx)
 
 
 def _estimation_outcome(est: dict[str, Any], events: list[dict[str, Any]], b_v: float, b_a: float) -> None:
@@ -206,8 +230,21 @@ def test_sensing_capture_flower3(tmp_path: Path) -> None:
     """The flower on sensing alone, with bad input injected on vehicle 0's sensing topics all along:
     every bad sample is rejected and counted by reason, and the capture is unaffected."""
     name, offset = SCENARIOS["flower3"]
-    r, truth, mission = _fly(name, offset, tmp_path, junk_vehicle=0)
-    _check(r, truth, mission)
+    # The bundled flight, shorter: GPS fix 2 s after boot and the target's start moved with it
+    # (_earlier); the ring at 5 m instead of 10 m (a planar capture: the target's altitude with it, so
+    # every relative vector the sensor measures is unchanged once up; less to climb and land);
+    # the vehicles' 3 s outages drawn in [40, 52] s instead of [42, 72] s (shifted), and the capture
+    # held through them and the target's ramp (until ~63 s, not 105 s). Checked: the capture phase began
+    # while the target was at rest and ended after the last outage (+ 3 s of capture after it).
+    base = bundled(name)
+    base = _earlier({**base, "target": {**base["target"], "pos_enu_m": [0.0, 0.0, 5.0]},
+                     "control": {**base["control"], "altitude_m": 5.0}}, hold_s=50.0, window_s=(53.0, 65.0))
+    r, truth, mission = _fly(name, offset, tmp_path, junk_vehicle=0, base=base)
+    hi = float(mission["sensing"]["random_outage_window_s"][1])
+    t_ramp_end = mission["target"]["start_time_s"] + mission["target"]["ramp_s"]
+    assert hi + mission["sensing"]["random_outage_s"] > t_ramp_end
+    _check(r, truth, mission, min_capture_s=40.0,
+           covers_s=(mission["target"]["start_time_s"], hi + mission["sensing"]["random_outage_s"] + 3.0))
     _sensing_was_real(r)
     sent = mission["_junk_sent"]
     st = r.summary["estimation"]["vehicles"]["uav0"]["stats"]
@@ -261,14 +298,18 @@ def test_sensing_outage_beyond_coast_holds_then_recaptures(tmp_path: Path) -> No
     target lost (an event), the vehicle holds (zero velocity) until the sensor is back, re-acquires
     the target and the capture goes on with no violation."""
     base = bundled("sensing_static6")
-    t0, t1 = 35.0, 41.0
+    # GPS fix 2 s after boot (not about readiness) and the ring at 5 m (planar capture, the target
+    # with it: the same relative geometry, less to climb and land): the capture starts at ~8 s of
+    # sim time; the outage ~5 s after the ring has settled (~12 s)
+    t0, t1 = 17.0, 23.0
     mission = {
         **base,
         "name": "sensing_outage",
+        "target": {**base["target"], "pos_enu_m": [0.0, 0.0, 5.0]},
         "fleet": {**base["fleet"], "count": 2},
         "sensing": {**base["sensing"], "random_outage_s": 0.0, "outages_s": [[t0, t1]]},
-        "control": {**base["control"], "settle_hold_s": 25.0},
-        "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": 1400},
+        "control": {**base["control"], "settle_hold_s": 20.0, "altitude_m": 5.0},
+        "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": 1400, "ready_delay_s": READY_DELAY_S},
     }
     path = write_mission(tmp_path / "outage.toml", mission)
     assert wait_ports_free(stub_ports(1400, 2), 120.0)
@@ -289,6 +330,6 @@ def test_sensing_outage_beyond_coast_holds_then_recaptures(tmp_path: Path) -> No
         held = [m for m in tracks[i] if t0 + coast + 0.5 <= m.t_s <= t1 - 0.2]
         assert held and max(math.hypot(m.vel_enu_m_s[0], m.vel_enu_m_s[1]) for m in held) < 0.3, (i, held[-1:])
     assert s["captured"] and s["distancing_violations"] == 0 and r.code == 0, ctx
-    assert truth.min_s > 1.0 and truth.t_end_s > t1 + 5.0, f"{truth}\n{ctx}"
+    assert truth.min_s > 1.0 and truth.t_start_s < t0 - 3.0 and truth.t_end_s > t1 + 5.0, f"{truth}\n{ctx}"
     print(f"\noutage {t1 - t0:.0f} s > coast {coast} s: lost at +{lost[0]['t_s'] - t0:.2f} s, held, regained; "
           f"min s {truth.min_s:.3f}")
