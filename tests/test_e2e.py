@@ -25,9 +25,10 @@ in the installed package, at the speed it ships with); the paper's MRS scenario 
 5 × 2.5 kg, target at 2 m/s in x and y, altitude 10 m) in both setpoint modes; the static target
 with 6 vehicles (paper §IV-C scenario 1). The bundled missions get a test-local ``[sitl]`` (speed
 ``SWARMGCS_E2E_SPEED``, default 3, and a port offset of their own) and ``[control]`` overrides;
-their ``[capture]`` is never touched. Default suite: the static 6 (feedback) and the crossing
-target (below); opt-in (``-m soak``): the no-argument quickstart at real time, the MRS scenario
-(both modes), the static 6 and the quickstart in reference mode.
+their ``[capture]`` is never touched. Default suite: the static 6 (feedback; GPS fix 2 s after
+boot, ``[sitl] ready_delay_s``, and the planar ring at 5 m with its target instead of 10 m) and the
+crossing target (below, GPS fix at 2 s too); opt-in (``-m soak``): the no-argument quickstart at
+real time, the MRS scenario (both modes), the static 6 and the quickstart in reference mode.
 
 A simulator that cannot keep its nominal speed on a busy machine (the stub slips instead of
 bursting) distorts the flight: every failure message quotes the stub's measured real-time factor
@@ -62,6 +63,10 @@ from gcs_e2e_util import (
 pytestmark = [pytest.mark.e2e, pytest.mark.network]
 
 SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
+# GPS fix / pre-arm OK 2 s after boot ([sitl] ready_delay_s) in the default-suite flights instead of
+# PX4 SITL's 11 s: none of them is about readiness (the stub's is tested in tests/test_stub_protocol.py)
+READY_DELAY_S = 2.0
+EARLIER_S = 11.0 - READY_DELAY_S  # sim s the take-off comes earlier
 SETTLE_HOLD_S = 10.0  # sim seconds every vehicle must stay contained before the capture counts
 FLIGHT_TIMEOUT_S = 240.0  # wall; a flight takes ~30 s at 3x
 ALT_TOLERANCE_M = 1.0  # planar capture: |z_i - z_T| once settled (PX4 holds z within ~0.45 m, docs/px4.md)
@@ -184,8 +189,15 @@ def test_capture_scenario(tmp_path: Path, scenario: str, mode: str) -> None:
     name, offset = SCENARIOS[scenario]
     offset += 50 if mode == "feedback" else 0
     base = bundled(name)
-    mission = {**base, "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset},
-               "control": {**base.get("control", {}), "setpoint_mode": mode, "settle_hold_s": SETTLE_HOLD_S}}
+    sitl = {"airframe": "f450", "speed": SPEED, "port_offset": offset}
+    control = {**base.get("control", {}), "setpoint_mode": mode, "settle_hold_s": SETTLE_HOLD_S}
+    if scenario == "static6" and mode == "feedback":  # the default-suite flight, shorter:
+        # the GPS fix 2 s after boot, and the ring (a planar capture) at 5 m instead of the paper's
+        # 10 m with its static target: the same capture in the plane, 10 m less to climb and land
+        sitl["ready_delay_s"] = READY_DELAY_S
+        control["altitude_m"] = 5.0
+        base = {**base, "target": {**base["target"], "pos_enu_m": [*base["target"]["pos_enu_m"][:2], 5.0]}}
+    mission = {**base, "sitl": sitl, "control": control}
     path = write_mission(tmp_path / f"{name}.toml", mission)
     r, truth, landed = _fly(path, mission, tmp_path, stub_ports(offset, int(mission["fleet"]["count"])))
     assert r.summary["setpoint_mode"] == mode
@@ -226,9 +238,12 @@ def test_distancing_holds_from_take_off_to_disarm_with_a_target_crossing_the_lan
     recomputed from the stub's truth alone."""
     offset = 700
     base = bundled("quickstart")
+    # GPS fix 2 s after boot: the take-off EARLIER_S earlier, so the target starts EARLIER_S × 1.5 m/s
+    # nearer (at x = -60 m when the take-off would have come after PX4 SITL's 11 s): the same crossing
+    x0_m = -60.0 + 1.5 * EARLIER_S
     mission = {**base, "name": "crossing",
-               "target": {"kind": "line", "pos_enu_m": [-60.0, -22.0, 5.0], "vel_enu_m_s": [1.5, 0.0, 0.0]},
-               "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset},
+               "target": {"kind": "line", "pos_enu_m": [x0_m, -22.0, 5.0], "vel_enu_m_s": [1.5, 0.0, 0.0]},
+               "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": offset, "ready_delay_s": READY_DELAY_S},
                "control": {**base["control"], "settle_hold_s": 5.0, "end_on_capture": True}}  # fmt: skip
     path = write_mission(tmp_path / "crossing.toml", mission)
     n = int(mission["fleet"]["count"])
