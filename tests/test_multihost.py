@@ -117,11 +117,14 @@ def _missions(tmp: Path, n: int, speed: float, hold_s: float) -> tuple[Path, Pat
     """The agents' mission (Zenoh clients of the router) and the simulator's (a listening peer that
     connects to the router): the same mission otherwise, so the same key prefix."""
     base = bundled("compare_static6")
+    # GPS fix 2 s after boot (PX4 SITL: 11 s) and the planar ring at 5 m with its static target
+    # instead of 10 m (the same capture in the plane, less to climb and land): what is judged
+    # happens in the air
     mission = {**base, "name": f"multihost{n}",
                "fleet": {**base["fleet"], "count": n},
-               "target": {**base["target"], "source": "zenoh"},
-               "control": {**base["control"], "settle_hold_s": hold_s},
-               "sitl": {"airframe": "f450", "speed": speed}}
+               "target": {**base["target"], "source": "zenoh", "pos_enu_m": [*base["target"]["pos_enu_m"][:2], 5.0]},
+               "control": {**base["control"], "settle_hold_s": hold_s, "altitude_m": 5.0},
+               "sitl": {"airframe": "f450", "speed": speed, "ready_delay_s": 2.0}}
     agents = write_mission(tmp / "agents.toml", mission, zenoh={"mode": "client"})
     stub = write_mission(tmp / "stub.toml", mission, zenoh={"mode": "peer"})
     return agents, stub, mission
@@ -131,7 +134,7 @@ def _in_ring(n: int, P: np.ndarray, c: float, dim: int) -> Any:
     def pred(latest: dict[int, Any]) -> bool:
         if len(latest) < n:
             return False
-        tgt = np.zeros(3)  # the static target of compare_static6 is at the origin (10 m up)
+        tgt = np.zeros(3)  # the static target of compare_static6 is at the origin (5 m up here)
         z = np.array([latest[i].pos_enu_m for i in range(n)])[:, :dim] - tgt[:dim]
         s = np.einsum("ij,jk,ik->i", z, P, z)
         return bool(all(latest[i].mode == "OFFBOARD" for i in range(n)) and s.min() > 1.0 and s.max() <= c**2)
