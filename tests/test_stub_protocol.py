@@ -16,6 +16,7 @@ import socket
 import struct
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import common as mavlink2
@@ -125,8 +126,9 @@ def _check_rates(counts: dict[str, int], window_s: float) -> list[str]:
 
 
 def _flood(stub_ports: list[int], gcs_ports: list[int], victim_ports: list[int], duration_s: float,
-           rate_hz: float, seed: int) -> None:
-    """Bad input at every port + a rate_hz flood of valid frames at vehicle 0 (child process)."""
+           rate_hz: float, seed: int, stop: Any = None) -> None:
+    """Bad input at every port + a rate_hz flood of valid frames at vehicle 0 (child process), for
+    ``duration_s`` at most or until ``stop`` (a multiprocessing Event) is set."""
     rng = random.Random(seed)
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     tx = mavlink2.MAVLink(None, 245, 190)
@@ -166,7 +168,7 @@ def _flood(stub_ports: list[int], gcs_ports: list[int], victim_ports: list[int],
     t_end = time.monotonic() + duration_s
     sent = 0
     t0 = time.monotonic()
-    while time.monotonic() < t_end:
+    while time.monotonic() < t_end and not (stop is not None and stop.is_set()):
         for port in stub_ports + gcs_ports:
             sock.sendto(rng.choice(pool), ("127.0.0.1", port))
         for port in victim_ports:
@@ -205,16 +207,21 @@ def test_rates_10s_and_bad_input_flood() -> None:
             stub_ports = [sp.onboard_local(i) for i in range(3)]
             gcs_ports = [sp.gcs_local(i) for i in range(3)]
             ctx = multiprocessing.get_context("fork")
+            # the flood lasts as long as the measurement under it (bounded: 1 s + collect_sim's 8.5 s)
+            stop = ctx.Event()
             proc = ctx.Process(target=_flood, args=(stub_ports, gcs_ports, [sp.onboard_local(0), sp.gcs_local(1)],
-                                                    9.0, 10_000.0, os.getpid()))
+                                                    10.0, 10_000.0, os.getpid(), stop))
             proc.start()
             try:
                 clients[2].collect(1.0)
                 counts, sim_s, wall_s = clients[2].collect_sim(4.0, 3, timeout_s=8.5)
+                flooded_throughout = proc.is_alive()
             finally:
+                stop.set()
                 proc.join(timeout=15)
                 if proc.is_alive():
                     proc.kill()
+            assert flooded_throughout, "the flood ended before the measurement under it"
             bad = _check_rates(counts, sim_s)
             assert not bad, f"vehicle 2 rates under flood: {bad}"
             assert sim_s / wall_s > 0.25, f"real-time factor under flood {sim_s / wall_s:.2f}"
