@@ -233,17 +233,18 @@ def test_sensing_capture_flower3(tmp_path: Path) -> None:
     # The bundled flight, shorter: GPS fix 2 s after boot and the target's start moved with it
     # (_earlier); the ring at 5 m instead of 10 m (a planar capture: the target's altitude with it, so
     # every relative vector the sensor measures is unchanged once up; less to climb and land);
-    # the vehicles' 3 s outages drawn in [40, 52] s instead of [42, 72] s (shifted), and the capture
-    # held through them and the target's ramp (until ~63 s, not 105 s). Checked: the capture phase began
-    # while the target was at rest and ended after the last outage (+ 3 s of capture after it).
+    # the vehicles' 3 s outages drawn in [38, 44] s (just after the target's ramp) instead of
+    # [42, 72] s (shifted), and the capture held through the ramp and them (until ~53 s, not 105 s).
+    # Checked: the capture phase began while the target was at rest and ended after the last outage
+    # (+ 3 s of capture after it).
     base = bundled(name)
     base = _earlier({**base, "target": {**base["target"], "pos_enu_m": [0.0, 0.0, 5.0]},
-                     "control": {**base["control"], "altitude_m": 5.0}}, hold_s=50.0, window_s=(53.0, 65.0))
+                     "control": {**base["control"], "altitude_m": 5.0}}, hold_s=40.0, window_s=(51.0, 57.0))
     r, truth, mission = _fly(name, offset, tmp_path, junk_vehicle=0, base=base)
     hi = float(mission["sensing"]["random_outage_window_s"][1])
     t_ramp_end = mission["target"]["start_time_s"] + mission["target"]["ramp_s"]
     assert hi + mission["sensing"]["random_outage_s"] > t_ramp_end
-    _check(r, truth, mission, min_capture_s=40.0,
+    _check(r, truth, mission, min_capture_s=35.0,
            covers_s=(mission["target"]["start_time_s"], hi + mission["sensing"]["random_outage_s"] + 3.0))
     _sensing_was_real(r)
     sent = mission["_junk_sent"]
