@@ -234,12 +234,13 @@ def test_sensing_capture_flower3(tmp_path: Path) -> None:
     # (_earlier); the ring at 5 m instead of 10 m (a planar capture: the target's altitude with it, so
     # every relative vector the sensor measures is unchanged once up; less to climb and land);
     # the vehicles' 3 s outages drawn in [38, 44] s (just after the target's ramp) instead of
-    # [42, 72] s (shifted), and the capture held through the ramp and them (until ~53 s, not 105 s).
+    # [42, 72] s (shifted), and the capture held through the ramp and them (until ~56 s, not 105 s).
     # Checked: the capture phase began while the target was at rest and ended after the last outage
-    # (+ 3 s of capture after it).
+    # (+ 3 s of capture after it); it starts at ~9 s, so the 43 s hold ends it after that (50 s)
+    # whatever the settle time.
     base = bundled(name)
     base = _earlier({**base, "target": {**base["target"], "pos_enu_m": [0.0, 0.0, 5.0]},
-                     "control": {**base["control"], "altitude_m": 5.0}}, hold_s=40.0, window_s=(51.0, 57.0))
+                     "control": {**base["control"], "altitude_m": 5.0}}, hold_s=43.0, window_s=(51.0, 57.0))
     r, truth, mission = _fly(name, offset, tmp_path, junk_vehicle=0, base=base)
     hi = float(mission["sensing"]["random_outage_window_s"][1])
     t_ramp_end = mission["target"]["start_time_s"] + mission["target"]["ramp_s"]
@@ -301,7 +302,8 @@ def test_sensing_outage_beyond_coast_holds_then_recaptures(tmp_path: Path) -> No
     base = bundled("sensing_static6")
     # GPS fix 2 s after boot (not about readiness) and the ring at 5 m (planar capture, the target
     # with it: the same relative geometry, less to climb and land): the capture starts at ~8 s of
-    # sim time; the outage ~5 s after the ring has settled (~12 s)
+    # sim time; the outage ~5 s after the ring has settled (~12 s); the 22 s hold ends the capture
+    # at ≥ 30 s, after t1 + 5 s whatever the settle time
     t0, t1 = 17.0, 23.0
     mission = {
         **base,
@@ -309,7 +311,7 @@ def test_sensing_outage_beyond_coast_holds_then_recaptures(tmp_path: Path) -> No
         "target": {**base["target"], "pos_enu_m": [0.0, 0.0, 5.0]},
         "fleet": {**base["fleet"], "count": 2},
         "sensing": {**base["sensing"], "random_outage_s": 0.0, "outages_s": [[t0, t1]]},
-        "control": {**base["control"], "settle_hold_s": 20.0, "altitude_m": 5.0},
+        "control": {**base["control"], "settle_hold_s": 22.0, "altitude_m": 5.0},
         "sitl": {"airframe": "f450", "speed": SPEED, "port_offset": 1400, "ready_delay_s": READY_DELAY_S},
     }
     path = write_mission(tmp_path / "outage.toml", mission)
