@@ -317,8 +317,9 @@ def topic_json(topic: str, pred: Callable[[Any], bool] = lambda body: True) -> C
 # makes heartbeats look old and the capture law run on the wrong clock: such a run is reported as a
 # skip ("machine too slow", the hook at the end of this file), not judged.
 SPEED = float(os.environ.get("SWARMGCS_E2E_SPEED", "3"))
-# The complete flights (whose outcome is compared: broker up vs broker lost) end with a hold
-# instead of a landing, after a 5 s settle hold, to be short.
+# The complete flights (whose outcome is compared: broker up vs broker lost) settle-hold 5 s and end
+# with a hold; on the bundled simulator the ground station still lands every vehicle before it stops
+# the simulator (land_before_stop), so the hold is what is tested, not a shorter flight.
 COMPLETE_TABLES: dict[str, dict[str, Any]] = {"control": {"settle_hold_s": 5.0, "end_action": "hold"}}
 STATE_RATE_HZ = 10.0  # [mqtt] state_rate_hz of the e2e flights (per wall second)
 CONTROL_RATE_HZ = 50.0  # quickstart's control.rate_hz
