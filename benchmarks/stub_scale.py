@@ -265,6 +265,16 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
                     lk.send_frames = lambda frames: None  # type: ignore[method-assign]
         elif off == "streams":
             stub.world.hooks.remove(hub.on_tick)
+        telemetry_cpu = [0.0]
+        if hub.on_tick in stub.world.hooks:  # the telemetry hook's own CPU (thread time around it)
+            on_tick = hub.on_tick
+
+            def timed_on_tick(t_s: float, dt_s: float, tick: int) -> None:
+                c0 = time.thread_time()
+                on_tick(t_s, dt_s, tick)
+                telemetry_cpu[0] += time.thread_time() - c0
+
+            stub.world.hooks[stub.world.hooks.index(on_tick)] = timed_on_tick
         await hub.open()
         try:
             nan3 = (math.nan, math.nan, math.nan)
@@ -280,6 +290,7 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
             sent0 = sum(lk.stats.tx_msgs + lk.stats.tx_errors for v in hub.vehicles for lk in v.links.values())
             prof = cProfile.Profile() if profile else None
             cpu0 = time.thread_time()
+            telemetry_cpu[0] = 0.0
             if prof is not None:
                 prof.enable()
             if off == "commanders":
@@ -297,6 +308,8 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
             sim = ticks * stub.world.dt_s
             return {"n": n, "sim_s": round(sim, 2), "cpu_s_per_sim_s": round(cpu / sim, 3),
                     "cpu_pct_per_sim_s_per_vehicle": round(cpu / sim / n * 100.0, 3),
+                    "telemetry_cpu_s_per_sim_s": round(telemetry_cpu[0] / sim, 3),
+                    "telemetry_cpu_pct_per_sim_s_per_vehicle": round(telemetry_cpu[0] / sim / n * 100.0, 3),
                     "msgs_per_sim_s_per_vehicle": round(sent / sim / n, 1), "profiled": bool(profile)}
         finally:
             hub.close()
@@ -334,7 +347,8 @@ def main() -> None:
             r = run_inprocess(n, window_s=args.window, offset=args.port_offset, profile=args.profile,
                               coalesce=args.coalesce_datagrams, off=args.off)
             print(f"N={n:4d} in-process: {r['cpu_s_per_sim_s']:.3f} CPU s per sim s "
-                  f"({r['cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle), "
+                  f"({r['cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle), telemetry (EndpointHub.on_tick) "
+                  f"{r['telemetry_cpu_s_per_sim_s']:.3f} ({r['telemetry_cpu_pct_per_sim_s_per_vehicle']:.3f} %), "
                   f"{r['msgs_per_sim_s_per_vehicle']:.1f} msg per sim s per vehicle", flush=True)
             args.profile = None
         return

@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sitl_stub.geodetic import ned_to_geodetic
 from sitl_stub.wire import Codec
 
 if TYPE_CHECKING:
@@ -232,8 +233,10 @@ class Snapshot:
 
     @cached_property
     def geodetic_arr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(lat_deg, lon_deg, alt_amsl_m), each (N,)."""
-        return self.frames.world_to_geodetic(self.pos_w)
+        """(lat_deg, lon_deg, alt_amsl_m), each (N,): ``Frames.world_to_geodetic``'s values to the bit
+        (``sitl_stub.geodetic``), for every vehicle at once."""
+        o = self.frames.origin
+        return ned_to_geodetic(self.pos_w, o.lat_deg, o.lon_deg, o.alt_m)
 
     @cached_property
     def geodetic(self) -> list[tuple[float, float, float]]:

@@ -204,3 +204,25 @@ def test_hub_sends_the_reference_bytes_one_frame_per_datagram_or_coalesced(monke
             assert rx.buf_len() == 0
             assert len(d) <= 1400 or len(msgs) == 1
     assert fewer > 0.3 * sum(len(x) for x in ref)
+
+
+@pytest.mark.parametrize("origin", [(47.397742, 8.545594, 488.0), (-33.9, 151.2, 0.0), (89.9999, 10.0, 5.0),
+                                    (0.0, 0.0, -7000.0)], ids=["zurich", "sydney", "pole", "inside"])
+def test_geodetic_is_pymap3ds_to_the_bit(origin: tuple[float, float, float]) -> None:
+    """``sitl_stub.geodetic`` (the streams' lat/lon/alt) gives pymap3d's ``ned2geodetic`` bits, the
+    regular case and the ones it hands to pymap3d (a pole, below the ellipsoid, NaN)."""
+    import pymap3d
+
+    from sitl_stub.geodetic import ned_to_geodetic
+
+    rng = np.random.default_rng(7)
+    for n in (1, 3, 6, 200):
+        for scale_m in (0.01, 100.0, 1e5):
+            p = rng.normal(size=(n, 3)) * scale_m
+            if n == 3:
+                p[1, 2] = math.nan
+            ref = pymap3d.ned2geodetic(p[:, 0], p[:, 1], p[:, 2], *origin)
+            got = ned_to_geodetic(p, *origin)
+            for r, g in zip(ref, got, strict=True):
+                assert np.array_equal(np.atleast_1d(r), g, equal_nan=True), (n, scale_m)
+                assert np.array_equal(np.atleast_1d(r).view(np.int64), g.view(np.int64))
