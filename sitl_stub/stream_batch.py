@@ -71,6 +71,13 @@ _DT_GPI = payload_dtype(mavlink2.MAVLink_global_position_int_message)
 _DT_IMU = payload_dtype(mavlink2.MAVLink_highres_imu_message)
 _DT_LPN = payload_dtype(mavlink2.MAVLink_local_position_ned_message)
 _DT_ODOM = payload_dtype(mavlink2.MAVLink_odometry_message)
+_DT_ALT = payload_dtype(mavlink2.MAVLink_altitude_message)
+_DT_ATT_TARGET = payload_dtype(mavlink2.MAVLink_attitude_target_message)
+_DT_DIST = payload_dtype(mavlink2.MAVLink_distance_sensor_message)
+_DT_SERVO = payload_dtype(mavlink2.MAVLink_servo_output_raw_message)
+_DT_VFR = payload_dtype(mavlink2.MAVLink_vfr_hud_message)
+_DT_GPS = payload_dtype(mavlink2.MAVLink_gps_raw_int_message)
+_TIMESYNC = mavlink2.MAVLink_timesync_message.unpacker
 
 
 def _attitude(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
@@ -155,6 +162,107 @@ def _odometry(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
     return _split(rec)
 
 
+def _clamp01(x: np.ndarray) -> np.ndarray:
+    """``max(0.0, min(1.0, x))`` as Python evaluates it (NaN -> 1.0, -0.0 -> 0.0)."""
+    y = np.where(x < 1.0, x, 1.0)
+    return np.where(y > 0.0, y, 0.0)
+
+
+def _throttle(s: Snapshot, idx: np.ndarray) -> np.ndarray:
+    if not s.thrust_max_N > 0:
+        return np.zeros(idx.size)
+    return _clamp01(s.thrust_arr[idx] / s.thrust_max_N)
+
+
+def _altitude(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
+    rec = np.empty(idx.size, _DT_ALT)
+    alt = s.geodetic_arr[2][idx]
+    z = s.pos_w[idx, 2]
+    rec["time_usec"] = s.time_usec
+    rec["altitude_monotonic"] = alt
+    rec["altitude_amsl"] = alt
+    rec["altitude_local"] = -s.local_pos_arr[idx, 2]
+    rec["altitude_relative"] = s.home_z_arr[idx] - z
+    rec["altitude_terrain"] = math.nan
+    rec["bottom_clearance"] = -z
+    return _split(rec)
+
+
+def _attitude_target(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
+    rec = np.zeros(idx.size, _DT_ATT_TARGET)
+    rec["time_boot_ms"] = s.time_boot_ms
+    rec["q"] = s.quat_arr[idx]
+    rec["thrust"] = _throttle(s, idx)
+    return _split(rec)
+
+
+def _distance_sensor(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
+    rec = np.zeros(idx.size, _DT_DIST)
+    rec["time_boot_ms"] = s.time_boot_ms
+    rec["min_distance"] = 10
+    rec["max_distance"] = 4000
+    rec["current_distance"] = np.clip(np.rint(-s.pos_w[idx, 2] * 100.0 + 10.0), 0, 65535)
+    rec["orientation"] = 25
+    rec["signal_quality"] = 100
+    return _split(rec)
+
+
+def _servo_output_raw(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
+    rec = np.zeros(idx.size, _DT_SERVO)
+    rec["time_usec"] = s.time_usec & 0xFFFFFFFF
+    pwm = 1000.0 + np.rint(1000.0 * _clamp01(s.rotor_arr[idx] / s.rotor_max))
+    pwm[~s.armed_arr[idx]] = 900.0
+    rec["servo1_raw"], rec["servo2_raw"], rec["servo3_raw"], rec["servo4_raw"] = (
+        pwm[:, 0], pwm[:, 1], pwm[:, 2], pwm[:, 3])
+    return _split(rec)
+
+
+def _timesync(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
+    payload = _TIMESYNC.pack(0, s.time_usec * 1000)  # the same for every vehicle
+    return [payload] * idx.size
+
+
+def _vfr_hud(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
+    rec = np.empty(idx.size, _DT_VFR)
+    v = s.vel_w[idx]
+    gs = [math.hypot(a, b) for a, b in zip(v[:, 0].tolist(), v[:, 1].tolist(), strict=True)]  # Python's hypot
+    rec["airspeed"] = gs
+    rec["groundspeed"] = gs
+    rec["alt"] = s.geodetic_arr[2][idx]
+    rec["climb"] = -v[:, 2]
+    rec["heading"] = np.rint(np.mod(np.degrees(s.euler_arr[idx, 2]), 360.0)) % 360
+    rec["throttle"] = np.rint(100.0 * _throttle(s, idx))
+    return _split(rec)
+
+
+def _gps_raw_int(s: Snapshot, idx: np.ndarray) -> list[bytes | None]:
+    rec = np.empty(idx.size, _DT_GPS)
+    lat, lon, alt = s.geodetic_arr
+    v = s.vel_w[idx]
+    vx, vy = v[:, 0].tolist(), v[:, 1].tolist()
+    vel = np.array([math.hypot(a, b) for a, b in zip(vx, vy, strict=True)])  # Python's hypot and atan2
+    cog = np.degrees([math.atan2(b, a) for a, b in zip(vx, vy, strict=True)])
+    ready = s.ready_arr[idx]
+    alt_mm = np.rint(alt[idx] * 1000.0)
+    rec["time_usec"] = s.time_usec
+    rec["lat"] = np.where(ready, np.rint(lat[idx] * 1e7), 0)
+    rec["lon"] = np.where(ready, np.rint(lon[idx] * 1e7), 0)
+    rec["alt"] = np.where(ready, alt_mm, 0)
+    rec["eph"] = np.where(ready, 70, 65535)
+    rec["epv"] = np.where(ready, 110, 65535)
+    rec["vel"] = np.where(ready, np.rint(vel * 100.0), 0)
+    rec["cog"] = np.where(ready & (vel > 0.2), np.rint(np.mod(cog, 360.0) * 100.0) % 36000, 65535)
+    rec["fix_type"] = np.where(ready, 3, 1)
+    rec["satellites_visible"] = np.where(ready, 12, 0)
+    rec["alt_ellipsoid"] = np.where(ready, alt_mm, 0)
+    rec["h_acc"] = np.where(ready, 500, 0)
+    rec["v_acc"] = np.where(ready, 800, 0)
+    rec["vel_acc"] = np.where(ready, 200, 0)
+    rec["hdg_acc"] = 0
+    rec["yaw"] = 0
+    return _split(rec)
+
+
 BatchBuilder = Callable[["Snapshot", np.ndarray], "list[bytes | None]"]
 BATCH_BUILDERS: dict[int, BatchBuilder] = {
     STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_ATTITUDE]: _attitude,
@@ -163,5 +271,12 @@ BATCH_BUILDERS: dict[int, BatchBuilder] = {
     STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU]: _highres_imu,
     STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED]: _local_position_ned,
     STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_ODOMETRY]: _odometry,
+    STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_ALTITUDE]: _altitude,
+    STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_ATTITUDE_TARGET]: _attitude_target,
+    STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_DISTANCE_SENSOR]: _distance_sensor,
+    STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW]: _servo_output_raw,
+    STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_TIMESYNC]: _timesync,
+    STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_VFR_HUD]: _vfr_hud,
+    STREAM_INDEX[mavlink2.MAVLINK_MSG_ID_GPS_RAW_INT]: _gps_raw_int,
 }
 """Stream index -> batch builder (the payloads of the due vehicles, in the order given)."""

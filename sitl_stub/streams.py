@@ -306,12 +306,28 @@ class Snapshot:
         return [c.ready for c in self.cmd]
 
     @cached_property
+    def ready_arr(self) -> np.ndarray:
+        return np.array(self.ready, dtype=bool)
+
+    @cached_property
+    def armed_arr(self) -> np.ndarray:
+        return np.array([c.armed for c in self.cmd], dtype=bool)
+
+    @cached_property
+    def thrust_arr(self) -> np.ndarray:
+        return np.asarray(self.fleet.thrust_N, dtype=float)
+
+    @cached_property
+    def rotor_arr(self) -> np.ndarray:
+        return np.asarray(self.fleet.rotor_speed_rad_s, dtype=float)
+
+    @cached_property
     def thrust(self) -> list[float]:
-        return np.asarray(self.fleet.thrust_N).tolist()
+        return self.thrust_arr.tolist()
 
     @cached_property
     def rotor(self) -> list[list[float]]:
-        return np.asarray(self.fleet.rotor_speed_rad_s).tolist()
+        return self.rotor_arr.tolist()
 
     @cached_property
     def rotor_max(self) -> float:
@@ -540,7 +556,8 @@ def home_position(s: Snapshot, i: int) -> Args | None:
     if not c.ready:
         return None
     hw = c.home_ned_m
-    lat, lon, alt = s.frames.world_to_geodetic(hw[None, :])
+    o = s.frames.origin
+    lat, lon, alt = ned_to_geodetic(hw[None, :], o.lat_deg, o.lon_deg, o.alt_m)
     hl = s.frames.world_to_local_point(i, (float(hw[0]), float(hw[1]), float(hw[2])))
     return (
         round(float(lat[0]) * 1e7), round(float(lon[0]) * 1e7), round(float(alt[0]) * 1000.0), hl[0], hl[1], hl[2],

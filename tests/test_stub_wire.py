@@ -22,9 +22,25 @@ from sitl_stub.modes import Setpoint
 from sitl_stub.wire import Codec, encode_v2
 
 
-def _snapshots() -> list[streams.Snapshot]:
-    """Snapshots of 3 vehicles in the states the streams distinguish."""
+Payloads = dict[tuple[int, tuple[int, ...]], list[bytes | None]]
+BATCH_INDICES = ((0, 1, 2), (1,), (0, 2))
+
+
+def _capture(snap: streams.Snapshot, out: list[streams.Snapshot], scalar: list[list[list[object]]],
+             batch: list[Payloads]) -> None:
+    """The snapshot, every stream's builder arguments and every batch builder's payloads now (a
+    snapshot is lazy, and the commanders live: what the builders give changes as the world steps on)."""
+    out.append(snap)
+    scalar.append([[streams.BUILDERS[k](snap, i) for i in range(3)] for k in range(len(streams.STREAMS))])
+    batch.append({(k, idx): build(snap, np.array(idx, dtype=np.intp))
+                  for k, build in stream_batch.BATCH_BUILDERS.items() for idx in BATCH_INDICES})
+
+
+def _snapshots() -> tuple[list[streams.Snapshot], list[list[list[object]]], list[Payloads]]:
+    """Snapshots of 3 vehicles in the states the streams distinguish, with what the builders gave."""
     out: list[streams.Snapshot] = []
+    scalar: list[list[list[object]]] = []
+    batch: list[Payloads] = []
 
     async def go() -> None:
         stub = Stub(StubConfig(vehicles=3, ready_delay_s=0.5, ready_delay_by_vehicle_s={2: math.inf},
@@ -33,7 +49,7 @@ def _snapshots() -> list[streams.Snapshot]:
         world = stub.world
         world.step_once()
         hub.t_s = world.t_s
-        out.append(hub.snapshot())  # nobody ready
+        _capture(hub.snapshot(), out, scalar, batch)  # nobody ready
         for _ in range(200):
             world.step_once()
         nan3 = (math.nan, math.nan, math.nan)
@@ -49,13 +65,13 @@ def _snapshots() -> list[streams.Snapshot]:
             world.step_once()
             if k in (20, 399):
                 hub.t_s = world.t_s
-                out.append(hub.snapshot())
+                _capture(hub.snapshot(), out, scalar, batch)
 
     asyncio.run(go())
-    return out
+    return out, scalar, batch
 
 
-SNAPSHOTS = _snapshots()
+SNAPSHOTS, SCALAR_ARGS, BATCH_PAYLOADS = _snapshots()
 
 
 @pytest.mark.parametrize("k", range(len(streams.STREAMS)), ids=[s.name for s in streams.STREAMS])
@@ -65,9 +81,9 @@ def test_every_stream_frame_is_pymavlinks_bytes(k: int) -> None:
     cls = streams.MESSAGE_CLASSES[k]
     assert codec.msg_id == streams.STREAMS[k].msg_id == cls.id
     compared = 0
-    for snap in SNAPSHOTS:
+    for snap_args in SCALAR_ARGS:
         for i in range(3):
-            args = streams.BUILDERS[k](snap, i)
+            args = snap_args[k][i]
             if args is None:
                 continue
             for seq, sysid in ((0, 1), (137, 42), (255, 255)):
@@ -88,14 +104,13 @@ def test_every_stream_frame_is_pymavlinks_bytes(k: int) -> None:
 def test_batch_payloads_are_the_scalar_builders_bytes(k: int) -> None:
     codec = streams.CODECS[k]
     assert codec is not None
-    build = stream_batch.BATCH_BUILDERS[k]
-    for snap in SNAPSHOTS:
-        for idx in ([0, 1, 2], [1], [0, 2]):
-            got = build(snap, np.array(idx, dtype=np.intp))
+    for snap, snap_args, payloads in zip(SNAPSHOTS, SCALAR_ARGS, BATCH_PAYLOADS, strict=True):
+        for idx in BATCH_INDICES:
+            got = payloads[k, idx]
             assert len(got) == len(idx)
             for j, i in enumerate(idx):
-                args = streams.BUILDERS[k](snap, i)
-                assert got[j] == (None if args is None else codec.pack(args)), (snap.t_s, i)
+                args = snap_args[k][i]
+                assert got[j] == (None if args is None else codec.pack(args)), (snap.t_s, i)  # type: ignore[arg-type]
 
 
 def test_request_message_builds_the_streamed_message() -> None:
