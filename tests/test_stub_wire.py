@@ -21,7 +21,6 @@ from sitl_stub.app import Stub, StubConfig
 from sitl_stub.modes import Setpoint
 from sitl_stub.wire import Codec, encode_v2
 
-
 Payloads = dict[tuple[int, tuple[int, ...]], list[bytes | None]]
 BATCH_INDICES = ((0, 1, 2), (1,), (0, 2))
 
