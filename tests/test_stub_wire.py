@@ -25,7 +25,7 @@ Payloads = dict[tuple[int, tuple[int, ...]], list[bytes | None]]
 BATCH_INDICES = ((0, 1, 2), (1,), (0, 2))
 
 
-def _capture(snap: streams.Snapshot, out: list[streams.Snapshot], scalar: list[list[list[object]]],
+def _capture(snap: streams.Snapshot, out: list[streams.Snapshot], scalar: list[list[list[streams.Args | None]]],
              batch: list[Payloads]) -> None:
     """The snapshot, every stream's builder arguments and every batch builder's payloads now (a
     snapshot is lazy, and the commanders live: what the builders give changes as the world steps on)."""
@@ -35,10 +35,10 @@ def _capture(snap: streams.Snapshot, out: list[streams.Snapshot], scalar: list[l
                   for k, build in stream_batch.BATCH_BUILDERS.items() for idx in BATCH_INDICES})
 
 
-def _snapshots() -> tuple[list[streams.Snapshot], list[list[list[object]]], list[Payloads]]:
+def _snapshots() -> tuple[list[streams.Snapshot], list[list[list[streams.Args | None]]], list[Payloads]]:
     """Snapshots of 3 vehicles in the states the streams distinguish, with what the builders gave."""
     out: list[streams.Snapshot] = []
-    scalar: list[list[list[object]]] = []
+    scalar: list[list[list[streams.Args | None]]] = []
     batch: list[Payloads] = []
 
     async def go() -> None:
@@ -109,7 +109,7 @@ def test_batch_payloads_are_the_scalar_builders_bytes(k: int) -> None:
             assert len(got) == len(idx)
             for j, i in enumerate(idx):
                 args = snap_args[k][i]
-                assert got[j] == (None if args is None else codec.pack(args)), (snap.t_s, i)  # type: ignore[arg-type]
+                assert got[j] == (None if args is None else codec.pack(args)), (snap.t_s, i)
 
 
 def test_request_message_builds_the_streamed_message() -> None:
