@@ -218,14 +218,27 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
     }
 
 
+class _NullSendto:
+    """A socket whose ``sendto`` sends nothing (``--off sendto``); the rest is the real socket's."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+
+    def sendto(self, data: bytes, addr: object) -> int:
+        return len(data)
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._sock, name)
+
+
 def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, coalesce: bool = False,
                   off: str | None = None) -> dict[str, float]:
     """The stub's per-tick work without the wall clock or clients: N vehicles armed in OFFBOARD
-    hovering (setpoints kept fresh), every onboard stream sent to its port, where a thread of this
-    process reads and discards it (a port nobody listens on costs the sender an ICMP error per
+    hovering (setpoints kept fresh), every onboard stream sent to its port, where a child process of
+    this one reads and discards it (a port nobody listens on costs the sender an ICMP error per
     datagram, which a real client does not), the world stepped ``window_s`` sim seconds as fast as
     it goes. CPU seconds per sim second of the stepping thread (``time.thread_time``: the sender's
-    side of the kernel's loopback delivery included, the reader thread not), and with ``profile`` a
+    side of the kernel's loopback delivery included, the reader's not), and with ``profile`` a
     cProfile of the steps (``python -m pstats PATH``). ``off``: one part switched off to see what
     it costs ("sendto": frames built but not sent; "commanders"; "streams": no telemetry at all)."""
     import asyncio
@@ -242,27 +255,30 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
         sk.bind(("127.0.0.1", 14540 + offset + j))
         sk.setblocking(False)
         sinks.append(sk)
-    stop = threading.Event()
-
-    def drain() -> None:
-        buf = bytearray(65536)
-        while not stop.is_set():
-            for sk in select.select(sinks, [], [], 0.05)[0]:
-                with contextlib.suppress(BlockingIOError):
-                    while True:
-                        sk.recv_into(buf)
-
-    reader = threading.Thread(target=drain, daemon=True)
-    reader.start()
+    parent = os.getpid()
+    reader = os.fork()  # the reader in its own process, as a client is (not this one's GIL and CPU)
+    if reader == 0:
+        try:
+            buf = bytearray(65536)
+            while os.getppid() == parent:
+                for sk in select.select(sinks, [], [], 0.2)[0]:
+                    with contextlib.suppress(BlockingIOError):
+                        while True:
+                            sk.recv_into(buf)
+        finally:
+            os._exit(0)
+    for sk in sinks:
+        sk.close()
 
     async def go() -> dict[str, float]:
         stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False,
                                coalesce_datagrams=coalesce))
         hub = stub.build_vehicles(asyncio.get_running_loop())
+        await hub.open()
         if off == "sendto":
             for v in hub.vehicles:
                 for lk in v.links.values():
-                    lk.send_frames = lambda frames: None  # type: ignore[method-assign]
+                    lk.sock = _NullSendto(lk.sock)  # type: ignore[assignment]
         elif off == "streams":
             stub.world.hooks.remove(hub.on_tick)
         telemetry_cpu = [0.0]
@@ -275,7 +291,6 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
                 telemetry_cpu[0] += time.thread_time() - c0
 
             stub.world.hooks[stub.world.hooks.index(on_tick)] = timed_on_tick
-        await hub.open()
         try:
             nan3 = (math.nan, math.nan, math.nan)
             stub.world.step_once()
@@ -317,10 +332,8 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
     try:
         return asyncio.run(go())
     finally:
-        stop.set()
-        reader.join(1.0)
-        for sk in sinks:
-            sk.close()
+        os.kill(reader, signal.SIGTERM)
+        os.waitpid(reader, 0)
 
 
 def main() -> None:

@@ -333,6 +333,20 @@ class VehicleEndpoint:
         self.signing_key = key if any(key) else None
 
 
+def _send_coalesced(link: Link, frames: list[bytes]) -> None:
+    """A link's frames in as few datagrams as fit in ``COALESCE_MAX_BYTES`` each (whole frames)."""
+    out: list[bytes] = []
+    size = 0
+    for frame in frames:
+        if out and size + len(frame) > COALESCE_MAX_BYTES:
+            link.send_frames(out)
+            out, size = [], 0
+        out.append(frame)
+        size += len(frame)
+    if out:
+        link.send_frames(out)
+
+
 class EndpointHub:
     """All vehicle endpoints + the stream schedules; a world tick hook sends what is due."""
 
@@ -394,9 +408,10 @@ class EndpointHub:
 
     def _send_due(self, snap: streams.Snapshot, kind: LinkKind, vi: np.ndarray, si: np.ndarray) -> None:
         """Send the due (vehicle, stream) pairs in schedule order (vehicle by vehicle, streams in
-        ``STREAMS`` order). The frequent streams' payloads are packed in one batch per stream; with
-        ``coalesce`` a vehicle's frames of the tick on a ``fast`` link leave in one datagram (at most
-        ``COALESCE_MAX_BYTES``), otherwise one datagram per frame as PX4 sends them."""
+        ``STREAMS`` order). The frequent streams' payloads are packed in one batch per stream. The
+        frames of ``fast`` links are built first, then sent link by link straight to the socket,
+        one datagram per frame as PX4 sends them (or, with ``coalesce``, a vehicle's frames of the
+        tick in datagrams of at most ``COALESCE_MAX_BYTES``)."""
         nstreams = len(streams.STREAMS)
         batches: list[Iterator[bytes | None] | None] = [None] * nstreams
         if vi.size >= stream_batch.BATCH_MIN:
@@ -406,11 +421,10 @@ class EndpointHub:
                     batches[k] = iter(build(snap, vi[si == k]))
         builders, codecs, classes = streams.BUILDERS, streams.CODECS, streams.MESSAGE_CLASSES
         links = self._links[kind]
-        limit = COALESCE_MAX_BYTES if self.coalesce else 0
         crc16 = wire.mcrf4xx
         assert crc16 is not None
+        pending: list[tuple[Link, list[bytes]]] = []  # the fast links' frames, link by link
         out: list[bytes] = []
-        out_bytes = 0
         link: Link | None = None
         fast = False
         seq = 0
@@ -420,13 +434,13 @@ class EndpointHub:
             if lk is not link:
                 if link is not None and fast:
                     link.mav.seq = seq
-                    if out:
-                        link.send_frames(out)
-                        out, out_bytes = [], 0
                 link, fast = lk, lk.fast
                 mav = lk.mav
                 seq = mav.seq
                 ids = bytes((mav.srcSystem, mav.srcComponent))
+                if fast:
+                    out = []
+                    pending.append((lk, out))
             batch = batches[k]
             codec = codecs[k]
             if batch is not None and codec is not None and fast:
@@ -446,17 +460,25 @@ class EndpointHub:
             # Codec.frame_payload, inlined: the link's next frame (its sequence number)
             p = payload.rstrip(b"\x00") or payload[:1]
             body = bytes((len(p), 0, 0, seq)) + ids + codec.id_tail + p
-            frame = b"\xfd" + body + crc16(body + codec.crc_extra_byte, 0xFFFF).to_bytes(2, "little")
+            out.append(b"\xfd" + body + crc16(body + codec.crc_extra_byte, 0xFFFF).to_bytes(2, "little"))
             seq = (seq + 1) & 0xFF
-            if out and out_bytes + len(frame) > limit:
-                lk.send_frames(out)
-                out, out_bytes = [], 0
-            out.append(frame)
-            out_bytes += len(frame)
         if link is not None and fast:
             link.mav.seq = seq
-            if out:
-                link.send_frames(out)
+        if self.coalesce:
+            for lk, frames in pending:
+                _send_coalesced(lk, frames)
+            return
+        for lk, frames in pending:
+            sendto = lk.sock.sendto  # type: ignore[union-attr]
+            remote = lk.remote
+            sent = 0
+            for frame in frames:
+                try:
+                    sendto(frame, remote)
+                    sent += 1
+                except OSError:  # EAGAIN, or ECONNREFUSED reported for an earlier datagram: dropped, counted
+                    lk.stats.tx_errors += 1
+            lk.stats.tx_msgs += sent
 
     def on_tick(self, t_s: float, dt_s: float, tick: int) -> None:
         """World hook: send every stream message that is due, paced params and queued texts."""
