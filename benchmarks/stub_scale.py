@@ -278,6 +278,7 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
         if off == "sendto":
             for v in hub.vehicles:
                 for lk in v.links.values():
+                    assert lk.sock is not None
                     lk.sock = _NullSendto(lk.sock)  # type: ignore[assignment]
         elif off == "streams":
             stub.world.hooks.remove(hub.on_tick)
