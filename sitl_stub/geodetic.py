@@ -19,6 +19,9 @@ from pymap3d.ellipsoid import Ellipsoid
 
 __all__ = ["NedToGeodetic", "ned_to_geodetic"]
 
+_min = np.minimum.reduce
+_max = np.maximum.reduce
+
 
 class NedToGeodetic:
     """``pymap3d.ned2geodetic(n, e, d, lat0, lon0, h0)`` (WGS 84, degrees) for arrays of points."""
@@ -44,6 +47,8 @@ class NedToGeodetic:
 
     def __call__(self, n: np.ndarray, e: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(lat_deg, lon_deg, alt_m) of the NED points (n, e, d) (1-D float64 arrays, metres)."""
+        if n.size == 0:
+            return np.empty(0), np.empty(0), np.empty(0)
         up = -d
         # enu2uvw
         t = self.cos_lat0 * up - self.sin_lat0 * n
@@ -61,20 +66,24 @@ class NedToGeodetic:
         u = np.sqrt(0.5 * r2_E2 + 0.5 * np.hypot(r2_E2, 2 * E * z))
         hxy = np.hypot(x, y)
         huE = np.hypot(u, E)
-        if not (u.min(initial=np.inf) > 1e-7 and hxy.min(initial=np.inf) > 1e-7):
+        u_min = _min(u)
+        if not (u_min > 1e-7 and _min(hxy) > 1e-7):
             return self._pymap3d(n, e, d)  # isclose(u, 0) | isclose(hxy, 0): pymap3d's special cases
         beta = np.arctan(huE / u * z / hxy)
         sin_b = np.sin(beta)
         cos_b = np.cos(beta)
         beta += ((b * u - a * huE + E2) * sin_b) / (a * huE * 1 / cos_b - E2 * cos_b)
-        if not (np.abs(beta).max(initial=0.0) < self.lim_pi2):
+        if not _max(np.abs(beta)) < self.lim_pi2:
             return self._pymap3d(n, e, d)
         lat = np.arctan(self.a_over_b * np.tan(beta))
         lon = np.arctan2(y, x)
         alt = np.hypot(z - b * np.sin(beta), hxy - a * np.cos(beta))
-        inside = x**2 / self.a2 + y**2 / self.a2 + z**2 / self.b2 < 1
-        if inside.any():
-            alt[inside] = -alt[inside]
+        # u is the semi-minor axis of the confocal ellipsoid through the point: a metre or more above
+        # the reference ellipsoid (u > b + 1), no point is inside it and pymap3d's test is all False
+        if not u_min > b + 1.0:
+            inside = x**2 / self.a2 + y**2 / self.a2 + z**2 / self.b2 < 1
+            if inside.any():
+                alt[inside] = -alt[inside]
         return np.degrees(lat), np.degrees(lon), alt
 
     def _pymap3d(self, n: np.ndarray, e: np.ndarray, d: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -54,6 +54,7 @@ FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # v1.16.0, FIRMWARE
 GRAVITY_M_S2 = 9.80665
 MAG_NED_GAUSS = (0.215, 0.008, 0.43)  # Zurich
 UINT16_MAX = 65535
+_GRAVITY_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 
 # MAV_SYS_STATUS_SENSOR bits
 GYRO, ACCEL, MAG, ABS_PRESSURE, DIFF_PRESSURE, GPS = 0x1, 0x2, 0x4, 0x8, 0x10, 0x20
@@ -157,21 +158,23 @@ class StreamSchedule:
 
 
 def _quat_from_euler(e: np.ndarray) -> np.ndarray:
-    r, p, y = e[:, 0] / 2, e[:, 1] / 2, e[:, 2] / 2
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.stack([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ], axis=1)
+    h = e / 2
+    c, s = np.cos(h), np.sin(h)  # (elementwise the same bits as per column)
+    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
+    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
+    q = np.empty((e.shape[0], 4))
+    q[:, 0] = cr * cp * cy + sr * sp * sy
+    q[:, 1] = sr * cp * cy - cr * sp * sy
+    q[:, 2] = cr * sp * cy + sr * cp * sy
+    q[:, 3] = cr * cp * sy - sr * sp * cy
+    return q
 
 
 def _rot_from_euler(e: np.ndarray) -> np.ndarray:
     """(N, 3, 3) body FRD -> NED, Z-Y-X."""
-    cr, sr = np.cos(e[:, 0]), np.sin(e[:, 0])
-    cp, sp = np.cos(e[:, 1]), np.sin(e[:, 1])
-    cy, sy = np.cos(e[:, 2]), np.sin(e[:, 2])
+    c, s = np.cos(e), np.sin(e)
+    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
+    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
     R = np.empty((e.shape[0], 3, 3))
     R[:, 0, 0] = cp * cy
     R[:, 0, 1] = sr * sp * cy - cr * sy
@@ -183,6 +186,11 @@ def _rot_from_euler(e: np.ndarray) -> np.ndarray:
     R[:, 2, 1] = sr * cp
     R[:, 2, 2] = cr * cp
     return R
+
+
+def _rt_mul(R: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """R_n^T a_n for (N, 3, 3) R and (N, 3) a: ``np.einsum("nji,nj->ni", R, a)``'s bits, fewer calls."""
+    return R[:, 0, :] * a[:, 0:1] + R[:, 1, :] * a[:, 1:2] + R[:, 2, :] * a[:, 2:3]
 
 
 def pressure_hpa(alt_amsl_m: float) -> float:
@@ -213,7 +221,8 @@ class Snapshot:
 
     @cached_property
     def local_pos_arr(self) -> np.ndarray:
-        return self.frames.world_to_local(self.pos_w)
+        """``Frames.world_to_local`` (the same bits)."""
+        return _rt_mul(self.frames.world_from_local, self.pos_w - self.frames.spawn_world_ned_m)
 
     @cached_property
     def local_pos(self) -> list[list[float]]:
@@ -221,7 +230,8 @@ class Snapshot:
 
     @cached_property
     def local_vel_arr(self) -> np.ndarray:
-        return self.frames.vec_world_to_local(self.vel_w)
+        """``Frames.vec_world_to_local`` (the same bits)."""
+        return _rt_mul(self.frames.world_from_local, self.vel_w)
 
     @cached_property
     def local_vel(self) -> list[list[float]]:
@@ -273,8 +283,8 @@ class Snapshot:
 
     @cached_property
     def specific_force_arr(self) -> np.ndarray:
-        acc = np.asarray(self.fleet.acc_ned_m_s2) - np.array([0.0, 0.0, GRAVITY_M_S2])
-        return np.einsum("nji,nj->ni", self.rot, acc)
+        acc = np.asarray(self.fleet.acc_ned_m_s2) - _GRAVITY_NED
+        return _rt_mul(self.rot, acc)
 
     @cached_property
     def specific_force_body(self) -> list[list[float]]:
@@ -282,8 +292,9 @@ class Snapshot:
 
     @cached_property
     def mag_body_arr(self) -> np.ndarray:
-        m = np.broadcast_to(np.array(MAG_NED_GAUSS), self.pos_w.shape)
-        return np.einsum("nji,nj->ni", self.rot, m)
+        R = self.rot
+        mn, me, md = MAG_NED_GAUSS
+        return R[:, 0, :] * mn + R[:, 1, :] * me + R[:, 2, :] * md  # _rt_mul with a constant vector
 
     @cached_property
     def mag_body(self) -> list[list[float]]:
@@ -291,7 +302,7 @@ class Snapshot:
 
     @cached_property
     def vel_body_arr(self) -> np.ndarray:
-        return np.einsum("nji,nj->ni", self.rot, self.vel_w)
+        return _rt_mul(self.rot, self.vel_w)
 
     @cached_property
     def vel_body(self) -> list[list[float]]:
