@@ -18,8 +18,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Generic, TypeVar, overload
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -197,6 +196,35 @@ def pressure_hpa(alt_amsl_m: float) -> float:
     return 1013.25 * (1.0 - 2.25577e-5 * alt_amsl_m) ** 5.25588
 
 
+T = TypeVar("T")
+
+
+class _per_tick(Generic[T]):
+    """``functools.cached_property`` without its lock (Python 3.11 takes an RLock on every first
+    access; a snapshot lives one tick in one thread): computed once, then read from the instance."""
+
+    def __init__(self, func: Callable[[Any], T]) -> None:
+        self.func = func
+        self.name = func.__name__
+        self.__doc__ = func.__doc__
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    @overload
+    def __get__(self, obj: None, cls: type) -> _per_tick[T]: ...
+
+    @overload
+    def __get__(self, obj: object, cls: type) -> T: ...
+
+    def __get__(self, obj: object | None, cls: type) -> T | _per_tick[T]:
+        if obj is None:
+            return self
+        value = self.func(obj)
+        obj.__dict__[self.name] = value
+        return value
+
+
 class Snapshot:
     """The world state at one tick, with the derived quantities computed lazily (per tick, once)."""
 
@@ -211,140 +239,140 @@ class Snapshot:
         self.unix_usec = int((unix_start_s + t_s) * 1e6)
         self.thrust_max_N = thrust_max_N
 
-    @cached_property
+    @_per_tick
     def pos_w(self) -> np.ndarray:
         return np.asarray(self.fleet.pos_ned_m)
 
-    @cached_property
+    @_per_tick
     def vel_w(self) -> np.ndarray:
         return np.asarray(self.fleet.vel_ned_m_s)
 
-    @cached_property
+    @_per_tick
     def local_pos_arr(self) -> np.ndarray:
         """``Frames.world_to_local`` (the same bits)."""
         return _rt_mul(self.frames.world_from_local, self.pos_w - self.frames.spawn_world_ned_m)
 
-    @cached_property
+    @_per_tick
     def local_pos(self) -> list[list[float]]:
         return self.local_pos_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def local_vel_arr(self) -> np.ndarray:
         """``Frames.vec_world_to_local`` (the same bits)."""
         return _rt_mul(self.frames.world_from_local, self.vel_w)
 
-    @cached_property
+    @_per_tick
     def local_vel(self) -> list[list[float]]:
         return self.local_vel_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def vel(self) -> list[list[float]]:
         return self.vel_w.tolist()
 
-    @cached_property
+    @_per_tick
     def geodetic_arr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(lat_deg, lon_deg, alt_amsl_m), each (N,): ``Frames.world_to_geodetic``'s values to the bit
         (``sitl_stub.geodetic``), for every vehicle at once."""
         o = self.frames.origin
         return ned_to_geodetic(self.pos_w, o.lat_deg, o.lon_deg, o.alt_m)
 
-    @cached_property
+    @_per_tick
     def geodetic(self) -> list[tuple[float, float, float]]:
         lat, lon, alt = self.geodetic_arr
         return list(zip(lat.tolist(), lon.tolist(), alt.tolist(), strict=True))
 
-    @cached_property
+    @_per_tick
     def euler_arr(self) -> np.ndarray:
         return np.asarray(self.fleet.euler_rad)
 
-    @cached_property
+    @_per_tick
     def euler(self) -> list[list[float]]:
         return self.euler_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def omega_arr(self) -> np.ndarray:
         return np.asarray(self.fleet.omega_body_rad_s)
 
-    @cached_property
+    @_per_tick
     def omega(self) -> list[list[float]]:
         return self.omega_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def quat_arr(self) -> np.ndarray:
         return _quat_from_euler(self.euler_arr)
 
-    @cached_property
+    @_per_tick
     def quat(self) -> list[list[float]]:
         return self.quat_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def rot(self) -> np.ndarray:
         return _rot_from_euler(self.euler_arr)
 
-    @cached_property
+    @_per_tick
     def specific_force_arr(self) -> np.ndarray:
         acc = np.asarray(self.fleet.acc_ned_m_s2) - _GRAVITY_NED
         return _rt_mul(self.rot, acc)
 
-    @cached_property
+    @_per_tick
     def specific_force_body(self) -> list[list[float]]:
         return self.specific_force_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def mag_body_arr(self) -> np.ndarray:
         R = self.rot
         mn, me, md = MAG_NED_GAUSS
         return R[:, 0, :] * mn + R[:, 1, :] * me + R[:, 2, :] * md  # _rt_mul with a constant vector
 
-    @cached_property
+    @_per_tick
     def mag_body(self) -> list[list[float]]:
         return self.mag_body_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def vel_body_arr(self) -> np.ndarray:
         return _rt_mul(self.rot, self.vel_w)
 
-    @cached_property
+    @_per_tick
     def vel_body(self) -> list[list[float]]:
         return self.vel_body_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def home_z_arr(self) -> np.ndarray:
         return np.array([c.home_ned_m[2] for c in self.cmd], dtype=float)
 
-    @cached_property
+    @_per_tick
     def ready(self) -> list[bool]:
         return [c.ready for c in self.cmd]
 
-    @cached_property
+    @_per_tick
     def ready_arr(self) -> np.ndarray:
         return np.array(self.ready, dtype=bool)
 
-    @cached_property
+    @_per_tick
     def armed_arr(self) -> np.ndarray:
         return np.array([c.armed for c in self.cmd], dtype=bool)
 
-    @cached_property
+    @_per_tick
     def thrust_arr(self) -> np.ndarray:
         return np.asarray(self.fleet.thrust_N, dtype=float)
 
-    @cached_property
+    @_per_tick
     def rotor_arr(self) -> np.ndarray:
         return np.asarray(self.fleet.rotor_speed_rad_s, dtype=float)
 
-    @cached_property
+    @_per_tick
     def thrust(self) -> list[float]:
         return self.thrust_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def rotor(self) -> list[list[float]]:
         return self.rotor_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def rotor_max(self) -> float:
         return float(self.fleet.airframe.rotor_speed_max_rad_s)
 
-    @cached_property
+    @_per_tick
     def on_ground(self) -> list[bool]:
         return np.asarray(self.fleet.on_ground).tolist()
 
