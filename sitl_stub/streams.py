@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Generic, TypeVar, overload
 
@@ -192,6 +192,26 @@ def _rt_mul(R: np.ndarray, a: np.ndarray) -> np.ndarray:
     return R[:, 0, :] * a[:, 0:1] + R[:, 1, :] * a[:, 1:2] + R[:, 2, :] * a[:, 2:3]
 
 
+def _rt_mul_1(r: list[float], a: Sequence[float]) -> list[float]:
+    """``_rt_mul`` for one vehicle: R^T a, R row-major (9 values), the same operations in the same order."""
+    a0, a1, a2 = a[0], a[1], a[2]
+    return [r[0] * a0 + r[3] * a1 + r[6] * a2, r[1] * a0 + r[4] * a1 + r[7] * a2, r[2] * a0 + r[5] * a1 + r[8] * a2]
+
+
+_FRAME_LISTS: dict[int, tuple[Frames, list[list[float]], list[list[float]]]] = {}
+
+
+def _frame_lists(frames: Frames) -> tuple[list[list[float]], list[list[float]]]:
+    """(world_from_local row-major per vehicle, spawn_world_ned_m per vehicle) as lists, made once per Frames."""
+    got = _FRAME_LISTS.get(id(frames))
+    if got is None or got[0] is not frames:
+        if len(_FRAME_LISTS) > 16:
+            _FRAME_LISTS.clear()
+        got = (frames, frames.world_from_local.reshape(-1, 9).tolist(), frames.spawn_world_ned_m.tolist())
+        _FRAME_LISTS[id(frames)] = got
+    return got[1], got[2]
+
+
 def pressure_hpa(alt_amsl_m: float) -> float:
     return 1013.25 * (1.0 - 2.25577e-5 * alt_amsl_m) ** 5.25588
 
@@ -238,6 +258,7 @@ class Snapshot:
         self.time_usec = int(t_s * 1e6)
         self.unix_usec = int((unix_start_s + t_s) * 1e6)
         self.thrust_max_N = thrust_max_N
+        self._rot_cache: dict[int, list[float]] = {}
 
     @_per_tick
     def pos_w(self) -> np.ndarray:
@@ -252,22 +273,34 @@ class Snapshot:
         """``Frames.world_to_local`` (the same bits)."""
         return _rt_mul(self.frames.world_from_local, self.pos_w - self.frames.spawn_world_ned_m)
 
-    @_per_tick
-    def local_pos(self) -> list[list[float]]:
-        return self.local_pos_arr.tolist()
+    def local_pos(self, i: int) -> list[float]:
+        """Vehicle i's ``local_pos_arr`` row (the same bits, pure Python: one vehicle's worth)."""
+        w = _frame_lists(self.frames)[0][i]
+        p, o = self.pos[i], _frame_lists(self.frames)[1][i]
+        d0, d1, d2 = p[0] - o[0], p[1] - o[1], p[2] - o[2]
+        return [w[0] * d0 + w[3] * d1 + w[6] * d2, w[1] * d0 + w[4] * d1 + w[7] * d2,
+                w[2] * d0 + w[5] * d1 + w[8] * d2]
 
     @_per_tick
     def local_vel_arr(self) -> np.ndarray:
         """``Frames.vec_world_to_local`` (the same bits)."""
         return _rt_mul(self.frames.world_from_local, self.vel_w)
 
-    @_per_tick
-    def local_vel(self) -> list[list[float]]:
-        return self.local_vel_arr.tolist()
+    def local_vel(self, i: int) -> list[float]:
+        """Vehicle i's ``local_vel_arr`` row (the same bits)."""
+        return _rt_mul_1(_frame_lists(self.frames)[0][i], self.vel[i])
 
     @_per_tick
     def vel(self) -> list[list[float]]:
         return self.vel_w.tolist()
+
+    @_per_tick
+    def pos(self) -> list[list[float]]:
+        return self.pos_w.tolist()
+
+    @_per_tick
+    def acc(self) -> list[list[float]]:
+        return np.asarray(self.fleet.acc_ned_m_s2).tolist()
 
     @_per_tick
     def geodetic_arr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -301,9 +334,27 @@ class Snapshot:
     def quat_arr(self) -> np.ndarray:
         return _quat_from_euler(self.euler_arr)
 
-    @_per_tick
-    def quat(self) -> list[list[float]]:
-        return self.quat_arr.tolist()
+    def quat(self, i: int) -> list[float]:
+        """Vehicle i's ``quat_arr`` row (the same bits: math's sin and cos are NumPy's here)."""
+        e = self.euler[i]
+        h0, h1, h2 = e[0] / 2, e[1] / 2, e[2] / 2
+        cr, cp, cy = math.cos(h0), math.cos(h1), math.cos(h2)
+        sr, sp, sy = math.sin(h0), math.sin(h1), math.sin(h2)
+        return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy]
+
+    def rot_of(self, i: int) -> list[float]:
+        """Vehicle i's ``rot`` (row-major 9 values, the same bits)."""
+        r = self._rot_cache.get(i)
+        if r is None:
+            e = self.euler[i]
+            cr, cp, cy = math.cos(e[0]), math.cos(e[1]), math.cos(e[2])
+            sr, sp, sy = math.sin(e[0]), math.sin(e[1]), math.sin(e[2])
+            r = [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy,
+                 cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy,
+                 -sp, sr * cp, cr * cp]
+            self._rot_cache[i] = r
+        return r
 
     @_per_tick
     def rot(self) -> np.ndarray:
@@ -314,9 +365,10 @@ class Snapshot:
         acc = np.asarray(self.fleet.acc_ned_m_s2) - _GRAVITY_NED
         return _rt_mul(self.rot, acc)
 
-    @_per_tick
-    def specific_force_body(self) -> list[list[float]]:
-        return self.specific_force_arr.tolist()
+    def specific_force_body(self, i: int) -> list[float]:
+        """Vehicle i's ``specific_force_arr`` row (the same bits; ``a - 0.0`` is ``a``)."""
+        a = self.acc[i]
+        return _rt_mul_1(self.rot_of(i), [a[0], a[1], a[2] - GRAVITY_M_S2])
 
     @_per_tick
     def mag_body_arr(self) -> np.ndarray:
@@ -324,17 +376,17 @@ class Snapshot:
         mn, me, md = MAG_NED_GAUSS
         return R[:, 0, :] * mn + R[:, 1, :] * me + R[:, 2, :] * md  # _rt_mul with a constant vector
 
-    @_per_tick
-    def mag_body(self) -> list[list[float]]:
-        return self.mag_body_arr.tolist()
+    def mag_body(self, i: int) -> list[float]:
+        """Vehicle i's ``mag_body_arr`` row (the same bits)."""
+        return _rt_mul_1(self.rot_of(i), MAG_NED_GAUSS)
 
     @_per_tick
     def vel_body_arr(self) -> np.ndarray:
         return _rt_mul(self.rot, self.vel_w)
 
-    @_per_tick
-    def vel_body(self) -> list[list[float]]:
-        return self.vel_body_arr.tolist()
+    def vel_body(self, i: int) -> list[float]:
+        """Vehicle i's ``vel_body_arr`` row (the same bits)."""
+        return _rt_mul_1(self.rot_of(i), self.vel[i])
 
     @_per_tick
     def home_z_arr(self) -> np.ndarray:
@@ -388,7 +440,7 @@ def _attitude(s: Snapshot, i: int) -> Args:
 
 
 def _attitude_quaternion(s: Snapshot, i: int) -> Args:
-    q, w = s.quat[i], s.omega[i]
+    q, w = s.quat(i), s.omega[i]
     return (
         s.time_boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0])
 
@@ -414,12 +466,12 @@ def _i16(x: float) -> int:
 
 
 def _local_position_ned(s: Snapshot, i: int) -> Args:
-    p, v = s.local_pos[i], s.local_vel[i]
+    p, v = s.local_pos(i), s.local_vel(i)
     return (s.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
 
 
 def _highres_imu(s: Snapshot, i: int) -> Args:
-    f, w, m = s.specific_force_body[i], s.omega[i], s.mag_body[i]
+    f, w, m = s.specific_force_body(i), s.omega[i], s.mag_body(i)
     alt = s.geodetic[i][2]
     return (
         s.time_usec, f[0], f[1], f[2], w[0], w[1], w[2], m[0], m[1], m[2], pressure_hpa(alt), 0.0, alt, 25.0,
@@ -427,7 +479,7 @@ def _highres_imu(s: Snapshot, i: int) -> Args:
 
 
 def _odometry(s: Snapshot, i: int) -> Args:
-    p, q, vb, w = s.local_pos[i], s.quat[i], s.vel_body[i], s.omega[i]
+    p, q, vb, w = s.local_pos(i), s.quat(i), s.vel_body(i), s.omega[i]
     nan21 = [math.nan] * 21
     return (
         s.time_usec, 1, 12, p[0], p[1], p[2], q, vb[0], vb[1], vb[2], w[0], w[1], w[2], nan21, nan21, 0, 0, 0)
@@ -436,14 +488,14 @@ def _odometry(s: Snapshot, i: int) -> Args:
 def _altitude(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     alt = s.geodetic[i][2]
-    local = -s.local_pos[i][2]
+    local = -s.local_pos(i)[2]
     rel = float(c.home_ned_m[2] - s.pos_w[i, 2])
     clearance = float(-s.pos_w[i, 2])
     return (s.time_usec, alt, alt, local, rel, math.nan, clearance)
 
 
 def _attitude_target(s: Snapshot, i: int) -> Args:
-    q = s.quat[i]
+    q = s.quat(i)
     thrust = max(0.0, min(1.0, s.thrust[i] / s.thrust_max_N)) if s.thrust_max_N > 0 else 0.0
     return (s.time_boot_ms, 0, q, 0.0, 0.0, 0.0, thrust)
 
@@ -458,7 +510,7 @@ def _position_target_local_ned(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     sp = c.active_setpoint
     if sp is None:
-        p, v, a, yaw, yr, mask = s.local_pos[i], (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), s.euler[i][2], 0.0, 0
+        p, v, a, yaw, yr, mask = s.local_pos(i), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), s.euler[i][2], 0.0, 0
     else:
         p = list(s.frames.world_to_local_point(i, sp.pos_ned_m))
         v = s.frames.world_to_local_vec(i, sp.vel_ned_m_s)
