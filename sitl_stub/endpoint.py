@@ -333,6 +333,9 @@ class VehicleEndpoint:
         self.signing_key = key if any(key) else None
 
 
+_CRC_EXTRA_BYTES = [c.crc_extra_byte if c is not None else b"" for c in streams.CODECS]
+
+
 def _send_coalesced(link: Link, frames: list[bytes]) -> None:
     """A link's frames in as few datagrams as fit in ``COALESCE_MAX_BYTES`` each (whole frames)."""
     out: list[bytes] = []
@@ -388,6 +391,10 @@ class EndpointHub:
         self._links: dict[LinkKind, list[Link]] = {  # every vehicle's link of each kind it has
             kind: [v.links[kind] for v in self.vehicles] for kind in LinkKind
             if all(kind in v.links for v in self.vehicles)}
+        # per vehicle and stream: a frame's (sysid, compid, msgid) header bytes
+        self._frame_tails: list[list[bytes]] = [
+            [bytes((v.sysid, COMPID)) + (c.id_tail if c is not None else b"") for c in streams.CODECS]
+            for v in self.vehicles]
         self._snap: streams.Snapshot | None = None
         self._snap_t = -1.0
 
@@ -420,7 +427,9 @@ class EndpointHub:
                 if counts[k] >= stream_batch.BATCH_MIN:
                     batches[k] = iter(build(snap, vi[si == k]))
         builders, codecs, classes = streams.BUILDERS, streams.CODECS, streams.MESSAGE_CLASSES
+        extras = _CRC_EXTRA_BYTES
         links = self._links[kind]
+        all_tails = self._frame_tails
         crc16 = wire.mcrf4xx
         assert crc16 is not None
         pending: list[tuple[Link, list[bytes]]] = []  # the fast links' frames, link by link
@@ -428,16 +437,15 @@ class EndpointHub:
         link: Link | None = None
         fast = False
         seq = 0
-        ids = b""
+        tails = all_tails[0] if all_tails else []
         for i, k in zip(vi.tolist(), si.tolist(), strict=True):
             lk = links[i]
             if lk is not link:
                 if link is not None and fast:
                     link.mav.seq = seq
                 link, fast = lk, lk.fast
-                mav = lk.mav
-                seq = mav.seq
-                ids = bytes((mav.srcSystem, mav.srcComponent))
+                seq = lk.mav.seq
+                tails = all_tails[i]
                 if fast:
                     out = []
                     pending.append((lk, out))
@@ -459,8 +467,8 @@ class EndpointHub:
                 payload = codec.pack(args)
             # Codec.frame_payload, inlined: the link's next frame (its sequence number)
             p = payload.rstrip(b"\x00") or payload[:1]
-            body = bytes((len(p), 0, 0, seq)) + ids + codec.id_tail + p
-            out.append(b"\xfd" + body + crc16(body + codec.crc_extra_byte, 0xFFFF).to_bytes(2, "little"))
+            body = bytes((len(p), 0, 0, seq)) + tails[k] + p
+            out.append(b"\xfd" + body + crc16(body + extras[k], 0xFFFF).to_bytes(2, "little"))
             seq = (seq + 1) & 0xFF
         if link is not None and fast:
             link.mav.seq = seq
