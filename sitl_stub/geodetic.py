@@ -1,8 +1,9 @@
-"""World NED -> geodetic for every vehicle of a tick, bit for bit pymap3d's ``ned2geodetic``, ~8x cheaper.
+"""World NED -> geodetic for every vehicle of a tick, bit for bit pymap3d's ``ned2geodetic``, cheaper.
 
 pymap3d 3.2's ``ned2geodetic`` (``enu2ecef`` then You's (2000) non-iterative ``ecef2geodetic``)
-costs ~220 µs per call whatever the vehicle count (~50 NumPy calls, boolean indexing for the
-singular cases, the origin's ECEF recomputed every call); the streams need it every tick. This is
+costs 150-220 µs per call at 6 vehicles on the shared 2-core machine (boolean indexing for the
+singular cases, ``isclose``, the origin's ECEF recomputed every call), this 45 µs (at 200
+vehicles 190-270 against 70-90 µs); the streams need it every tick. This is
 the same float64 arithmetic, operation for operation and in the same order, with the origin's
 terms computed once (by pymap3d itself) and the singular cases (on the polar axis, at the centre,
 near a pole, inside the ellipsoid) handed to pymap3d whole: the result is identical to the bit
