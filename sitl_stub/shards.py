@@ -288,8 +288,12 @@ class ShardedStub:
             s.issued.append((self.issued_tick, now))
             try:
                 s.conn.send(("step", m))
-            except OSError as err:
-                self._fail(f"{s.describe()}: cannot send it a step: {err}")
+            except OSError as err:  # a broken pipe: the worker is most likely gone; say how, as _on_exit would
+                s.proc.join(1.0)
+                if s.proc.exitcode is not None:
+                    self._fail(f"{s.describe()} {_exit_text(s.proc.exitcode)}")
+                else:
+                    self._fail(f"{s.describe()}: cannot send it a step: {err}")
 
     def _on_state(self, shard: _Shard, msg: tuple[Any, ...]) -> None:
         if len(msg) != 4 or not shard.issued:
