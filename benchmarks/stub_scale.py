@@ -218,14 +218,27 @@ def run_one(n: int, *, offset: int, warmup_s: float, window_s: float, gcs: bool,
     }
 
 
+class _NullSendto:
+    """A socket whose ``sendto`` sends nothing (``--off sendto``); the rest is the real socket's."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self._sock = sock
+
+    def sendto(self, data: bytes, addr: object) -> int:
+        return len(data)
+
+    def __getattr__(self, name: str) -> object:
+        return getattr(self._sock, name)
+
+
 def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, coalesce: bool = False,
                   off: str | None = None) -> dict[str, float]:
     """The stub's per-tick work without the wall clock or clients: N vehicles armed in OFFBOARD
-    hovering (setpoints kept fresh), every onboard stream sent to its port, where a thread of this
-    process reads and discards it (a port nobody listens on costs the sender an ICMP error per
+    hovering (setpoints kept fresh), every onboard stream sent to its port, where a child process of
+    this one reads and discards it (a port nobody listens on costs the sender an ICMP error per
     datagram, which a real client does not), the world stepped ``window_s`` sim seconds as fast as
     it goes. CPU seconds per sim second of the stepping thread (``time.thread_time``: the sender's
-    side of the kernel's loopback delivery included, the reader thread not), and with ``profile`` a
+    side of the kernel's loopback delivery included, the reader's not), and with ``profile`` a
     cProfile of the steps (``python -m pstats PATH``). ``off``: one part switched off to see what
     it costs ("sendto": frames built but not sent; "commanders"; "streams": no telemetry at all)."""
     import asyncio
@@ -242,30 +255,43 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
         sk.bind(("127.0.0.1", 14540 + offset + j))
         sk.setblocking(False)
         sinks.append(sk)
-    stop = threading.Event()
-
-    def drain() -> None:
-        buf = bytearray(65536)
-        while not stop.is_set():
-            for sk in select.select(sinks, [], [], 0.05)[0]:
-                with contextlib.suppress(BlockingIOError):
-                    while True:
-                        sk.recv_into(buf)
-
-    reader = threading.Thread(target=drain, daemon=True)
-    reader.start()
+    parent = os.getpid()
+    reader = os.fork()  # the reader in its own process, as a client is (not this one's GIL and CPU)
+    if reader == 0:
+        try:
+            buf = bytearray(65536)
+            while os.getppid() == parent:
+                for sk in select.select(sinks, [], [], 0.2)[0]:
+                    with contextlib.suppress(BlockingIOError):
+                        while True:
+                            sk.recv_into(buf)
+        finally:
+            os._exit(0)
+    for sk in sinks:
+        sk.close()
 
     async def go() -> dict[str, float]:
         stub = Stub(StubConfig(vehicles=n, ready_delay_s=0.0, port_offset=offset, gcs_link=False,
                                coalesce_datagrams=coalesce))
         hub = stub.build_vehicles(asyncio.get_running_loop())
+        await hub.open()
         if off == "sendto":
             for v in hub.vehicles:
                 for lk in v.links.values():
-                    lk.send_frames = lambda frames: None  # type: ignore[method-assign]
+                    assert lk.sock is not None
+                    lk.sock = _NullSendto(lk.sock)  # type: ignore[assignment]
         elif off == "streams":
             stub.world.hooks.remove(hub.on_tick)
-        await hub.open()
+        telemetry_cpu = [0.0]
+        if hub.on_tick in stub.world.hooks:  # the telemetry hook's own CPU (thread time around it)
+            on_tick = hub.on_tick
+
+            def timed_on_tick(t_s: float, dt_s: float, tick: int) -> None:
+                c0 = time.thread_time()
+                on_tick(t_s, dt_s, tick)
+                telemetry_cpu[0] += time.thread_time() - c0
+
+            stub.world.hooks[stub.world.hooks.index(on_tick)] = timed_on_tick
         try:
             nan3 = (math.nan, math.nan, math.nan)
             stub.world.step_once()
@@ -280,6 +306,7 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
             sent0 = sum(lk.stats.tx_msgs + lk.stats.tx_errors for v in hub.vehicles for lk in v.links.values())
             prof = cProfile.Profile() if profile else None
             cpu0 = time.thread_time()
+            telemetry_cpu[0] = 0.0
             if prof is not None:
                 prof.enable()
             if off == "commanders":
@@ -297,6 +324,8 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
             sim = ticks * stub.world.dt_s
             return {"n": n, "sim_s": round(sim, 2), "cpu_s_per_sim_s": round(cpu / sim, 3),
                     "cpu_pct_per_sim_s_per_vehicle": round(cpu / sim / n * 100.0, 3),
+                    "telemetry_cpu_s_per_sim_s": round(telemetry_cpu[0] / sim, 3),
+                    "telemetry_cpu_pct_per_sim_s_per_vehicle": round(telemetry_cpu[0] / sim / n * 100.0, 3),
                     "msgs_per_sim_s_per_vehicle": round(sent / sim / n, 1), "profiled": bool(profile)}
         finally:
             hub.close()
@@ -304,10 +333,8 @@ def run_inprocess(n: int, *, window_s: float, offset: int, profile: str | None, 
     try:
         return asyncio.run(go())
     finally:
-        stop.set()
-        reader.join(1.0)
-        for sk in sinks:
-            sk.close()
+        os.kill(reader, signal.SIGTERM)
+        os.waitpid(reader, 0)
 
 
 def main() -> None:
@@ -334,7 +361,8 @@ def main() -> None:
             r = run_inprocess(n, window_s=args.window, offset=args.port_offset, profile=args.profile,
                               coalesce=args.coalesce_datagrams, off=args.off)
             print(f"N={n:4d} in-process: {r['cpu_s_per_sim_s']:.3f} CPU s per sim s "
-                  f"({r['cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle), "
+                  f"({r['cpu_pct_per_sim_s_per_vehicle']:.3f} % per vehicle), telemetry (EndpointHub.on_tick) "
+                  f"{r['telemetry_cpu_s_per_sim_s']:.3f} ({r['telemetry_cpu_pct_per_sim_s_per_vehicle']:.3f} %), "
                   f"{r['msgs_per_sim_s_per_vehicle']:.1f} msg per sim s per vehicle", flush=True)
             args.profile = None
         return

@@ -16,14 +16,14 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from functools import cached_property
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Generic, TypeVar, overload
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
+from sitl_stub.geodetic import ned_to_geodetic
 from sitl_stub.wire import Codec
 
 if TYPE_CHECKING:
@@ -53,6 +53,7 @@ FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255  # v1.16.0, FIRMWARE
 GRAVITY_M_S2 = 9.80665
 MAG_NED_GAUSS = (0.215, 0.008, 0.43)  # Zurich
 UINT16_MAX = 65535
+_GRAVITY_NED = np.array([0.0, 0.0, GRAVITY_M_S2])
 
 # MAV_SYS_STATUS_SENSOR bits
 GYRO, ACCEL, MAG, ABS_PRESSURE, DIFF_PRESSURE, GPS = 0x1, 0x2, 0x4, 0x8, 0x10, 0x20
@@ -156,21 +157,23 @@ class StreamSchedule:
 
 
 def _quat_from_euler(e: np.ndarray) -> np.ndarray:
-    r, p, y = e[:, 0] / 2, e[:, 1] / 2, e[:, 2] / 2
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    return np.stack([
-        cr * cp * cy + sr * sp * sy,
-        sr * cp * cy - cr * sp * sy,
-        cr * sp * cy + sr * cp * sy,
-        cr * cp * sy - sr * sp * cy,
-    ], axis=1)
+    h = e / 2
+    c, s = np.cos(h), np.sin(h)  # (elementwise the same bits as per column)
+    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
+    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
+    q = np.empty((e.shape[0], 4))
+    q[:, 0] = cr * cp * cy + sr * sp * sy
+    q[:, 1] = sr * cp * cy - cr * sp * sy
+    q[:, 2] = cr * sp * cy + sr * cp * sy
+    q[:, 3] = cr * cp * sy - sr * sp * cy
+    return q
 
 
 def _rot_from_euler(e: np.ndarray) -> np.ndarray:
     """(N, 3, 3) body FRD -> NED, Z-Y-X."""
-    cr, sr = np.cos(e[:, 0]), np.sin(e[:, 0])
-    cp, sp = np.cos(e[:, 1]), np.sin(e[:, 1])
-    cy, sy = np.cos(e[:, 2]), np.sin(e[:, 2])
+    c, s = np.cos(e), np.sin(e)
+    cr, cp, cy = c[:, 0], c[:, 1], c[:, 2]
+    sr, sp, sy = s[:, 0], s[:, 1], s[:, 2]
     R = np.empty((e.shape[0], 3, 3))
     R[:, 0, 0] = cp * cy
     R[:, 0, 1] = sr * sp * cy - cr * sy
@@ -184,8 +187,62 @@ def _rot_from_euler(e: np.ndarray) -> np.ndarray:
     return R
 
 
+def _rt_mul(R: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """R_n^T a_n for (N, 3, 3) R and (N, 3) a: ``np.einsum("nji,nj->ni", R, a)``'s bits, fewer calls."""
+    return R[:, 0, :] * a[:, 0:1] + R[:, 1, :] * a[:, 1:2] + R[:, 2, :] * a[:, 2:3]
+
+
+def _rt_mul_1(r: list[float], a: Sequence[float]) -> list[float]:
+    """``_rt_mul`` for one vehicle: R^T a, R row-major (9 values), the same operations in the same order."""
+    a0, a1, a2 = a[0], a[1], a[2]
+    return [r[0] * a0 + r[3] * a1 + r[6] * a2, r[1] * a0 + r[4] * a1 + r[7] * a2, r[2] * a0 + r[5] * a1 + r[8] * a2]
+
+
+_FRAME_LISTS: dict[int, tuple[Frames, list[list[float]], list[list[float]]]] = {}
+
+
+def _frame_lists(frames: Frames) -> tuple[list[list[float]], list[list[float]]]:
+    """(world_from_local row-major per vehicle, spawn_world_ned_m per vehicle) as lists, made once per Frames."""
+    got = _FRAME_LISTS.get(id(frames))
+    if got is None or got[0] is not frames:
+        if len(_FRAME_LISTS) > 16:
+            _FRAME_LISTS.clear()
+        got = (frames, frames.world_from_local.reshape(-1, 9).tolist(), frames.spawn_world_ned_m.tolist())
+        _FRAME_LISTS[id(frames)] = got
+    return got[1], got[2]
+
+
 def pressure_hpa(alt_amsl_m: float) -> float:
     return 1013.25 * (1.0 - 2.25577e-5 * alt_amsl_m) ** 5.25588
+
+
+T = TypeVar("T")
+
+
+class _per_tick(Generic[T]):
+    """``functools.cached_property`` without its lock (Python 3.11 takes an RLock on every first
+    access; a snapshot lives one tick in one thread): computed once, then read from the instance."""
+
+    def __init__(self, func: Callable[[Any], T]) -> None:
+        self.func = func
+        self.name = func.__name__
+        self.__doc__ = func.__doc__
+
+    def __set_name__(self, owner: type, name: str) -> None:
+        self.name = name
+
+    @overload
+    def __get__(self, obj: None, cls: type) -> _per_tick[T]: ...
+
+    @overload
+    def __get__(self, obj: object, cls: type) -> T: ...
+
+    def __get__(self, obj: object | None, cls: type) -> T | _per_tick[T]:
+        if obj is None:
+            return self
+        value = self.func(obj)
+        obj.__dict__[self.name] = value
+        return value
 
 
 class Snapshot:
@@ -201,120 +258,173 @@ class Snapshot:
         self.time_usec = int(t_s * 1e6)
         self.unix_usec = int((unix_start_s + t_s) * 1e6)
         self.thrust_max_N = thrust_max_N
+        self._rot_cache: dict[int, list[float]] = {}
 
-    @cached_property
+    @_per_tick
     def pos_w(self) -> np.ndarray:
         return np.asarray(self.fleet.pos_ned_m)
 
-    @cached_property
+    @_per_tick
     def vel_w(self) -> np.ndarray:
         return np.asarray(self.fleet.vel_ned_m_s)
 
-    @cached_property
+    @_per_tick
     def local_pos_arr(self) -> np.ndarray:
-        return self.frames.world_to_local(self.pos_w)
+        """``Frames.world_to_local`` (the same bits)."""
+        return _rt_mul(self.frames.world_from_local, self.pos_w - self.frames.spawn_world_ned_m)
 
-    @cached_property
-    def local_pos(self) -> list[list[float]]:
-        return self.local_pos_arr.tolist()
+    def local_pos(self, i: int) -> list[float]:
+        """Vehicle i's ``local_pos_arr`` row (the same bits, pure Python: one vehicle's worth)."""
+        w = _frame_lists(self.frames)[0][i]
+        p, o = self.pos[i], _frame_lists(self.frames)[1][i]
+        d0, d1, d2 = p[0] - o[0], p[1] - o[1], p[2] - o[2]
+        return [w[0] * d0 + w[3] * d1 + w[6] * d2, w[1] * d0 + w[4] * d1 + w[7] * d2,
+                w[2] * d0 + w[5] * d1 + w[8] * d2]
 
-    @cached_property
+    @_per_tick
     def local_vel_arr(self) -> np.ndarray:
-        return self.frames.vec_world_to_local(self.vel_w)
+        """``Frames.vec_world_to_local`` (the same bits)."""
+        return _rt_mul(self.frames.world_from_local, self.vel_w)
 
-    @cached_property
-    def local_vel(self) -> list[list[float]]:
-        return self.local_vel_arr.tolist()
+    def local_vel(self, i: int) -> list[float]:
+        """Vehicle i's ``local_vel_arr`` row (the same bits)."""
+        return _rt_mul_1(_frame_lists(self.frames)[0][i], self.vel[i])
 
-    @cached_property
+    @_per_tick
     def vel(self) -> list[list[float]]:
         return self.vel_w.tolist()
 
-    @cached_property
-    def geodetic_arr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(lat_deg, lon_deg, alt_amsl_m), each (N,)."""
-        return self.frames.world_to_geodetic(self.pos_w)
+    @_per_tick
+    def pos(self) -> list[list[float]]:
+        return self.pos_w.tolist()
 
-    @cached_property
+    @_per_tick
+    def acc(self) -> list[list[float]]:
+        return np.asarray(self.fleet.acc_ned_m_s2).tolist()
+
+    @_per_tick
+    def geodetic_arr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(lat_deg, lon_deg, alt_amsl_m), each (N,): ``Frames.world_to_geodetic``'s values to the bit
+        (``sitl_stub.geodetic``), for every vehicle at once."""
+        o = self.frames.origin
+        return ned_to_geodetic(self.pos_w, o.lat_deg, o.lon_deg, o.alt_m)
+
+    @_per_tick
     def geodetic(self) -> list[tuple[float, float, float]]:
         lat, lon, alt = self.geodetic_arr
         return list(zip(lat.tolist(), lon.tolist(), alt.tolist(), strict=True))
 
-    @cached_property
+    @_per_tick
     def euler_arr(self) -> np.ndarray:
         return np.asarray(self.fleet.euler_rad)
 
-    @cached_property
+    @_per_tick
     def euler(self) -> list[list[float]]:
         return self.euler_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def omega_arr(self) -> np.ndarray:
         return np.asarray(self.fleet.omega_body_rad_s)
 
-    @cached_property
+    @_per_tick
     def omega(self) -> list[list[float]]:
         return self.omega_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def quat_arr(self) -> np.ndarray:
         return _quat_from_euler(self.euler_arr)
 
-    @cached_property
-    def quat(self) -> list[list[float]]:
-        return self.quat_arr.tolist()
+    def quat(self, i: int) -> list[float]:
+        """Vehicle i's ``quat_arr`` row (the same bits: math's sin and cos are NumPy's here)."""
+        e = self.euler[i]
+        h0, h1, h2 = e[0] / 2, e[1] / 2, e[2] / 2
+        cr, cp, cy = math.cos(h0), math.cos(h1), math.cos(h2)
+        sr, sp, sy = math.sin(h0), math.sin(h1), math.sin(h2)
+        return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+                cr * cp * sy - sr * sp * cy]
 
-    @cached_property
+    def rot_of(self, i: int) -> list[float]:
+        """Vehicle i's ``rot`` (row-major 9 values, the same bits)."""
+        r = self._rot_cache.get(i)
+        if r is None:
+            e = self.euler[i]
+            cr, cp, cy = math.cos(e[0]), math.cos(e[1]), math.cos(e[2])
+            sr, sp, sy = math.sin(e[0]), math.sin(e[1]), math.sin(e[2])
+            r = [cp * cy, sr * sp * cy - cr * sy, cr * sp * cy + sr * sy,
+                 cp * sy, sr * sp * sy + cr * cy, cr * sp * sy - sr * cy,
+                 -sp, sr * cp, cr * cp]
+            self._rot_cache[i] = r
+        return r
+
+    @_per_tick
     def rot(self) -> np.ndarray:
         return _rot_from_euler(self.euler_arr)
 
-    @cached_property
+    @_per_tick
     def specific_force_arr(self) -> np.ndarray:
-        acc = np.asarray(self.fleet.acc_ned_m_s2) - np.array([0.0, 0.0, GRAVITY_M_S2])
-        return np.einsum("nji,nj->ni", self.rot, acc)
+        acc = np.asarray(self.fleet.acc_ned_m_s2) - _GRAVITY_NED
+        return _rt_mul(self.rot, acc)
 
-    @cached_property
-    def specific_force_body(self) -> list[list[float]]:
-        return self.specific_force_arr.tolist()
+    def specific_force_body(self, i: int) -> list[float]:
+        """Vehicle i's ``specific_force_arr`` row (the same bits; ``a - 0.0`` is ``a``)."""
+        a = self.acc[i]
+        return _rt_mul_1(self.rot_of(i), [a[0], a[1], a[2] - GRAVITY_M_S2])
 
-    @cached_property
+    @_per_tick
     def mag_body_arr(self) -> np.ndarray:
-        m = np.broadcast_to(np.array(MAG_NED_GAUSS), self.pos_w.shape)
-        return np.einsum("nji,nj->ni", self.rot, m)
+        R = self.rot
+        mn, me, md = MAG_NED_GAUSS
+        return R[:, 0, :] * mn + R[:, 1, :] * me + R[:, 2, :] * md  # _rt_mul with a constant vector
 
-    @cached_property
-    def mag_body(self) -> list[list[float]]:
-        return self.mag_body_arr.tolist()
+    def mag_body(self, i: int) -> list[float]:
+        """Vehicle i's ``mag_body_arr`` row (the same bits)."""
+        return _rt_mul_1(self.rot_of(i), MAG_NED_GAUSS)
 
-    @cached_property
+    @_per_tick
     def vel_body_arr(self) -> np.ndarray:
-        return np.einsum("nji,nj->ni", self.rot, self.vel_w)
+        return _rt_mul(self.rot, self.vel_w)
 
-    @cached_property
-    def vel_body(self) -> list[list[float]]:
-        return self.vel_body_arr.tolist()
+    def vel_body(self, i: int) -> list[float]:
+        """Vehicle i's ``vel_body_arr`` row (the same bits)."""
+        return _rt_mul_1(self.rot_of(i), self.vel[i])
 
-    @cached_property
+    @_per_tick
     def home_z_arr(self) -> np.ndarray:
         return np.array([c.home_ned_m[2] for c in self.cmd], dtype=float)
 
-    @cached_property
+    @_per_tick
     def ready(self) -> list[bool]:
         return [c.ready for c in self.cmd]
 
-    @cached_property
+    @_per_tick
+    def ready_arr(self) -> np.ndarray:
+        return np.array(self.ready, dtype=bool)
+
+    @_per_tick
+    def armed_arr(self) -> np.ndarray:
+        return np.array([c.armed for c in self.cmd], dtype=bool)
+
+    @_per_tick
+    def thrust_arr(self) -> np.ndarray:
+        return np.asarray(self.fleet.thrust_N, dtype=float)
+
+    @_per_tick
+    def rotor_arr(self) -> np.ndarray:
+        return np.asarray(self.fleet.rotor_speed_rad_s, dtype=float)
+
+    @_per_tick
     def thrust(self) -> list[float]:
-        return np.asarray(self.fleet.thrust_N).tolist()
+        return self.thrust_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def rotor(self) -> list[list[float]]:
-        return np.asarray(self.fleet.rotor_speed_rad_s).tolist()
+        return self.rotor_arr.tolist()
 
-    @cached_property
+    @_per_tick
     def rotor_max(self) -> float:
         return float(self.fleet.airframe.rotor_speed_max_rad_s)
 
-    @cached_property
+    @_per_tick
     def on_ground(self) -> list[bool]:
         return np.asarray(self.fleet.on_ground).tolist()
 
@@ -330,7 +440,7 @@ def _attitude(s: Snapshot, i: int) -> Args:
 
 
 def _attitude_quaternion(s: Snapshot, i: int) -> Args:
-    q, w = s.quat[i], s.omega[i]
+    q, w = s.quat(i), s.omega[i]
     return (
         s.time_boot_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], [0.0, 0.0, 0.0, 0.0])
 
@@ -356,12 +466,12 @@ def _i16(x: float) -> int:
 
 
 def _local_position_ned(s: Snapshot, i: int) -> Args:
-    p, v = s.local_pos[i], s.local_vel[i]
+    p, v = s.local_pos(i), s.local_vel(i)
     return (s.time_boot_ms, p[0], p[1], p[2], v[0], v[1], v[2])
 
 
 def _highres_imu(s: Snapshot, i: int) -> Args:
-    f, w, m = s.specific_force_body[i], s.omega[i], s.mag_body[i]
+    f, w, m = s.specific_force_body(i), s.omega[i], s.mag_body(i)
     alt = s.geodetic[i][2]
     return (
         s.time_usec, f[0], f[1], f[2], w[0], w[1], w[2], m[0], m[1], m[2], pressure_hpa(alt), 0.0, alt, 25.0,
@@ -369,7 +479,7 @@ def _highres_imu(s: Snapshot, i: int) -> Args:
 
 
 def _odometry(s: Snapshot, i: int) -> Args:
-    p, q, vb, w = s.local_pos[i], s.quat[i], s.vel_body[i], s.omega[i]
+    p, q, vb, w = s.local_pos(i), s.quat(i), s.vel_body(i), s.omega[i]
     nan21 = [math.nan] * 21
     return (
         s.time_usec, 1, 12, p[0], p[1], p[2], q, vb[0], vb[1], vb[2], w[0], w[1], w[2], nan21, nan21, 0, 0, 0)
@@ -378,14 +488,14 @@ def _odometry(s: Snapshot, i: int) -> Args:
 def _altitude(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     alt = s.geodetic[i][2]
-    local = -s.local_pos[i][2]
+    local = -s.local_pos(i)[2]
     rel = float(c.home_ned_m[2] - s.pos_w[i, 2])
     clearance = float(-s.pos_w[i, 2])
     return (s.time_usec, alt, alt, local, rel, math.nan, clearance)
 
 
 def _attitude_target(s: Snapshot, i: int) -> Args:
-    q = s.quat[i]
+    q = s.quat(i)
     thrust = max(0.0, min(1.0, s.thrust[i] / s.thrust_max_N)) if s.thrust_max_N > 0 else 0.0
     return (s.time_boot_ms, 0, q, 0.0, 0.0, 0.0, thrust)
 
@@ -400,7 +510,7 @@ def _position_target_local_ned(s: Snapshot, i: int) -> Args:
     c = s.cmd[i]
     sp = c.active_setpoint
     if sp is None:
-        p, v, a, yaw, yr, mask = s.local_pos[i], (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), s.euler[i][2], 0.0, 0
+        p, v, a, yaw, yr, mask = s.local_pos(i), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), s.euler[i][2], 0.0, 0
     else:
         p = list(s.frames.world_to_local_point(i, sp.pos_ned_m))
         v = s.frames.world_to_local_vec(i, sp.vel_ned_m_s)
@@ -537,7 +647,8 @@ def home_position(s: Snapshot, i: int) -> Args | None:
     if not c.ready:
         return None
     hw = c.home_ned_m
-    lat, lon, alt = s.frames.world_to_geodetic(hw[None, :])
+    o = s.frames.origin
+    lat, lon, alt = ned_to_geodetic(hw[None, :], o.lat_deg, o.lon_deg, o.alt_m)
     hl = s.frames.world_to_local_point(i, (float(hw[0]), float(hw[1]), float(hw[2])))
     return (
         round(float(lat[0]) * 1e7), round(float(lon[0]) * 1e7), round(float(alt[0]) * 1000.0), hl[0], hl[1], hl[2],

@@ -21,10 +21,25 @@ from sitl_stub.app import Stub, StubConfig
 from sitl_stub.modes import Setpoint
 from sitl_stub.wire import Codec, encode_v2
 
+Payloads = dict[tuple[int, tuple[int, ...]], list[bytes | None]]
+BATCH_INDICES = ((0, 1, 2), (1,), (0, 2))
 
-def _snapshots() -> list[streams.Snapshot]:
-    """Snapshots of 3 vehicles in the states the streams distinguish."""
+
+def _capture(snap: streams.Snapshot, out: list[streams.Snapshot], scalar: list[list[list[streams.Args | None]]],
+             batch: list[Payloads]) -> None:
+    """The snapshot, every stream's builder arguments and every batch builder's payloads now (a
+    snapshot is lazy, and the commanders live: what the builders give changes as the world steps on)."""
+    out.append(snap)
+    scalar.append([[streams.BUILDERS[k](snap, i) for i in range(3)] for k in range(len(streams.STREAMS))])
+    batch.append({(k, idx): build(snap, np.array(idx, dtype=np.intp))
+                  for k, build in stream_batch.BATCH_BUILDERS.items() for idx in BATCH_INDICES})
+
+
+def _snapshots() -> tuple[list[streams.Snapshot], list[list[list[streams.Args | None]]], list[Payloads]]:
+    """Snapshots of 3 vehicles in the states the streams distinguish, with what the builders gave."""
     out: list[streams.Snapshot] = []
+    scalar: list[list[list[streams.Args | None]]] = []
+    batch: list[Payloads] = []
 
     async def go() -> None:
         stub = Stub(StubConfig(vehicles=3, ready_delay_s=0.5, ready_delay_by_vehicle_s={2: math.inf},
@@ -33,7 +48,7 @@ def _snapshots() -> list[streams.Snapshot]:
         world = stub.world
         world.step_once()
         hub.t_s = world.t_s
-        out.append(hub.snapshot())  # nobody ready
+        _capture(hub.snapshot(), out, scalar, batch)  # nobody ready
         for _ in range(200):
             world.step_once()
         nan3 = (math.nan, math.nan, math.nan)
@@ -49,13 +64,13 @@ def _snapshots() -> list[streams.Snapshot]:
             world.step_once()
             if k in (20, 399):
                 hub.t_s = world.t_s
-                out.append(hub.snapshot())
+                _capture(hub.snapshot(), out, scalar, batch)
 
     asyncio.run(go())
-    return out
+    return out, scalar, batch
 
 
-SNAPSHOTS = _snapshots()
+SNAPSHOTS, SCALAR_ARGS, BATCH_PAYLOADS = _snapshots()
 
 
 @pytest.mark.parametrize("k", range(len(streams.STREAMS)), ids=[s.name for s in streams.STREAMS])
@@ -65,9 +80,9 @@ def test_every_stream_frame_is_pymavlinks_bytes(k: int) -> None:
     cls = streams.MESSAGE_CLASSES[k]
     assert codec.msg_id == streams.STREAMS[k].msg_id == cls.id
     compared = 0
-    for snap in SNAPSHOTS:
+    for snap_args in SCALAR_ARGS:
         for i in range(3):
-            args = streams.BUILDERS[k](snap, i)
+            args = snap_args[k][i]
             if args is None:
                 continue
             for seq, sysid in ((0, 1), (137, 42), (255, 255)):
@@ -88,13 +103,12 @@ def test_every_stream_frame_is_pymavlinks_bytes(k: int) -> None:
 def test_batch_payloads_are_the_scalar_builders_bytes(k: int) -> None:
     codec = streams.CODECS[k]
     assert codec is not None
-    build = stream_batch.BATCH_BUILDERS[k]
-    for snap in SNAPSHOTS:
-        for idx in ([0, 1, 2], [1], [0, 2]):
-            got = build(snap, np.array(idx, dtype=np.intp))
+    for snap, snap_args, payloads in zip(SNAPSHOTS, SCALAR_ARGS, BATCH_PAYLOADS, strict=True):
+        for idx in BATCH_INDICES:
+            got = payloads[k, idx]
             assert len(got) == len(idx)
             for j, i in enumerate(idx):
-                args = streams.BUILDERS[k](snap, i)
+                args = snap_args[k][i]
                 assert got[j] == (None if args is None else codec.pack(args)), (snap.t_s, i)
 
 
@@ -204,3 +218,25 @@ def test_hub_sends_the_reference_bytes_one_frame_per_datagram_or_coalesced(monke
             assert rx.buf_len() == 0
             assert len(d) <= 1400 or len(msgs) == 1
     assert fewer > 0.3 * sum(len(x) for x in ref)
+
+
+@pytest.mark.parametrize("origin", [(47.397742, 8.545594, 488.0), (-33.9, 151.2, 0.0), (89.9999, 10.0, 5.0),
+                                    (0.0, 0.0, -7000.0)], ids=["zurich", "sydney", "pole", "inside"])
+def test_geodetic_is_pymap3ds_to_the_bit(origin: tuple[float, float, float]) -> None:
+    """``sitl_stub.geodetic`` (the streams' lat/lon/alt) gives pymap3d's ``ned2geodetic`` bits, the
+    regular case and the ones it hands to pymap3d (a pole, below the ellipsoid, NaN)."""
+    import pymap3d
+
+    from sitl_stub.geodetic import ned_to_geodetic
+
+    rng = np.random.default_rng(7)
+    for n in (1, 3, 6, 200):
+        for scale_m in (0.01, 100.0, 1e5):
+            p = rng.normal(size=(n, 3)) * scale_m
+            if n == 3:
+                p[1, 2] = math.nan
+            ref = pymap3d.ned2geodetic(p[:, 0], p[:, 1], p[:, 2], *origin)
+            got = ned_to_geodetic(p, *origin)
+            for r, g in zip(ref, got, strict=True):
+                assert np.array_equal(np.atleast_1d(r), g, equal_nan=True), (n, scale_m)
+                assert np.array_equal(np.atleast_1d(r).view(np.int64), g.view(np.int64))
