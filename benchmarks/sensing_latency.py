@@ -45,6 +45,7 @@ import argparse
 import asyncio
 import bisect
 import contextlib
+import gc
 import importlib.metadata
 import json
 import logging
@@ -67,7 +68,7 @@ from swarmgcs.bus import ZenohBus, zenoh_config
 from swarmgcs.config import Sensing
 from swarmgcs.estimation import EstimatorParams
 from swarmgcs.sensing import SensingInput
-from swarmgcs.sensing_hub import SensingHub
+from swarmgcs.sensing_hub import GATHER_GAP_S, GATHER_MAX_S, SensingHub
 
 PREFIX = "swarm/bench-sensing"
 PATHS = ("per-key", "hub")
@@ -229,7 +230,8 @@ class _Traced(SensingInput):
 
 async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: float,
                 stages: bool = False, express: bool = False, hub_switch_s: float | None = None,
-                wire: str = "frame") -> dict[str, Any]:
+                wire: str = "frame", gc_freeze: bool = True, gather_s: tuple[float, float] | None = None,
+                ) -> dict[str, Any]:
     ep = f"tcp/127.0.0.1:{_free_port()}"
     child = await asyncio.create_subprocess_exec(
         sys.executable, __file__, "--publisher", ep, "--n", str(n), "--paced-s", str(paced_s),
@@ -247,7 +249,9 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
         params = EstimatorParams(b_v_m_s=0.3, b_a_m_s2=0.3, stale_s=0.5)
         pos, _ = _positions(n)
         hub_kind = _TracedHub if stages else SensingHub
-        with ZenohBus((), [ep]) as bus, hub_kind(bus, PREFIX, loop, switch_interval_s=hub_switch_s) as hub:
+        gap_s, max_s = (GATHER_GAP_S, GATHER_MAX_S) if gather_s is None else gather_s
+        with ZenohBus((), [ep]) as bus, hub_kind(bus, PREFIX, loop, switch_interval_s=hub_switch_s,
+                                                 gather_gap_s=gap_s, gather_max_s=max_s) as hub:
             kind = _Traced if stages else SensingInput
             inputs = [kind(bus, PREFIX, i, Sensing(), loop, params=params, clock=time.monotonic,
                            queue_size=16, hub=hub if path == "hub" else None) for i in range(n)]
@@ -292,6 +296,9 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
                         await asyncio.sleep(0.01)
 
             await until(lambda: bool(list(bus.session.info.peers_zid())), 10.0)  # link to the publisher up
+            if gc_freeze:  # as swarmgcs does once it is up (swarmgcs.heap, swarmgcs.supervisor.runner)
+                gc.collect()
+                gc.freeze()
             async with asyncio.TaskGroup() as tg:
                 # the old path applies samples in one task per vehicle; the hub applies them on arrival
                 tasks = [tg.create_task(si.run(), name=f"uav{si.vehicle_id}.sensing")
@@ -313,6 +320,7 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
         child.stdin.write(b"bye\n")
         await child.stdin.drain()
     finally:
+        gc.unfreeze()  # each run starts from the same heap
         try:
             await asyncio.wait_for(child.wait(), 10.0)
         except TimeoutError:
@@ -349,6 +357,8 @@ async def bench(n: int, path: str, paced_s: float, flood_s: float, rate_hz: floa
         "express": express,
         "wire": wire,
         "switch_interval_ms": round(sys.getswitchinterval() * 1e3, 3),
+        "gc_freeze": gc_freeze,
+        "hub_gather_ms": [round(gap_s * 1e3, 3), round(max_s * 1e3, 3)] if path == "hub" else None,
         "paced_rate_hz": rate_hz,
         "paced_samples": sent["paced"],
         "paced_target_updates": paced_targets,
@@ -393,6 +403,11 @@ def main() -> None:
     ap.add_argument("--hub-switch-ms", type=float, default=0.0,
                     help="lower the GIL switch interval to this for the hub runs (SensingHub switch_interval_s; "
                          "default 0: Python's own, 5 ms, as swarmgcs runs); restored after each hub run")
+    ap.add_argument("--hub-gather-ms", type=float, nargs=2, metavar=("GAP", "MAX"),
+                    help="the hub thread's burst gathering (SensingHub gather_gap_s, gather_max_s; default: "
+                         "the hub's, as swarmgcs runs; 0 0: hand each batch over at once)")
+    ap.add_argument("--no-gc-freeze", action="store_true",
+                    help="keep the start-up heap in the collector's generations (swarmgcs freezes it once up)")
     ap.add_argument("--stages", action="store_true",
                     help="also time each stage of the path (adds a decode per sample in Zenoh's thread)")
     args = ap.parse_args()
@@ -412,7 +427,10 @@ def main() -> None:
         before = sys.getswitchinterval()
         try:
             row = asyncio.run(bench(n, path, args.paced_s, args.flood_s, args.rate, args.stages, args.express,
-                                    args.hub_switch_ms / 1e3 if args.hub_switch_ms > 0 else None, args.wire))
+                                    args.hub_switch_ms / 1e3 if args.hub_switch_ms > 0 else None, args.wire,
+                                    gc_freeze=not args.no_gc_freeze,
+                                    gather_s=None if args.hub_gather_ms is None
+                                    else (args.hub_gather_ms[0] / 1e3, args.hub_gather_ms[1] / 1e3)))
         finally:
             sys.setswitchinterval(before)
         rows.append(row)

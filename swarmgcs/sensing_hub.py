@@ -29,9 +29,12 @@ from swarmgcs.sensing import _LOG_EVERY_S, SensedKind, SensingInput, apply_targe
 if TYPE_CHECKING:
     from swarmgcs.bus import ZenohBus
 
-__all__ = ["HubStats", "SensingHub"]
+__all__ = ["GATHER_GAP_S", "GATHER_MAX_S", "HubStats", "SensingHub"]
 
 log = logging.getLogger("swarmgcs.sensing")
+
+GATHER_GAP_S = 0.0002  # SensingHub: a gap this long with nothing new ends a batch ...
+GATHER_MAX_S = 0.003  # ... or this long after its first sample
 
 
 @dataclass
@@ -79,6 +82,11 @@ class SensingHub:
     5 ms by default in CPython) to this at :meth:`start`: the longest a thread that wants the GIL
     waits for one that does not release it, i.e. for each of a batch's two hand-overs (Zenoh's
     thread -> the hub's thread -> the loop). Process-wide; never raised.
+    ``gather_gap_s``, ``gather_max_s``: a thread that finds its channel empty sleeps ``gather_gap_s``
+    (without the GIL) and looks again, so a frame's burst of samples (the stub puts one per vehicle,
+    ~2 ms for 100) becomes one batch and one loop wake-up instead of many small ones that take the
+    GIL from each other; it hands over when a gap passes with nothing new, or ``gather_max_s`` after
+    the batch's first sample (the most it adds to a sample's latency; 0: hand over at once).
     Use as a context manager: register the inputs (``SensingInput(..., hub=hub)``), then
     :meth:`start`; :meth:`close` undeclares the subscriptions and joins the threads (bounded).
     """
@@ -94,9 +102,16 @@ class SensingHub:
         max_batch: int = 256,
         apply_on_arrival: bool = True,
         switch_interval_s: float | None = None,
+        gather_gap_s: float = GATHER_GAP_S,
+        gather_max_s: float = GATHER_MAX_S,
     ) -> None:
         if capacity < 1 or max_batch < 1:
             raise ValueError("capacity and max_batch must be >= 1")
+        if not (math.isfinite(gather_gap_s) and math.isfinite(gather_max_s) and 0.0 <= gather_gap_s <= gather_max_s
+                and gather_max_s <= 0.1):
+            raise ValueError("need 0 <= gather_gap_s <= gather_max_s <= 0.1 s")
+        self.gather_gap_s = gather_gap_s
+        self.gather_max_s = gather_max_s
         if switch_interval_s is not None and not (math.isfinite(switch_interval_s) and switch_interval_s > 0):
             raise ValueError("switch_interval_s must be > 0")
         self.switch_interval_s = switch_interval_s
@@ -195,11 +210,17 @@ class SensingHub:
             except Exception:  # the channel is closed (undeclared, session closed): done
                 return
             batch = [first]
+            gap, until = self.gather_gap_s, time.monotonic() + self.gather_max_s
             try:
                 while len(batch) < self._max_batch:
                     nxt = handler.try_recv()
                     if nxt is None:
-                        break
+                        if gap <= 0.0 or time.monotonic() + gap > until:
+                            break
+                        time.sleep(gap)  # without the GIL: the rest of a burst arrives meanwhile
+                        nxt = handler.try_recv()
+                        if nxt is None:
+                            break
                     batch.append(nxt)
             except Exception:  # closed while draining: route what was taken
                 log.debug("sensing hub channel closed", exc_info=True)

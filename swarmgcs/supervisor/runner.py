@@ -18,6 +18,7 @@ from swarmgcs.bus import TruthCache, ZenohBus
 from swarmgcs.config import ConfigError, Mission, vehicle_key_files, vehicle_urls
 from swarmgcs.console import SafeFileHandler, say, verdict
 from swarmgcs.flightlog import FlightLog, jsonable, write_summary_json
+from swarmgcs.heap import frozen_startup_heap
 from swarmgcs.inputs import PeerStates, SensedFleet
 from swarmgcs.mavlink import MavlinkConnection
 from swarmgcs.mavlink.keys import KeyFileError, SigningTimestamp, read_key_file
@@ -125,6 +126,8 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
                     say("swarmgcs: agent mode: [mqtt] telemetry is off (run it from one process)")
             elif mission.mqtt is not None:
                 sup.telemetry = await stack.enter_async_context(Telemetry(mission.mqtt, mission.name, range(sup.n)))
+            # up: no full collection of the start-up heap in flight (a 60-70 ms loop stall; swarmgcs/heap.py)
+            stack.enter_context(frozen_startup_heap())
             try:
                 async with asyncio.TaskGroup() as tg:
                     # every fleet task is guarded: an exception in one is contained (Supervisor.contain)
