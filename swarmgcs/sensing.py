@@ -6,14 +6,15 @@ uses)::
     Zenoh (Rust)          hub thread (one per subscription)     event loop
     ────────────          ─────────────────────────────────     ──────────
     <prefix>/uav/*/sense/* recv() without the GIL, then up to   _dispatch, for every waiting input:
-    -> FIFO channel        max_batch more without blocking;     its neighbour sets applied (timing
-                           per sample: route by key, decode       checks, latest set kept); then
-                           (msgspec, strict), reject and count    every target sample of the batch
-                           malformed / wrong version / wrong id;  at once (apply_target_batch:
-                           accepted -> that vehicle's hand-over   timing checks per sample, the
-                           deque (≤ queue_size);                  Kalman steps vectorised over the
-                           one call_soon_threadsafe per batch ──▶ vehicles, update_many)
-                                                                  (one wake-up pending at most)
+    -> FIFO channel        max_batch more (a frame's burst       its neighbour sets applied (timing
+                           gathered: gaps < gather_gap_s          checks, latest set kept); then
+                           waited out, ≤ gather_max_s);           every target sample of the batch
+                           per sample: route by key, decode       at once (apply_target_batch:
+                           (msgspec, strict), reject and count    timing checks per sample, the
+                           malformed / wrong version / wrong id;  Kalman steps vectorised over the
+                           accepted -> that vehicle's hand-over   vehicles, update_many)
+                           deque (≤ queue_size);                  (one wake-up pending at most)
+                           one call_soon_threadsafe per batch ──▶
 
 Without a hub each input declares its own subscriptions (``sense/frame``, ``sense/target``,
 ``sense/neighbors``) with callbacks (zenoh-python runs each on a Python thread of its own), hands
