@@ -34,8 +34,14 @@ Phases for each N in (10, 100):
   (target updates + neighbour sets applied per second), with what was dropped or rejected.
 Also the stub-side cost of one full ``SensingPublisher.publish`` frame (sense + encode + put).
 
+As swarmgcs does once it is up, the ground-station side freezes its start-up heap before the
+phases (``gc.collect()``, ``gc.freeze()``; ``--no-gc-freeze`` keeps it in the collector's
+generations), and the hub gathers a frame's burst with its default gaps (``--hub-gather-ms GAP
+MAX`` to change them, ``0 0`` to hand each batch over at once).
+
 Reproduce:  python benchmarks/sensing_latency.py [--n 10 100] [--path per-key hub] [--paced-s 5]
             [--flood-s 3] [--stages] [--hub-switch-ms 0] [--express] [--wire frame|separate]
+            [--hub-gather-ms 0.2 3] [--no-gc-freeze]
 The last line printed is one JSON object with all figures.
 """
 
