@@ -1,7 +1,7 @@
 """The start-up heap out of the garbage collector's way while flying.
 
 A full (generation 2) collection walks every tracked object: with swarmgcs's modules, Zenoh,
-MAVSDK and numpy loaded that is ~56 000 objects and 60-70 ms measured on the 2-core test
+MAVSDK and numpy loaded that is ~56 000 objects and 35-70 ms measured on the 2-core test
 machine, a stall of the event loop (and of the sensing hub's thread: it holds the GIL) in the
 middle of a flight, which showed as the worst frames of ``benchmarks/sensing_latency.py``.
 :func:`frozen_startup_heap` collects once, then moves what survives to the permanent

@@ -126,7 +126,7 @@ async def _fly(sup: Supervisor, zenoh_connect: list[str], live: bool) -> None:
                     say("swarmgcs: agent mode: [mqtt] telemetry is off (run it from one process)")
             elif mission.mqtt is not None:
                 sup.telemetry = await stack.enter_async_context(Telemetry(mission.mqtt, mission.name, range(sup.n)))
-            # up: no full collection of the start-up heap in flight (a 60-70 ms loop stall; swarmgcs/heap.py)
+            # up: no full collection of the start-up heap in flight (a 35-70 ms loop stall; swarmgcs/heap.py)
             stack.enter_context(frozen_startup_heap())
             try:
                 async with asyncio.TaskGroup() as tg:
