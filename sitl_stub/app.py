@@ -23,6 +23,7 @@ from sitl_stub.link import LinkFaultSpec, LinkKind, PortPlan
 from sitl_stub.params import ParamStore
 from sitl_stub.world import Frames, GeoOrigin, World, enu_to_ned
 from swarmgcs import schema
+from swarmgcs.heap import frozen_startup_heap
 from swarmgcs.scenario.airframe import load_airframe
 from swarmgcs.scenario.fleet import Fleet
 
@@ -236,8 +237,10 @@ class Stub:
             self.truth, self.sensing = open_zenoh(cfg)
             if on_ready is not None:
                 on_ready(self.ready_line())
-            async with asyncio.TaskGroup() as tg:
-                tg.create_task(self.world.run(), name="world.clock")
+            # the start-up heap out of the collector's way: a full collection of it stalls the clock 30 ms
+            with frozen_startup_heap():
+                async with asyncio.TaskGroup() as tg:
+                    tg.create_task(self.world.run(), name="world.clock")
         finally:
             hub.close()
             if tv is not None:

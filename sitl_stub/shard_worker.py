@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from sitl_stub.modes import NavState
+from swarmgcs.heap import frozen_startup_heap
 
 if TYPE_CHECKING:
     from sitl_stub.app import Stub, StubConfig
@@ -141,7 +142,8 @@ def worker_main(conn: Connection, cfg: StubConfig, shard: int, parent_pid: int, 
                         format=f"sitl-stub worker {shard} %(levelname)s %(name)s: %(message)s")
     code = 1
     try:
-        code = asyncio.run(_Worker(conn, cfg).serve())
+        with frozen_startup_heap():  # as the single-process stub does (sitl_stub/app.py)
+            code = asyncio.run(_Worker(conn, cfg).serve())
     except Exception:
         log.exception("worker %d failed", shard)
         with contextlib.suppress(Exception):

@@ -7,6 +7,10 @@ middle of a flight, which showed as the worst frames of ``benchmarks/sensing_lat
 :func:`frozen_startup_heap` collects once, then moves what survives to the permanent
 generation (:func:`gc.freeze`), so the collections in flight only walk what the flight
 allocates. Everything is handed back to the collector on exit (:func:`gc.unfreeze`).
+
+The ground station (``swarmgcs/supervisor/runner.py``) and the simulator (``sitl_stub/app.py``,
+each ``--workers`` process in ``sitl_stub/shard_worker.py``; its start-up heap, ~38 000 objects,
+costs 28-34 ms to collect) fly inside it.
 """
 
 from __future__ import annotations
