@@ -77,7 +77,8 @@ def _context(r: RunResult) -> str:
 def _junk_publisher(connect: str, prefix: str, vid: int, clock: Any) -> Iterator[dict[str, int]]:
     """Bad Zenoh input on vehicle ``vid``'s sensing topics for the whole flight (acceptance 4):
     undecodable bytes, a wrong schema version, another vehicle's id, timestamps 100 s in the future
-    and 50 s stale, and every 5 s a flood of 300 stale samples. Returns the counts sent."""
+    and 50 s stale, four times a wall second, and every 5 s a flood of 300 stale samples. Returns
+    the counts sent."""
     import zenoh
 
     from swarmgcs import schema
@@ -97,7 +98,7 @@ def _junk_publisher(connect: str, prefix: str, vid: int, clock: Any) -> Iterator
             tgt = session.declare_publisher(schema.key_sense_target(prefix, vid))
             nbr = session.declare_publisher(schema.key_sense_neighbors(prefix, vid))
             k = 0
-            while not stop.wait(0.5):
+            while not stop.wait(0.25):  # 4 rounds per wall second: > 100 malformed in a 13 s flight
                 now = clock()
                 if now is None:
                     continue
@@ -113,7 +114,7 @@ def _junk_publisher(connect: str, prefix: str, vid: int, clock: Any) -> Iterator
                 tgt.put(body(now - 50.0))
                 sent["stale"] += 1
                 k += 1
-                if k % 10 == 0:
+                if k % 20 == 0:  # every 5 s
                     for _ in range(300):
                         tgt.put(body(now - 50.0))
                     sent["flood"] += 300

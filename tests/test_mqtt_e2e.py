@@ -41,6 +41,7 @@ from conftest import (
 )
 
 from swarmgcs.flightlog import read_flightlog
+from swarmgcs.mission import Phase
 
 pytestmark = [pytest.mark.e2e, pytest.mark.network, needs_mosquitto]
 
@@ -79,7 +80,12 @@ def test_state_messages_arrive_per_vehicle_at_state_rate(quickstart_flight: Reco
         sim_t = [b["t_s"] for b in bodies]
         assert sim_t == sorted(sim_t)
         phases = [b["mission_state"] for b in bodies]
-        assert phases[0] in ("WAIT_LINK", "PREFLIGHT") and "CAPTURE" in phases, phases[:3]
+        # the stream starts when the broker connection is up, concurrently with the links (the flight
+        # never waits for MQTT): before the capture, then through the mission's phases in their order
+        order = [p.value for p in Phase]
+        assert order.index(phases[0]) < order.index("CAPTURE") and "CAPTURE" in phases, phases[:3]
+        ranks = [order.index(p) for p in phases]
+        assert ranks == sorted(ranks), sorted(set(phases), key=phases.index)
         assert not any(m.retain for m in states)  # states are never retained (docs/telemetry.md)
     print(f"state messages per vehicle (received, expected at {STATE_RATE_HZ:g} Hz): {counts}")
 
