@@ -23,7 +23,6 @@ from typing import TYPE_CHECKING, Any, Generic, TypeVar, overload
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
-from sitl_stub.geodetic import ned_to_geodetic
 from sitl_stub.wire import Codec
 
 if TYPE_CHECKING:
@@ -306,8 +305,7 @@ class Snapshot:
     def geodetic_arr(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(lat_deg, lon_deg, alt_amsl_m), each (N,): ``Frames.world_to_geodetic``'s values to the bit
         (``sitl_stub.geodetic``), for every vehicle at once."""
-        o = self.frames.origin
-        return ned_to_geodetic(self.pos_w, o.lat_deg, o.lon_deg, o.alt_m)
+        return self.frames.world_to_geodetic(self.pos_w)
 
     @_per_tick
     def geodetic(self) -> list[tuple[float, float, float]]:
@@ -647,8 +645,7 @@ def home_position(s: Snapshot, i: int) -> Args | None:
     if not c.ready:
         return None
     hw = c.home_ned_m
-    o = s.frames.origin
-    lat, lon, alt = ned_to_geodetic(hw[None, :], o.lat_deg, o.lon_deg, o.alt_m)
+    lat, lon, alt = s.frames.world_to_geodetic(hw[None, :])
     hl = s.frames.world_to_local_point(i, (float(hw[0]), float(hw[1]), float(hw[2])))
     return (
         round(float(lat[0]) * 1e7), round(float(lon[0]) * 1e7), round(float(alt[0]) * 1000.0), hl[0], hl[1], hl[2],
